@@ -1,0 +1,38 @@
+//! **rayemb**: intra-operative 2D/3D registration with ray embeddings.
+//!
+//! Given a pre-operative CT and an intra-operative X-ray, rayemb finds the pose of the C-arm, as
+//! RayEmb (Shrestha et al., ACCV 2024) does. This facade re-exports the workspace's crates, one
+//! module each:
+//!
+//! | module | crate | what it holds |
+//! |---|---|---|
+//! | [`geom`] | `rayemb-geom` | poses, detector, projection, C-arm and template grids, metrics |
+//! | [`drr`] | `rayemb-drr` | volumes, NIfTI, Siddon and trilinear DRRs, the phantom |
+//! | [`embed`] | `rayemb-embed` | ray-embedding encoders and training (in progress) |
+//! | [`subspace`] | `rayemb-subspace` | subspaces, similarity search, top-k, TTA (in progress) |
+//! | [`pnp`] | `rayemb-pnp` | EPnP, MAGSAC++, LM polish (in progress) |
+//! | [`refine`] | `rayemb-refine` | NCC losses, pose gradients, optimiser (in progress) |
+//!
+//! The frames and units every module uses are written once, in [`geom`]'s crate docs.
+//!
+//! ```
+//! use rayemb::drr::{Phantom, Renderer, Siddon};
+//! use rayemb::geom::{CArmPose, Camera, Detector};
+//!
+//! let phantom = Phantom::builder().dims([48, 48, 48]).build()?;
+//! let volume = phantom.attenuation()?;
+//! let camera = Camera::new(Detector::square(32, 300.0, 1020.0)?,
+//!                          CArmPose::ap(850.0, volume.center()).world_to_camera());
+//! let drr = Siddon::default().render(&volume, &camera)?;
+//! assert_eq!((drr.height(), drr.width()), (32, 32));
+//! assert!(drr.max() > 0.0);
+//! # Ok::<(), Box<dyn std::error::Error>>(())
+//! ```
+#![deny(missing_docs)]
+
+pub use rayemb_drr as drr;
+pub use rayemb_embed as embed;
+pub use rayemb_geom as geom;
+pub use rayemb_pnp as pnp;
+pub use rayemb_refine as refine;
+pub use rayemb_subspace as subspace;
