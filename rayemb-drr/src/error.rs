@@ -1,0 +1,120 @@
+use std::path::PathBuf;
+
+use rayemb_geom::GeomError;
+use thiserror::Error;
+
+/// Everything that can be wrong with the volumes, images and files a user passes in.
+///
+/// ```
+/// use rayemb_drr::{DrrError, Volume};
+/// let err = Volume::from_nifti_bytes(b"not a nifti file").unwrap_err();
+/// assert!(matches!(err, DrrError::Nifti { .. }));
+/// ```
+#[derive(Debug, Error)]
+#[non_exhaustive]
+pub enum DrrError {
+    /// Reading or writing a file failed.
+    #[error("{path}: {source}")]
+    Io {
+        /// The file.
+        path: PathBuf,
+        /// The underlying error.
+        source: std::io::Error,
+    },
+    /// A NIfTI file or byte buffer is malformed, truncated or unsupported.
+    #[error("invalid NIfTI: {reason}")]
+    Nifti {
+        /// What is wrong with it.
+        reason: String,
+    },
+    /// Voxel or pixel data whose length does not match its dimensions.
+    #[error("{what}: dimensions {dims:?} need {expected} values, got {got}")]
+    DataLength {
+        /// Which input.
+        what: &'static str,
+        /// The declared dimensions.
+        dims: Vec<usize>,
+        /// `product(dims)`.
+        expected: usize,
+        /// The number of values given.
+        got: usize,
+    },
+    /// A volume or image with a zero dimension.
+    #[error("{what} is empty: dimensions {dims:?}")]
+    Empty {
+        /// Which input.
+        what: &'static str,
+        /// Its dimensions.
+        dims: Vec<usize>,
+    },
+    /// A voxel-to-world affine that is not finite or is singular (zero spacing).
+    #[error("voxel-to-world affine is unusable: {reason}")]
+    BadAffine {
+        /// What is wrong with it.
+        reason: String,
+    },
+    /// A voxel spacing that is zero, negative or not finite.
+    #[error("voxel spacing must be finite and > 0, got {spacing:?}")]
+    BadSpacing {
+        /// The spacing found (mm).
+        spacing: [f64; 3],
+    },
+    /// NaN or infinite values where finite ones are required.
+    #[error("{what} contains a non-finite value at index {index}")]
+    NonFinite {
+        /// Which input.
+        what: &'static str,
+        /// The first offending index.
+        index: usize,
+    },
+    /// Two grids that must match do not (for example a label map and its CT).
+    #[error("{what}: {left:?} vs {right:?}")]
+    GridMismatch {
+        /// What differs.
+        what: &'static str,
+        /// The first grid's value.
+        left: String,
+        /// The second grid's value.
+        right: String,
+    },
+    /// The X-ray source lies inside the CT volume, where a line integral is meaningless.
+    #[error("the X-ray source {source_world:?} (CT world, mm) lies inside the volume")]
+    SourceInsideVolume {
+        /// The source position.
+        source_world: [f64; 3],
+    },
+    /// A pixel index outside the detector.
+    #[error("pixel {index} is outside the {height} x {width} detector")]
+    PixelOutOfRange {
+        /// The flat pixel index given.
+        index: usize,
+        /// Detector rows.
+        height: usize,
+        /// Detector columns.
+        width: usize,
+    },
+    /// An invalid parameter value.
+    #[error("invalid {what}: {reason}")]
+    InvalidParameter {
+        /// Which parameter.
+        what: &'static str,
+        /// What is wrong with it.
+        reason: String,
+    },
+    /// An image could not be encoded.
+    #[error("image encoding failed: {0}")]
+    Image(#[from] image::ImageError),
+    /// A geometry error (detector, pose).
+    #[error(transparent)]
+    Geom(#[from] GeomError),
+}
+
+impl DrrError {
+    pub(crate) fn nifti(reason: impl Into<String>) -> Self {
+        DrrError::Nifti { reason: reason.into() }
+    }
+
+    pub(crate) fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
+        DrrError::Io { path: path.into(), source }
+    }
+}
