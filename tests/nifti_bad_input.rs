@@ -35,7 +35,7 @@ fn reads_the_int16_ct_with_scaling_and_sform() {
     assert!(lo < -900.0 && hi > 1000.0, "HU range {lo}..{hi}");
     let labels = LabelMap::from_nifti_labels_bytes(&fixture("mask_small.nii.gz")).unwrap_or_else(|e| panic!("{e}"));
     ct.check_same_grid(&labels).unwrap_or_else(|e| panic!("{e}"));
-    assert!(labels.data().iter().any(|l| *l == 44)); // vertebra C7
+    assert!(labels.data().contains(&44)); // vertebra C7
 }
 
 #[test]

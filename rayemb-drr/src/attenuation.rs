@@ -117,7 +117,7 @@ impl HuConversion {
                     }
                 });
                 let (lo, hi) = raw.min_max();
-                if !(hi > lo) {
+                if hi <= lo || hi.is_nan() || lo.is_nan() {
                     return Err(DrrError::InvalidParameter {
                         what: "CT for DiffDRR density",
                         reason: format!("constant after conversion ({lo}); min-max normalisation is undefined"),

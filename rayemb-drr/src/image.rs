@@ -111,7 +111,7 @@ impl Image {
         if height == 0 || width == 0 {
             return Err(DrrError::Empty { what: "image", dims: vec![height, width] });
         }
-        let expected = height.checked_mul(width).unwrap_or(usize::MAX);
+        let expected = height.saturating_mul(width);
         if data.len() != expected {
             return Err(DrrError::DataLength { what: "image", dims: vec![height, width], expected, got: data.len() });
         }

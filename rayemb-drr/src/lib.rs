@@ -29,6 +29,7 @@
 #![deny(missing_docs)]
 
 mod attenuation;
+mod bricks;
 mod error;
 mod image;
 mod mask;

@@ -121,7 +121,7 @@ fn affine(h: &NiftiHeader) -> Result<Matrix4<f64>, DrrError> {
         let (x, y, z) = (r(&h.srow_x), r(&h.srow_y), r(&h.srow_z));
         Matrix4::new(x[0], x[1], x[2], x[3], y[0], y[1], y[2], y[3], z[0], z[1], z[2], z[3], 0.0, 0.0, 0.0, 1.0)
     } else {
-        if pixdim.iter().any(|p| !(*p > 0.0) || !p.is_finite()) {
+        if pixdim.iter().any(|p| !p.is_finite() || *p <= 0.0) {
             return Err(DrrError::BadSpacing { spacing: pixdim });
         }
         if h.qform_code > 0 {

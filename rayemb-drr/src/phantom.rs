@@ -134,7 +134,7 @@ impl PhantomBuilder {
         if self.dims.contains(&0) {
             return Err(DrrError::Empty { what: "phantom", dims: self.dims.to_vec() });
         }
-        if !(self.field_mm > 0.0) || !self.field_mm.is_finite() {
+        if !self.field_mm.is_finite() || self.field_mm <= 0.0 {
             return Err(DrrError::InvalidParameter { what: "phantom field", reason: format!("{} mm", self.field_mm) });
         }
         let spacing = self.field_mm / *self.dims.iter().max().unwrap_or(&1) as f64;
@@ -149,6 +149,11 @@ impl PhantomBuilder {
             spacing,
         };
         paint_anatomy(&mut canvas, &mut ChaCha8Rng::seed_from_u64(self.seed));
+        // Soften the painted edges (a partial-volume effect, as a scanner has), so that DRRs of
+        // the phantom show no staircase aliasing.
+        for axis in 0..3 {
+            blur_axis(&mut canvas.hu, axis);
+        }
         Ok(Phantom { hu: canvas.hu, labels: canvas.labels, seed: self.seed })
     }
 }
@@ -229,6 +234,24 @@ impl Phantom {
     /// ```
     pub fn bone_mask(&self) -> Mask {
         Mask::from_labels(&self.labels, &self.bone_labels())
+    }
+}
+
+/// A [1, 2, 1] / 4 filter along one axis, edges replicated.
+fn blur_axis(v: &mut Volume<f32>, axis: usize) {
+    let dims = v.dims();
+    let stride = [1, dims[0], dims[0] * dims[1]][axis];
+    let n = dims[axis];
+    if n < 3 {
+        return;
+    }
+    let src = v.data().to_vec();
+    let out = v.data_mut();
+    for (i, o) in out.iter_mut().enumerate() {
+        let pos = (i / stride) % n;
+        let prev = if pos == 0 { i } else { i - stride };
+        let next = if pos + 1 == n { i } else { i + stride };
+        *o = 0.25 * src[prev] + 0.5 * src[i] + 0.25 * src[next];
     }
 }
 

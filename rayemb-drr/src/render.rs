@@ -49,13 +49,32 @@ pub trait Renderer: Sync {
     fn render(&self, volume: &Volume<f32>, camera: &Camera) -> Result<Image, DrrError> {
         let frame = RayFrame::new(volume, camera)?;
         let (h, w) = (camera.detector().height(), camera.detector().width());
+        // Square tiles of neighbouring rays walk through the same voxels close in time, so
+        // they share cache lines; each tile is one rayon task.
+        const TILE: usize = 8;
+        let (th, tw) = (h.div_ceil(TILE), w.div_ceil(TILE));
+        let tiles: Vec<Vec<f32>> = (0..th * tw)
+            .into_par_iter()
+            .map(|t| {
+                let (r0, c0) = ((t / tw) * TILE, (t % tw) * TILE);
+                let mut out = Vec::with_capacity(TILE * TILE);
+                for r in r0..(r0 + TILE).min(h) {
+                    for c in c0..(c0 + TILE).min(w) {
+                        let (target, len) = frame.pixel_target(camera, r * w + c);
+                        out.push(self.integrate(volume, &frame.source, &target, len));
+                    }
+                }
+                out
+            })
+            .collect();
         let mut data = vec![0f32; h * w];
-        data.par_chunks_mut(w).enumerate().for_each(|(r, row)| {
-            for (c, out) in row.iter_mut().enumerate() {
-                let (t, len) = frame.pixel_target(camera, r * w + c);
-                *out = self.integrate(volume, &frame.source, &t, len);
+        for (t, tile) in tiles.iter().enumerate() {
+            let (r0, c0) = ((t / tw) * TILE, (t % tw) * TILE);
+            let cols = (c0 + TILE).min(w) - c0;
+            for (i, row) in tile.chunks(cols).enumerate() {
+                data[(r0 + i) * w + c0..][..cols].copy_from_slice(row);
             }
-        });
+        }
         Image::new(h, w, data)
     }
 

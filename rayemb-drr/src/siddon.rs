@@ -58,11 +58,13 @@ impl Siddon {
 const PARALLEL: f64 = 1e-12;
 
 /// Walks the voxels the ray `source + α (target - source)`, `0 <= α <= alpha_max`, crosses and
-/// calls `visit(flat_index, dalpha)` for each, where `dalpha` is the ray-parameter length inside
+/// calls `visit(offset, dalpha)` for each, where `offset` indexes the volume's bricked copy
+/// (`tables` are its per-axis offset tables) and `dalpha` is the ray-parameter length inside
 /// that voxel. `source` and `target` are CT voxel coordinates.
 #[inline(always)]
 pub(crate) fn traverse<F: FnMut(usize, f64)>(
     dims: [usize; 3],
+    tables: &[Vec<usize>; 3],
     source: &[f64; 3],
     target: &[f64; 3],
     alpha_max: f64,
@@ -72,6 +74,10 @@ pub(crate) fn traverse<F: FnMut(usize, f64)>(
     let s = [source[0] + 0.5, source[1] + 0.5, source[2] + 0.5];
     let d = [target[0] - source[0], target[1] - source[1], target[2] - source[2]];
     let n = [dims[0] as f64, dims[1] as f64, dims[2] as f64];
+    // Degenerate rays (no direction, or not finite) cross nothing.
+    if s.iter().chain(&d).any(|v| !v.is_finite()) || d.iter().all(|v| v.abs() <= PARALLEL) {
+        return;
+    }
     let (mut amin, mut amax) = (0.0f64, alpha_max);
     for a in 0..3 {
         if d[a].abs() > PARALLEL {
@@ -83,7 +89,7 @@ pub(crate) fn traverse<F: FnMut(usize, f64)>(
             return;
         }
     }
-    if !(amin < amax) {
+    if amin >= amax || amin.is_nan() || amax.is_nan() {
         return;
     }
     let mut idx = [0usize; 3];
@@ -128,37 +134,41 @@ pub(crate) fn traverse<F: FnMut(usize, f64)>(
         (p.floor().max(0.0) as usize).min(last[dom])
     };
     let slabs = exit.abs_diff(idx[dom]) + 1;
-    let stride = [1isize, dims[0] as isize, (dims[0] * dims[1]) as isize];
-    let signed = |a: usize| if forward[a] { stride[a] } else { -stride[a] };
-    let (step_d, step_1, step_2) = (signed(dom), signed(o1), signed(o2));
+    let sign = |a: usize| if forward[a] { 1isize } else { -1 };
+    let (step_d, step_1, step_2) = (sign(dom), sign(o1), sign(o2));
     let (delta_d, delta_1, delta_2) = (delta[dom], delta[o1], delta[o2]);
     let (mut next_d, mut next_1, mut next_2) = (next[dom], next[o1], next[o2]);
-    let len = (dims[0] * dims[1] * dims[2]) as isize;
-    let mut lin = (idx[0] + dims[0] * (idx[1] + dims[1] * idx[2])) as isize;
+    let (table_d, table_1, table_2) = (&tables[dom], &tables[o1], &tables[o2]);
+    let (mut i_d, mut i_1, mut i_2) = (idx[dom] as isize, idx[o1] as isize, idx[o2] as isize);
+    // Offsets into the bricked data; an index off the grid (rounding at the exit can take one
+    // step too many on a minor axis, over no length) gives `len` or more, which is skipped.
+    let len = table_d[0];
+    let offset = |table: &[usize], i: isize| table.get(i.wrapping_add(1) as usize).copied().unwrap_or(len);
+    let (mut off_d, mut off_1, mut off_2) = (offset(table_d, i_d), offset(table_1, i_1), offset(table_2, i_2));
     let mut alpha = amin;
-    // Rounding at the exit can take one plane too many on a minor axis; such a step has no
-    // length and may leave the grid, so it is skipped rather than indexed.
-    let mut emit = |lin: isize, da: f64| {
-        if (0..len).contains(&lin) {
-            visit(lin as usize, da);
+    let mut emit = |lin: usize, da: f64| {
+        if lin < len {
+            visit(lin, da);
         }
     };
     // Inner slabs end on their dominant-axis plane; only the last one ends at the exit. The
-    // slab end does not depend on `alpha`, so the only loop-carried chains are two additions.
+    // slab end does not depend on `alpha`, so the loop-carried chains are a few additions.
     macro_rules! minor_crossings {
         ($end:expr) => {
             while next_1 < $end || next_2 < $end {
                 if next_1 <= next_2 {
                     let e = next_1.max(alpha);
-                    emit(lin, e - alpha);
+                    emit(off_d + off_1 + off_2, e - alpha);
                     alpha = e;
-                    lin += step_1;
+                    i_1 += step_1;
+                    off_1 = offset(table_1, i_1);
                     next_1 += delta_1;
                 } else {
                     let e = next_2.max(alpha);
-                    emit(lin, e - alpha);
+                    emit(off_d + off_1 + off_2, e - alpha);
                     alpha = e;
-                    lin += step_2;
+                    i_2 += step_2;
+                    off_2 = offset(table_2, i_2);
                     next_2 += delta_2;
                 }
             }
@@ -167,26 +177,60 @@ pub(crate) fn traverse<F: FnMut(usize, f64)>(
     for _ in 1..slabs {
         let end = next_d;
         minor_crossings!(end);
-        emit(lin, end - alpha);
+        emit(off_d + off_1 + off_2, end - alpha);
         alpha = end;
-        lin += step_d;
+        i_d += step_d;
+        off_d = offset(table_d, i_d);
         next_d += delta_d;
     }
     minor_crossings!(amax);
-    emit(lin, amax - alpha);
+    emit(off_d + off_1 + off_2, amax - alpha);
 }
 
 impl Renderer for Siddon {
     #[inline]
     fn integrate(&self, volume: &Volume<f32>, source: &[f64; 3], target: &[f64; 3], length_mm: f64) -> f32 {
-        let data = volume.data();
+        let bricks = volume.bricks();
+        let data = &bricks.data;
         let mut sum = 0.0f64;
-        traverse(volume.dims(), source, target, self.extent.alpha_max(), |i, da| sum += data[i] as f64 * da);
+        traverse(volume.dims(), &bricks.tables, source, target, self.extent.alpha_max(), |i, da| {
+            sum += data[i] as f64 * da
+        });
         (sum * length_mm) as f32
     }
 }
 
 impl Siddon {
+    /// How many voxel segments a render of `camera` walks, summed over all rays: the work a
+    /// DRR costs, for throughput figures (voxels visited per second).
+    ///
+    /// ```
+    /// use rayemb_drr::{Phantom, Siddon};
+    /// use rayemb_geom::{CArmPose, Camera, Detector};
+    /// let volume = Phantom::builder().dims([32, 32, 32]).build()?.attenuation()?;
+    /// let camera = Camera::new(Detector::square(8, 300.0, 1020.0)?,
+    ///                          CArmPose::ap(850.0, volume.center()).world_to_camera());
+    /// let n = Siddon::default().voxels_visited(&volume, &camera)?;
+    /// assert!(n > 64 * 32 / 2);
+    /// # Ok::<(), Box<dyn std::error::Error>>(())
+    /// ```
+    pub fn voxels_visited(&self, volume: &Volume<f32>, camera: &Camera) -> Result<u64, DrrError> {
+        let frame = RayFrame::new(volume, camera)?;
+        let n = camera.detector().num_pixels();
+        let tables = &volume.bricks().tables;
+        Ok((0..n)
+            .into_par_iter()
+            .map(|p| {
+                let (t, _) = frame.pixel_target(camera, p);
+                let mut count = 0u64;
+                traverse(volume.dims(), tables, &frame.source, &t, self.extent.alpha_max(), |_, da| {
+                    count += u64::from(da > 0.0)
+                });
+                count
+            })
+            .sum())
+    }
+
     /// One DRR channel per group of labels, as DiffDRR's `mask_to_channels`: channel `c` sums the
     /// voxels whose label is in `groups[c]` (each voxel by its nearest label, so the channels of
     /// all labels add up to the plain DRR). `labels` must be on `volume`'s grid.
@@ -228,7 +272,8 @@ impl Siddon {
         let frame = RayFrame::new(volume, camera)?;
         let (h, w) = (camera.detector().height(), camera.detector().width());
         let nc = groups.len();
-        let (data, lab) = (volume.data(), labels.data());
+        let (bricks, label_bricks) = (volume.bricks(), labels.bricks());
+        let (data, lab) = (&bricks.data, &label_bricks.data);
         // Pixel-major while rendering so that each row is one independent chunk.
         let mut interleaved = vec![0f32; h * w * nc];
         interleaved.par_chunks_mut(w * nc).enumerate().for_each(|(r, row)| {
@@ -236,7 +281,7 @@ impl Siddon {
             for c in 0..w {
                 acc.iter_mut().for_each(|a| *a = 0.0);
                 let (t, len) = frame.pixel_target(camera, r * w + c);
-                traverse(volume.dims(), &frame.source, &t, self.extent.alpha_max(), |i, da| {
+                traverse(volume.dims(), &bricks.tables, &frame.source, &t, self.extent.alpha_max(), |i, da| {
                     acc[lut[lab[i] as usize] as usize] += data[i] as f64 * da;
                 });
                 for k in 0..nc {
@@ -334,6 +379,9 @@ mod tests {
         assert!((line - 4.0).abs() < 1e-5, "{line}");
         let miss = Siddon::default().integrate(&v, &[5.0, -10.0, 1.0], &[5.0, 10.0, 1.0], 20.0);
         assert_eq!(miss, 0.0);
+        // Degenerate rays: no direction, or NaN.
+        assert_eq!(Siddon::default().integrate(&v, &[1.0, 1.0, 1.0], &[1.0, 1.0, 1.0], 0.0), 0.0);
+        assert_eq!(Siddon::default().integrate(&v, &[1.0, 1.0, 1.0], &[f64::NAN, 1.0, 1.0], 1.0), 0.0);
         // Backwards along every axis.
         let back = Siddon::default().integrate(&v, &[10.0, 10.0, 10.0], &[-10.0, -10.0, -10.0], 20.0 * 3f64.sqrt());
         assert!((back - 4.0 * 3f32.sqrt()).abs() < 1e-4, "{back}");

@@ -45,7 +45,7 @@ impl Trilinear {
     /// # Ok::<(), rayemb_drr::DrrError>(())
     /// ```
     pub fn with_step_mm(mut self, step_mm: f64) -> Result<Self, DrrError> {
-        if !(step_mm > 0.0) || !step_mm.is_finite() {
+        if !step_mm.is_finite() || step_mm <= 0.0 {
             return Err(DrrError::InvalidParameter { what: "trilinear step", reason: format!("{step_mm} mm") });
         }
         self.step_mm = step_mm;
@@ -87,6 +87,9 @@ impl Trilinear {
 /// `[-0.5, n - 0.5]^3`.
 #[inline(always)]
 pub(crate) fn clip_to_box(dims: [usize; 3], s: &[f64; 3], d: &[f64; 3], alpha_max: f64) -> Option<(f64, f64)> {
+    if s.iter().chain(d).any(|v| !v.is_finite()) || d.iter().all(|v| v.abs() <= 1e-12) {
+        return None;
+    }
     let (mut amin, mut amax) = (0.0f64, alpha_max);
     for a in 0..3 {
         let (lo, hi) = (-0.5, dims[a] as f64 - 0.5);

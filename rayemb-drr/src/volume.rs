@@ -1,8 +1,11 @@
 //! Voxel volumes on a grid with a voxel-to-world affine: CTs (`Volume<f32>`) and label maps
 //! (`Volume<u16>`).
 
+use std::sync::OnceLock;
+
 use nalgebra::{Matrix3, Matrix4, Point3, Vector3};
 
+use crate::bricks::Bricks;
 use crate::error::DrrError;
 
 /// A 3D grid of voxels with its voxel-to-world affine.
@@ -12,6 +15,10 @@ use crate::error::DrrError;
 /// coordinates (voxel centres at integers); the affine maps them to *CT world* millimetres
 /// (see `rayemb_geom`'s crate docs).
 ///
+/// The first Siddon render of a volume builds a second, cache-friendly copy of its voxels
+/// (16³ bricks, about as large as the volume) and keeps it with the volume for later renders;
+/// [`data_mut`](Self::data_mut) drops it.
+///
 /// ```
 /// use rayemb_drr::Volume;
 /// use rayemb_drr::nalgebra::{Matrix4, Point3};
@@ -20,12 +27,30 @@ use crate::error::DrrError;
 /// assert_eq!(v.center(), Point3::new(1.0, 2.0, 3.0));
 /// # Ok::<(), rayemb_drr::DrrError>(())
 /// ```
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Clone)]
 pub struct Volume<T = f32> {
     dims: [usize; 3],
     data: Vec<T>,
     voxel_to_world: Matrix4<f64>,
     world_to_voxel: Matrix4<f64>,
+    bricks: OnceLock<Bricks<T>>,
+}
+
+impl<T> std::fmt::Debug for Volume<T> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Volume")
+            .field("dims", &self.dims)
+            .field("type", &std::any::type_name::<T>())
+            .field("voxel_to_world", &self.voxel_to_world)
+            .finish_non_exhaustive()
+    }
+}
+
+/// Equal grids and equal voxels (the render cache does not count).
+impl<T: PartialEq> PartialEq for Volume<T> {
+    fn eq(&self, other: &Self) -> bool {
+        self.dims == other.dims && self.voxel_to_world == other.voxel_to_world && self.data == other.data
+    }
 }
 
 /// A label map: one `u16` label per voxel (0 is background).
@@ -48,7 +73,7 @@ fn check_affine(m: &Matrix4<f64>) -> Result<Matrix4<f64>, DrrError> {
         return Err(DrrError::BadAffine { reason: format!("last row is {row:?}, expected [0, 0, 0, 1]") });
     }
     let spacing = spacing_of(m);
-    if spacing.iter().any(|s| !(*s > 0.0)) {
+    if spacing.iter().any(|s| s.is_nan() || *s <= 0.0) {
         return Err(DrrError::BadSpacing { spacing });
     }
     let linear: Matrix3<f64> = m.fixed_view::<3, 3>(0, 0).into_owned();
@@ -86,7 +111,7 @@ impl<T: Copy> Volume<T> {
             return Err(DrrError::DataLength { what: "volume", dims: dims.to_vec(), expected, got: data.len() });
         }
         let world_to_voxel = check_affine(&voxel_to_world)?;
-        Ok(Self { dims, data, voxel_to_world, world_to_voxel })
+        Ok(Self { dims, data, voxel_to_world, world_to_voxel, bricks: OnceLock::new() })
     }
 
     /// A volume of `value` everywhere.
@@ -154,6 +179,7 @@ impl<T: Copy> Volume<T> {
     /// assert_eq!(v.get(0, 0, 0), 5.0);
     /// ```
     pub fn data_mut(&mut self) -> &mut [T] {
+        self.bricks = OnceLock::new();
         &mut self.data
     }
 
@@ -314,7 +340,15 @@ impl<T: Copy> Volume<T> {
             data: self.data.iter().map(|v| f(*v)).collect(),
             voxel_to_world: self.voxel_to_world,
             world_to_voxel: self.world_to_voxel,
+            bricks: OnceLock::new(),
         }
+    }
+}
+
+impl<T: Copy + Default> Volume<T> {
+    /// The bricked copy of the voxels for ray casting, built on first use.
+    pub(crate) fn bricks(&self) -> &Bricks<T> {
+        self.bricks.get_or_init(|| Bricks::new(self.dims, &self.data))
     }
 }
 

@@ -61,7 +61,7 @@ pub fn gfr(errors: &[f64], threshold: f64) -> Result<f64, GeomError> {
     if errors.is_empty() {
         return Err(GeomError::Empty { what: "errors" });
     }
-    let failed = errors.iter().filter(|e| !(**e <= threshold)).count();
+    let failed = errors.iter().filter(|e| e.is_nan() || **e > threshold).count();
     Ok(failed as f64 / errors.len() as f64)
 }
 

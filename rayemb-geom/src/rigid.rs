@@ -421,7 +421,10 @@ impl RigidTransform {
     /// ```
     pub fn distance(&self, other: &RigidTransform) -> (f64, f64) {
         let rel = self.rotation.inverse() * other.rotation;
-        (rel.angle(), (self.translation - other.translation).norm())
+        // Through the quaternion: acos of (trace - 1) / 2 loses all precision near 0 and turns
+        // NaN when rounding pushes its argument past 1.
+        let angle = nalgebra::UnitQuaternion::from_rotation_matrix(&rel).angle();
+        (angle, (self.translation - other.translation).norm())
     }
 }
 
@@ -495,6 +498,15 @@ mod tests {
         assert!(RigidTransform::from_matrix3(&scaled, Vector3::zeros()).is_err());
         let nan = Matrix3::new(f64::NAN, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0);
         assert!(matches!(RigidTransform::from_matrix3(&nan, Vector3::zeros()), Err(GeomError::NonFinite { .. })));
+    }
+
+    #[test]
+    fn distance_of_nearly_equal_rotations_is_finite_and_small() {
+        let a = RigidTransform::from_axis_angle(Vector3::new(0.3, -0.2, 0.1), Vector3::zeros());
+        let b = RigidTransform::from_axis_angle(Vector3::new(0.3, -0.2, 0.1 + 1e-9), Vector3::zeros());
+        let (rot, _) = a.distance(&b);
+        assert!(rot.is_finite() && rot < 1e-8, "{rot}");
+        assert_eq!(a.distance(&a).0, 0.0);
     }
 
     #[test]

@@ -1,0 +1,436 @@
+//! Test-time augmentation: search each selected point again with other template subsets and keep,
+//! per point, the round with the highest peak.
+//!
+//! Round 0 builds every point's subspace from one subset of `T` of its visible templates and
+//! searches all points ([`first_round`]); the `top_k` best peaks go on to rounds `1..=rounds`
+//! ([`augment`]), each with another subset. (The original code's rounds all reused the same four
+//! templates, so its TTA changed nothing; here every round draws a new subset where the point's
+//! pool allows one.) All rounds of all selected points are stacked into one [`SubspaceSet`] and
+//! searched in one pass, which keeps the GEMM tiles full.
+//!
+//! Subsets are a pure function of `(seed, point, round)`: each point has its own
+//! `ChaCha8Rng` stream, seeded from `seed` and the point index, that draws its rounds in order,
+//! retrying (up to 16 times) a draw that repeats an earlier round. A round whose subset still
+//! repeats an earlier one (a pool of at most `T` templates) is skipped, since it would find the
+//! same peak.
+
+use rand::SeedableRng;
+use rand::seq::index::sample;
+use rand_chacha::ChaCha8Rng;
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+
+use crate::coarse_to_fine::{CoarseToFineConfig, coarse_to_fine};
+use crate::embedding::EmbeddingMap;
+use crate::error::{SubspaceError, check_len, config};
+use crate::peak::Peak;
+use crate::peak::{best_pixel, complete_peak};
+use crate::selection::top_k;
+use crate::similarity::{SearchConfig, SearchScratch, cell_maxima, search};
+use crate::subspace::SubspaceSet;
+use crate::template::{TemplateBank, TemplateSubsets};
+
+/// How each round picks `T` of a point's visible templates.
+///
+/// ```
+/// use rayemb_subspace::TemplateSelection;
+/// // Rank 4 templates by their angular distance (radians) to the pose guess.
+/// let nearest = TemplateSelection::Nearest { distances: vec![0.3, 0.1, 0.7, 0.2], pool: 3 };
+/// assert_ne!(nearest, TemplateSelection::Random);
+/// ```
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub enum TemplateSelection {
+    /// Every round: a uniformly random `T`-subset of the point's visible templates.
+    Random,
+    /// Round 0: the `T` visible templates nearest to a pose guess; later rounds: random
+    /// `T`-subsets of the point's `pool` nearest visible templates.
+    Nearest {
+        /// Per template (length `K`), its distance to the pose guess (any finite measure, e.g.
+        /// the rotation angle between the template's pose and the guess).
+        distances: Vec<f64>,
+        /// How many of the nearest visible templates later rounds draw from (at least `T`).
+        pool: usize,
+    },
+}
+
+/// How each round searches.
+///
+/// ```
+/// use rayemb_subspace::{CoarseToFineConfig, SearchMode};
+/// let mode = SearchMode::CoarseToFine(CoarseToFineConfig::default());
+/// assert_ne!(mode, SearchMode::Exhaustive);
+/// ```
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub enum SearchMode {
+    /// Every pixel ([`search`](crate::search())).
+    Exhaustive,
+    /// [`coarse_to_fine`](crate::coarse_to_fine()) with these settings.
+    CoarseToFine(CoarseToFineConfig),
+}
+
+/// Settings of test-time augmentation; the default is the paper's: `T = 4` templates per
+/// subspace, the top 600 points, 10 rounds, exhaustive search.
+///
+/// ```
+/// use rayemb_subspace::TtaConfig;
+/// let c = TtaConfig::default().with_rounds(3).with_seed(7);
+/// assert_eq!((c.templates_per_round, c.top_k, c.rounds, c.seed), (4, 600, 3, 7));
+/// ```
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TtaConfig {
+    /// Templates per subspace `T`.
+    pub templates_per_round: usize,
+    /// Points kept after round 0.
+    pub top_k: usize,
+    /// Augmentation rounds after round 0.
+    pub rounds: usize,
+    /// Seed of the template subsets.
+    pub seed: u64,
+    /// How rounds pick templates.
+    pub selection: TemplateSelection,
+    /// How rounds search.
+    pub mode: SearchMode,
+    /// Tiling and exclusion radius of exhaustive rounds.
+    pub search: SearchConfig,
+}
+
+impl Default for TtaConfig {
+    fn default() -> Self {
+        Self {
+            templates_per_round: 4,
+            top_k: 600,
+            rounds: 10,
+            seed: 0,
+            selection: TemplateSelection::Random,
+            mode: SearchMode::Exhaustive,
+            search: SearchConfig::default(),
+        }
+    }
+}
+
+impl TtaConfig {
+    /// Sets [`TtaConfig::templates_per_round`].
+    ///
+    /// ```
+    /// assert_eq!(rayemb_subspace::TtaConfig::default().with_templates_per_round(3).templates_per_round, 3);
+    /// ```
+    pub fn with_templates_per_round(mut self, templates_per_round: usize) -> Self {
+        self.templates_per_round = templates_per_round;
+        self
+    }
+
+    /// Sets [`TtaConfig::top_k`].
+    ///
+    /// ```
+    /// assert_eq!(rayemb_subspace::TtaConfig::default().with_top_k(50).top_k, 50);
+    /// ```
+    pub fn with_top_k(mut self, top_k: usize) -> Self {
+        self.top_k = top_k;
+        self
+    }
+
+    /// Sets [`TtaConfig::rounds`].
+    ///
+    /// ```
+    /// assert_eq!(rayemb_subspace::TtaConfig::default().with_rounds(0).rounds, 0);
+    /// ```
+    pub fn with_rounds(mut self, rounds: usize) -> Self {
+        self.rounds = rounds;
+        self
+    }
+
+    /// Sets [`TtaConfig::seed`].
+    ///
+    /// ```
+    /// assert_eq!(rayemb_subspace::TtaConfig::default().with_seed(1).seed, 1);
+    /// ```
+    pub fn with_seed(mut self, seed: u64) -> Self {
+        self.seed = seed;
+        self
+    }
+
+    /// Sets [`TtaConfig::selection`].
+    ///
+    /// ```
+    /// use rayemb_subspace::{TemplateSelection, TtaConfig};
+    /// let sel = TemplateSelection::Nearest { distances: vec![0.0; 12], pool: 8 };
+    /// assert_eq!(TtaConfig::default().with_selection(sel.clone()).selection, sel);
+    /// ```
+    pub fn with_selection(mut self, selection: TemplateSelection) -> Self {
+        self.selection = selection;
+        self
+    }
+
+    /// Sets [`TtaConfig::mode`].
+    ///
+    /// ```
+    /// use rayemb_subspace::{CoarseToFineConfig, SearchMode, TtaConfig};
+    /// let c = TtaConfig::default().with_mode(SearchMode::CoarseToFine(CoarseToFineConfig::default()));
+    /// assert!(matches!(c.mode, SearchMode::CoarseToFine(_)));
+    /// ```
+    pub fn with_mode(mut self, mode: SearchMode) -> Self {
+        self.mode = mode;
+        self
+    }
+
+    /// Sets [`TtaConfig::search`].
+    ///
+    /// ```
+    /// use rayemb_subspace::{SearchConfig, TtaConfig};
+    /// assert!(!TtaConfig::default().with_search(SearchConfig::default().with_parallel(false)).search.parallel);
+    /// ```
+    pub fn with_search(mut self, search: SearchConfig) -> Self {
+        self.search = search;
+        self
+    }
+
+    /// Checks the settings against a bank.
+    ///
+    /// ```
+    /// use rayemb_subspace::{TemplateBank, TemplateSelection, TtaConfig};
+    /// let bank = TemplateBank::new(1, 2, 1, vec![1.0, 2.0], vec![true, true])?;
+    /// assert!(TtaConfig::default().validate(&bank).is_ok());
+    /// let bad = TtaConfig::default().with_selection(TemplateSelection::Nearest { distances: vec![0.0], pool: 4 });
+    /// assert!(bad.validate(&bank).is_err()); // one distance for two templates
+    /// # Ok::<(), rayemb_subspace::SubspaceError>(())
+    /// ```
+    pub fn validate(&self, bank: &TemplateBank) -> Result<(), SubspaceError> {
+        let t = self.templates_per_round;
+        config(t >= 1, "templates_per_round", || "must be >= 1".to_string())?;
+        if let TemplateSelection::Nearest { distances, pool } = &self.selection {
+            check_len("template distances", bank.templates(), distances.len())?;
+            config(distances.iter().all(|d| d.is_finite()), "distances", || "must all be finite".to_string())?;
+            config(*pool >= t, "pool", || format!("must be >= templates_per_round {t}, got {pool}"))?;
+        }
+        match &self.mode {
+            SearchMode::Exhaustive => self.search.validate(),
+            SearchMode::CoarseToFine(c) => c.validate(),
+        }
+    }
+}
+
+/// One point's winning round.
+///
+/// ```
+/// use rayemb_subspace::{Correspondence, Peak};
+/// let c = Correspondence { point: 3, round: 2, peak: Peak { row: 1, col: 1, value: 0.9, second: 0.3, u: 1.5, v: 1.5 } };
+/// assert_eq!(c.peak.center(), (1.5, 1.5));
+/// ```
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Correspondence {
+    /// The point (index into the [`TemplateBank`]).
+    pub point: usize,
+    /// The round whose subspace gave the peak (0 = the first round).
+    pub round: usize,
+    /// The peak, in the query's pixel frame.
+    pub peak: Peak,
+}
+
+/// Template subsets of `points` for rounds `first..=last`, point-major (all rounds of the first
+/// point, then the next); a round that repeats an earlier subset of its point is left out when
+/// `skip_repeats`. Returns the subsets and each entry's `(index into points, round)`.
+///
+/// ```
+/// use rayemb_subspace::{TemplateBank, TtaConfig, choose_subsets};
+/// let bank = TemplateBank::new(1, 6, 1, vec![1.0; 6], vec![true; 6])?;
+/// let config = TtaConfig::default().with_templates_per_round(2);
+/// let (subsets, owners) = choose_subsets(&bank, &[0], 0, 3, false, &config)?;
+/// assert_eq!((subsets.len(), owners[3]), (4, (0, 3)));
+/// assert_eq!(subsets.get(2).1.len(), 2);
+/// # Ok::<(), rayemb_subspace::SubspaceError>(())
+/// ```
+pub fn choose_subsets(
+    bank: &TemplateBank,
+    points: &[usize],
+    first: usize,
+    last: usize,
+    skip_repeats: bool,
+    config: &TtaConfig,
+) -> Result<(TemplateSubsets, Vec<(usize, usize)>), SubspaceError> {
+    config.validate(bank)?;
+    let mut subsets = TemplateSubsets::default();
+    let mut owners = Vec::new();
+    for (s, &point) in points.iter().enumerate() {
+        if point >= bank.points() {
+            return Err(SubspaceError::PointOutOfRange { index: point, len: bank.points() });
+        }
+        let rounds = point_rounds(bank, point, last, config);
+        for (round, subset) in rounds.iter().enumerate().skip(first) {
+            if skip_repeats && rounds[..round].contains(subset) {
+                continue;
+            }
+            subsets.push(point, subset);
+            owners.push((s, round));
+        }
+    }
+    Ok((subsets, owners))
+}
+
+/// Subsets of rounds `0..=last` of one point (each sorted ascending).
+fn point_rounds(bank: &TemplateBank, point: usize, last: usize, config: &TtaConfig) -> Vec<Vec<usize>> {
+    let t = config.templates_per_round;
+    let mut rng = ChaCha8Rng::seed_from_u64(splitmix(config.seed ^ splitmix(point as u64)));
+    let mut visible: Vec<usize> = bank.visible_templates(point).collect();
+    let (first_pool, later_pool) = match &config.selection {
+        TemplateSelection::Random => (visible.len(), visible.len()),
+        TemplateSelection::Nearest { distances, pool } => {
+            visible.sort_by(|&a, &b| distances[a].total_cmp(&distances[b]).then(a.cmp(&b)));
+            (t.min(visible.len()), (*pool).min(visible.len()))
+        }
+    };
+    let mut rounds: Vec<Vec<usize>> = Vec::with_capacity(last + 1);
+    for round in 0..=last {
+        let pool = if round == 0 { first_pool } else { later_pool };
+        let k = t.min(pool);
+        let mut subset = Vec::new();
+        for _ in 0..16 {
+            subset = sample(&mut rng, pool, k).into_iter().map(|j| visible[j]).collect();
+            subset.sort_unstable();
+            if !rounds.contains(&subset) {
+                break;
+            }
+        }
+        rounds.push(subset);
+    }
+    rounds
+}
+
+/// SplitMix64's finaliser: decorrelates the per-point seeds.
+fn splitmix(x: u64) -> u64 {
+    let mut z = x.wrapping_add(0x9E37_79B9_7F4A_7C15);
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    z ^ (z >> 31)
+}
+
+/// Round 0: one subspace per point of `bank` from its round-0 subset, searched as
+/// `config.mode` says. Entry `i` is point `i`'s peak (`None` if it is visible in no template).
+///
+/// ```
+/// use rayemb_subspace::{SyntheticConfig, SyntheticWorkload, TtaConfig, first_round};
+/// let w = SyntheticWorkload::generate(&SyntheticConfig::default().with_size(32, 32).with_points(4))?;
+/// let peaks = first_round(&w.map, &w.bank, &TtaConfig::default())?;
+/// assert_eq!(peaks.len(), 4);
+/// # Ok::<(), rayemb_subspace::SubspaceError>(())
+/// ```
+pub fn first_round(
+    map: &EmbeddingMap,
+    bank: &TemplateBank,
+    config: &TtaConfig,
+) -> Result<Vec<Option<Peak>>, SubspaceError> {
+    let points: Vec<usize> = (0..bank.points()).collect();
+    let (subsets, _) = choose_subsets(bank, &points, 0, 0, false, config)?;
+    run_mode(map, &SubspaceSet::from_bank(bank, &subsets)?, config)
+}
+
+/// Rounds `1..=config.rounds` for the points of `seeds` (their round-0 results): returns, per
+/// seed and in its order, the round with the highest peak (the seed itself if no round beats it;
+/// ties keep the earlier round).
+///
+/// ```
+/// use rayemb_subspace::{Correspondence, SyntheticConfig, SyntheticWorkload, TtaConfig, augment, first_round};
+/// let w = SyntheticWorkload::generate(&SyntheticConfig::default().with_size(32, 32).with_points(3))?;
+/// let config = TtaConfig::default().with_rounds(4);
+/// let seeds: Vec<Correspondence> = first_round(&w.map, &w.bank, &config)?
+///     .into_iter()
+///     .enumerate()
+///     .filter_map(|(point, p)| p.map(|peak| Correspondence { point, round: 0, peak }))
+///     .collect();
+/// let best = augment(&w.map, &w.bank, &seeds, &config)?;
+/// assert!(best.iter().zip(&seeds).all(|(b, s)| b.point == s.point && b.peak.value >= s.peak.value));
+/// # Ok::<(), rayemb_subspace::SubspaceError>(())
+/// ```
+pub fn augment(
+    map: &EmbeddingMap,
+    bank: &TemplateBank,
+    seeds: &[Correspondence],
+    config: &TtaConfig,
+) -> Result<Vec<Correspondence>, SubspaceError> {
+    let mut best = seeds.to_vec();
+    if config.rounds == 0 || seeds.is_empty() {
+        config.validate(bank)?;
+        return Ok(best);
+    }
+    let points: Vec<usize> = seeds.iter().map(|s| s.point).collect();
+    let (subsets, owners) = choose_subsets(bank, &points, 1, config.rounds, true, config)?;
+    let set = SubspaceSet::from_bank(bank, &subsets)?;
+    match &config.mode {
+        SearchMode::Exhaustive => {
+            // Only the winners need a second peak and a sub-pixel fit: find every round's
+            // argmax from the cell maxima, then complete the peaks of the winning rounds.
+            let search = &config.search;
+            let mut scratch = SearchScratch::new();
+            scratch.reserve(map, &set, search)?;
+            cell_maxima(map, &set, search, &mut scratch)?;
+            let cells = scratch.cells();
+            let argmax: Vec<Option<(usize, f32)>> =
+                (0..set.len()).into_par_iter().map(|i| best_pixel(map, &set, i, cells, search)).collect();
+            let mut winner: Vec<Option<(usize, usize, f32)>> = vec![None; seeds.len()];
+            for (entry, (&(s, _), hit)) in owners.iter().zip(&argmax).enumerate() {
+                let Some((flat, score)) = *hit else { continue };
+                let beats_seed = score.max(0.0).sqrt() > seeds[s].peak.value;
+                let beats_round = winner[s].is_none_or(|(_, _, w)| score > w);
+                if beats_seed && beats_round {
+                    winner[s] = Some((entry, flat, score));
+                }
+            }
+            let done: Vec<(usize, Correspondence)> = winner
+                .par_iter()
+                .enumerate()
+                .filter_map(|(s, w)| {
+                    let (entry, flat, score) = (*w)?;
+                    let peak = complete_peak(map, &set, entry, flat, score, cells, search);
+                    Some((s, Correspondence { point: seeds[s].point, round: owners[entry].1, peak }))
+                })
+                .collect();
+            for (s, c) in done {
+                best[s] = c;
+            }
+        }
+        SearchMode::CoarseToFine(c) => {
+            let peaks = coarse_to_fine(map, &map.downsample(c.factor)?, &set, c)?;
+            for (&(s, round), peak) in owners.iter().zip(peaks) {
+                match peak {
+                    Some(peak) if peak.value > best[s].peak.value => {
+                        best[s] = Correspondence { point: best[s].point, round, peak };
+                    }
+                    _ => {}
+                }
+            }
+        }
+    }
+    Ok(best)
+}
+
+/// The paper's pipeline: [`first_round`] over all points, the `top_k` best peaks, [`augment`];
+/// returns the kept points' best rounds, best peak first.
+///
+/// ```
+/// use rayemb_subspace::{SyntheticConfig, SyntheticWorkload, TtaConfig, run_tta};
+/// let w = SyntheticWorkload::generate(&SyntheticConfig::default().with_size(32, 32).with_points(10))?;
+/// let out = run_tta(&w.map, &w.bank, &TtaConfig::default().with_top_k(4).with_rounds(2))?;
+/// assert_eq!(out.len(), 4);
+/// assert!(out.windows(2).all(|p| p[0].peak.value >= p[1].peak.value));
+/// # Ok::<(), rayemb_subspace::SubspaceError>(())
+/// ```
+pub fn run_tta(
+    map: &EmbeddingMap,
+    bank: &TemplateBank,
+    config: &TtaConfig,
+) -> Result<Vec<Correspondence>, SubspaceError> {
+    let peaks = first_round(map, bank, config)?;
+    let seeds: Vec<Correspondence> = top_k(&peaks, config.top_k)
+        .into_iter()
+        .filter_map(|point| peaks[point].map(|peak| Correspondence { point, round: 0, peak }))
+        .collect();
+    let mut out = augment(map, bank, &seeds, config)?;
+    out.sort_by(|a, b| b.peak.value.total_cmp(&a.peak.value).then(a.point.cmp(&b.point)));
+    Ok(out)
+}
+
+fn run_mode(map: &EmbeddingMap, set: &SubspaceSet, config: &TtaConfig) -> Result<Vec<Option<Peak>>, SubspaceError> {
+    match &config.mode {
+        SearchMode::Exhaustive => search(map, set, &config.search),
+        SearchMode::CoarseToFine(c) => coarse_to_fine(map, &map.downsample(c.factor)?, set, c),
+    }
+}

@@ -1,0 +1,165 @@
+//! Test-time augmentation, template selection and top-k.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
+use std::collections::BTreeSet;
+
+use rayemb_subspace::{
+    CoarseToFineConfig, Correspondence, SearchConfig, SearchMode, SubspaceError, SubspaceSet, SyntheticConfig,
+    SyntheticWorkload, TemplateSelection, TemplateSubsets, TtaConfig, augment, choose_subsets, first_round, run_tta,
+    search, top_k,
+};
+
+fn workload(points: usize, seed: u64) -> SyntheticWorkload {
+    SyntheticWorkload::generate(&SyntheticConfig::default().with_size(40, 44).with_points(points).with_seed(seed))
+        .unwrap()
+}
+
+#[test]
+fn rounds_draw_different_visible_subsets() {
+    let w = workload(20, 1);
+    let config = TtaConfig::default();
+    let points: Vec<usize> = (0..20).collect();
+    let (subsets, owners) = choose_subsets(&w.bank, &points, 0, 10, false, &config).unwrap();
+    assert_eq!(subsets.len(), 20 * 11);
+    for p in 0..20 {
+        let visible: BTreeSet<usize> = w.bank.visible_templates(p).collect();
+        let rounds: Vec<Vec<usize>> =
+            (0..subsets.len()).filter(|&i| owners[i].0 == p).map(|i| subsets.get(i).1.to_vec()).collect();
+        assert_eq!(rounds.len(), 11);
+        for r in &rounds {
+            assert_eq!(r.len(), 4.min(visible.len()));
+            assert!(r.iter().all(|t| visible.contains(t)));
+        }
+        // With >= 7 visible templates there are >= 35 subsets, so 11 rounds are all different.
+        if visible.len() >= 7 {
+            let distinct: BTreeSet<&Vec<usize>> = rounds.iter().collect();
+            assert_eq!(distinct.len(), 11, "point {p}: {rounds:?}");
+        }
+    }
+}
+
+#[test]
+fn subsets_depend_only_on_seed_point_and_round() {
+    let w = workload(12, 2);
+    let config = TtaConfig::default().with_seed(5);
+    let all: Vec<usize> = (0..12).collect();
+    let (a, _) = choose_subsets(&w.bank, &all, 0, 4, false, &config).unwrap();
+    let (b, _) = choose_subsets(&w.bank, &all, 0, 4, false, &config).unwrap();
+    assert_eq!(a, b);
+    // Point 7 alone gets the same rounds as inside the full list.
+    let (alone, _) = choose_subsets(&w.bank, &[7], 0, 4, false, &config).unwrap();
+    for r in 0..5 {
+        assert_eq!(alone.get(r), a.get(7 * 5 + r));
+    }
+    let (other, _) = choose_subsets(&w.bank, &all, 0, 4, false, &config.clone().with_seed(6)).unwrap();
+    assert_ne!(a, other);
+}
+
+#[test]
+fn nearest_selection_takes_the_nearest_visible_templates_first() {
+    let w = workload(15, 3);
+    let k = w.bank.templates();
+    // Template k is k * 0.1 rad from the guess, except template 5, which is nearest of all.
+    let mut distances: Vec<f64> = (0..k).map(|t| t as f64 * 0.1).collect();
+    distances[5] = -1.0;
+    let config =
+        TtaConfig::default().with_selection(TemplateSelection::Nearest { distances: distances.clone(), pool: 6 });
+    let points: Vec<usize> = (0..15).collect();
+    let (subsets, owners) = choose_subsets(&w.bank, &points, 0, 5, false, &config).unwrap();
+    for p in 0..15 {
+        let mut visible: Vec<usize> = w.bank.visible_templates(p).collect();
+        visible.sort_by(|&a, &b| distances[a].total_cmp(&distances[b]));
+        let mut nearest4: Vec<usize> = visible.iter().copied().take(4).collect();
+        nearest4.sort_unstable();
+        let pool: BTreeSet<usize> = visible.iter().copied().take(6).collect();
+        for i in (0..subsets.len()).filter(|&i| owners[i].0 == p) {
+            let (_, s) = subsets.get(i);
+            if owners[i].1 == 0 {
+                assert_eq!(s, &nearest4[..], "point {p}");
+            } else {
+                assert!(s.iter().all(|t| pool.contains(t)), "point {p} round {}: {s:?} not in {pool:?}", owners[i].1);
+            }
+        }
+    }
+    let bad = TtaConfig::default().with_selection(TemplateSelection::Nearest { distances: vec![f64::NAN; k], pool: 6 });
+    assert!(matches!(first_round(&w.map, &w.bank, &bad), Err(SubspaceError::InvalidConfig { what: "distances", .. })));
+}
+
+#[test]
+fn augment_keeps_each_points_best_round() {
+    let w = workload(25, 4);
+    let config = TtaConfig::default().with_rounds(5).with_top_k(8);
+    let peaks = first_round(&w.map, &w.bank, &config).unwrap();
+    let seeds: Vec<Correspondence> = top_k(&peaks, 8)
+        .into_iter()
+        .map(|point| Correspondence { point, round: 0, peak: peaks[point].unwrap() })
+        .collect();
+    let best = augment(&w.map, &w.bank, &seeds, &config).unwrap();
+    // Redo every round on its own and take the maximum by hand.
+    let points: Vec<usize> = seeds.iter().map(|s| s.point).collect();
+    let (subsets, owners) = choose_subsets(&w.bank, &points, 0, 5, false, &config).unwrap();
+    for (s, seed) in seeds.iter().enumerate() {
+        let mut expected = (f32::MIN, 0);
+        for i in (0..subsets.len()).filter(|&i| owners[i].0 == s) {
+            let (point, templates) = subsets.get(i);
+            let one = TemplateSubsets::from_lists(&w.bank, &[(point, templates.to_vec())]).unwrap();
+            let set = SubspaceSet::from_bank(&w.bank, &one).unwrap();
+            let peak = search(&w.map, &set, &SearchConfig::default()).unwrap()[0].unwrap();
+            if peak.value > expected.0 {
+                expected = (peak.value, owners[i].1);
+            }
+        }
+        assert_eq!(best[s].point, seed.point);
+        assert_eq!(best[s].round, expected.1, "point {}", seed.point);
+        assert!((best[s].peak.value - expected.0).abs() < 1e-6);
+    }
+    assert!(best.iter().any(|c| c.round > 0), "TTA never changed a peak: {best:?}");
+}
+
+#[test]
+fn tta_is_deterministic_and_sorted() {
+    let w = workload(30, 5);
+    let config = TtaConfig::default().with_top_k(10).with_rounds(3).with_seed(9);
+    let a = run_tta(&w.map, &w.bank, &config).unwrap();
+    let b = run_tta(&w.map, &w.bank, &config).unwrap();
+    assert_eq!(a, b);
+    assert_eq!(a.len(), 10);
+    assert!(a.windows(2).all(|p| p[0].peak.value >= p[1].peak.value));
+    let c2f = config.clone().with_mode(SearchMode::CoarseToFine(CoarseToFineConfig::default()));
+    let fast = run_tta(&w.map, &w.bank, &c2f).unwrap();
+    assert_eq!(fast.len(), 10);
+}
+
+#[test]
+fn points_with_a_single_subset_skip_repeated_rounds() {
+    // Every point is visible in exactly 4 templates: every round is the same subset.
+    let w = SyntheticWorkload::generate(
+        &SyntheticConfig::default().with_size(16, 16).with_points(3).with_templates(4).with_visibility(1.0),
+    )
+    .unwrap();
+    let config = TtaConfig::default().with_rounds(6);
+    let (subsets, _) = choose_subsets(&w.bank, &[0, 1, 2], 1, 6, true, &config).unwrap();
+    assert!(subsets.is_empty());
+    let peaks = first_round(&w.map, &w.bank, &config).unwrap();
+    let seeds: Vec<Correspondence> =
+        (0..3).map(|point| Correspondence { point, round: 0, peak: peaks[point].unwrap() }).collect();
+    assert_eq!(augment(&w.map, &w.bank, &seeds, &config).unwrap(), seeds);
+}
+
+#[test]
+fn invisible_points_never_reach_the_top_k() {
+    let w = SyntheticWorkload::generate(
+        &SyntheticConfig::default().with_size(16, 16).with_points(40).with_visibility(0.05),
+    )
+    .unwrap();
+    let config = TtaConfig::default().with_top_k(40).with_rounds(2);
+    let hidden: Vec<usize> = (0..40).filter(|&p| w.bank.visible_templates(p).next().is_none()).collect();
+    assert!(!hidden.is_empty());
+    let peaks = first_round(&w.map, &w.bank, &config).unwrap();
+    for &p in &hidden {
+        assert!(peaks[p].is_none());
+    }
+    let out = run_tta(&w.map, &w.bank, &config).unwrap();
+    assert_eq!(out.len(), 40 - hidden.len());
+    assert!(out.iter().all(|c| !hidden.contains(&c.point)));
+}
