@@ -6,13 +6,12 @@
 //! ```
 
 use std::hint::black_box;
-use std::path::{Path, PathBuf};
 
 use criterion::{Criterion, criterion_group, criterion_main};
-use nalgebra::{Matrix3, Point2, Point3};
 use rayemb::pnp::{Correspondences, Intrinsics, PnpConfig, PnpSolver, Sampling, epnp, refine_pose};
+use rayemb_dev::pnp_reference::{fixtures_dir, load_case};
 
-type Error = Box<dyn std::error::Error>;
+type Error = rayemb_dev::DevError;
 
 struct Case {
     all: Correspondences,
@@ -20,32 +19,15 @@ struct Case {
     intrinsics: Intrinsics,
 }
 
-fn npy(path: &Path) -> Result<Vec<f64>, Error> {
-    let bytes = std::fs::read(path)?;
-    Ok(npyz::NpyFile::new(&bytes[..])?.into_vec()?)
-}
-
 fn load(name: &str) -> Result<Case, Error> {
-    let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/pnp").join(name);
-    let json: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(dir.join("case.json"))?)?;
-    let k = Matrix3::from_fn(|r, c| json["K"][r][c].as_f64().unwrap_or(f64::NAN));
-    let points: Vec<_> =
-        npy(&dir.join("points3d.npy"))?.chunks_exact(3).map(|c| Point3::new(c[0], c[1], c[2])).collect();
-    let pixels: Vec<_> = npy(&dir.join("points2d.npy"))?.chunks_exact(2).map(|c| Point2::new(c[0], c[1])).collect();
-    let bytes = std::fs::read(dir.join("inlier_truth.npy"))?;
-    let mask: Vec<bool> = npyz::NpyFile::new(&bytes[..])?.into_vec()?;
-    let keep: Vec<usize> = (0..points.len()).filter(|i| mask[*i]).collect();
-    let inliers = Correspondences::new(
-        &keep.iter().map(|i| points[*i]).collect::<Vec<_>>(),
-        &keep.iter().map(|i| pixels[*i]).collect::<Vec<_>>(),
-    )?;
+    let case = load_case(&fixtures_dir().join(name))?;
     // Scores for PROSAC: the true inliers first, as a good similarity would rank them.
     let scores: Vec<f64> =
-        mask.iter().enumerate().map(|(i, m)| f64::from(u8::from(*m)) + 1e-4 * (i % 7) as f64).collect();
+        case.inliers.iter().enumerate().map(|(i, m)| f64::from(u8::from(*m)) + 1e-4 * (i % 7) as f64).collect();
     Ok(Case {
-        all: Correspondences::new(&points, &pixels)?.with_scores(&scores)?,
-        inliers,
-        intrinsics: Intrinsics::from_matrix(&k)?,
+        all: case.correspondences()?.with_scores(&scores)?,
+        inliers: case.true_inliers()?,
+        intrinsics: case.intrinsics,
     })
 }
 

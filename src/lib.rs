@@ -2,7 +2,9 @@
 //! published): readers for the peer implementations' reference data.
 #![deny(missing_docs)]
 
+pub mod eval_dev;
 pub mod npy;
+pub mod pnp_reference;
 pub mod reference;
 
 /// The error type of the dev helpers.

@@ -2,105 +2,15 @@
 //! `shared/reference/pnp`; see `shared/tools/make_pnp_refs.py`): 15 cases of 600 correspondences,
 //! inlier ratio 0.25-0.9, Gaussian noise 0.5-2 px, uniform outliers.
 
-use std::path::{Path, PathBuf};
+use rayemb::pnp::{Correspondences, Intrinsics, PnpConfig, PnpSolver, Pose, epnp, refine_pose};
+use rayemb_dev::pnp_reference::{Case, fixtures_dir, load_cases, target_mtre_mm};
 
-use nalgebra::{Matrix3, Point2, Point3, Vector3};
-use rayemb::geom::Pose;
-use rayemb::pnp::{Correspondences, Intrinsics, PnpConfig, PnpSolver, epnp, refine_pose};
-use serde::Deserialize;
-
-type Error = Box<dyn std::error::Error>;
-
-#[derive(Deserialize)]
-struct CaseJson {
-    #[serde(rename = "K")]
-    k: [[f64; 3]; 3],
-    #[serde(rename = "R_true")]
-    r_true: [[f64; 3]; 3],
-    t_true: [f64; 3],
-    results: Results,
-}
-
-#[derive(Deserialize)]
-struct Results {
-    opencv_usac_magsac: OpenCv,
-    opencv_epnp_true_inliers: OpenCv,
-}
-
-#[derive(Deserialize)]
-struct OpenCv {
-    mtre_mm: f64,
-    rot_err_deg: f64,
-    trans_err_mm: f64,
-}
-
-struct Case {
-    name: String,
-    points: Vec<Point3<f64>>,
-    pixels: Vec<Point2<f64>>,
-    inliers: Vec<bool>,
-    intrinsics: Intrinsics,
-    truth: Pose,
-    json: CaseJson,
-}
-
-impl Case {
-    fn correspondences(&self) -> Result<Correspondences, Error> {
-        Ok(Correspondences::new(&self.points, &self.pixels)?)
-    }
-
-    fn true_inliers(&self) -> Result<Correspondences, Error> {
-        let keep = |i: &usize| self.inliers[*i];
-        let pts: Vec<_> = (0..self.points.len()).filter(keep).map(|i| self.points[i]).collect();
-        let px: Vec<_> = (0..self.points.len()).filter(keep).map(|i| self.pixels[i]).collect();
-        Ok(Correspondences::new(&pts, &px)?)
-    }
-
-    /// Rotation error (deg), translation error (mm) and mTRE over all object points (mm), as
-    /// `make_pnp_refs.py` computes them.
-    fn errors(&self, pose: &Pose) -> (f64, f64, f64) {
-        let rel = pose.rotation().matrix().transpose() * self.truth.rotation().matrix();
-        let rot = ((rel.trace() - 1.0) / 2.0).clamp(-1.0, 1.0).acos().to_degrees();
-        let trans = (pose.translation() - self.truth.translation()).norm();
-        let n = self.points.len() as f64;
-        let mtre = self.points.iter().map(|p| (pose.apply(p) - self.truth.apply(p)).norm()).sum::<f64>() / n;
-        (rot, trans, mtre)
-    }
-}
-
-fn npy<T: npyz::Deserialize>(path: &Path) -> Result<(Vec<u64>, Vec<T>), Error> {
-    let bytes = std::fs::read(path).map_err(|e| format!("{}: {e}", path.display()))?;
-    let file = npyz::NpyFile::new(&bytes[..])?;
-    let shape = file.shape().to_vec();
-    Ok((shape, file.into_vec()?))
-}
+type Error = rayemb_dev::DevError;
 
 fn cases() -> Result<Vec<Case>, Error> {
-    let root = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/pnp");
-    let mut dirs: Vec<PathBuf> =
-        std::fs::read_dir(&root)?.filter_map(|e| e.ok().map(|e| e.path())).filter(|p| p.is_dir()).collect();
-    dirs.sort();
-    let mut out = Vec::new();
-    for dir in dirs {
-        let json: CaseJson = serde_json::from_str(&std::fs::read_to_string(dir.join("case.json"))?)?;
-        let (s3, p3) = npy::<f64>(&dir.join("points3d.npy"))?;
-        let (s2, p2) = npy::<f64>(&dir.join("points2d.npy"))?;
-        let (_, inliers) = npy::<bool>(&dir.join("inlier_truth.npy"))?;
-        assert_eq!((s3[1], s2[1]), (3, 2), "{}", dir.display());
-        let k = Matrix3::from_fn(|r, c| json.k[r][c]);
-        let truth = Pose::from_matrix3(&Matrix3::from_fn(|r, c| json.r_true[r][c]), Vector3::from(json.t_true))?;
-        out.push(Case {
-            name: dir.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default(),
-            points: p3.chunks_exact(3).map(|c| Point3::new(c[0], c[1], c[2])).collect(),
-            pixels: p2.chunks_exact(2).map(|c| Point2::new(c[0], c[1])).collect(),
-            inliers,
-            intrinsics: Intrinsics::from_matrix(&k)?,
-            truth,
-            json,
-        });
-    }
-    assert_eq!(out.len(), 15, "expected the 15 reference cases under {}", root.display());
-    Ok(out)
+    let cases = load_cases(&fixtures_dir())?;
+    assert_eq!(cases.len(), 15, "expected the 15 reference cases under {}", fixtures_dir().display());
+    Ok(cases)
 }
 
 /// Root-mean-square reprojection error (px) of `pose` over `c`.
@@ -118,12 +28,15 @@ fn rms(c: &Correspondences, intr: &Intrinsics, pose: &Pose) -> f64 {
 fn epnp_matches_opencv_on_the_true_inliers() -> Result<(), Error> {
     for case in cases()? {
         let pose = epnp(&case.true_inliers()?, &case.intrinsics)?;
-        let (rot, trans, mtre) = case.errors(&pose);
-        let cv = &case.json.results.opencv_epnp_true_inliers;
+        let e = case.errors(&pose)?;
+        let cv = &case.meta.results.opencv_epnp_true_inliers;
+        let (Some(mtre), Some(trans), Some(rot)) = (cv.mtre_mm, cv.trans_err_mm, cv.rot_err_deg) else {
+            return Err(format!("{}: no OpenCV EPnP errors in case.json", case.name).into());
+        };
         // The same algorithm on the same data: equal to rounding, not just to within the noise.
-        assert!((mtre - cv.mtre_mm).abs() < 1e-6, "{}: mTRE {mtre} vs OpenCV {}", case.name, cv.mtre_mm);
-        assert!((trans - cv.trans_err_mm).abs() < 1e-6, "{}: {trans} vs {}", case.name, cv.trans_err_mm);
-        assert!((rot - cv.rot_err_deg).abs() < 1e-5, "{}: {rot} vs {}", case.name, cv.rot_err_deg);
+        assert!((e.mtre_mm - mtre).abs() < 1e-6, "{}: mTRE {} vs OpenCV {mtre}", case.name, e.mtre_mm);
+        assert!((e.trans_err_mm - trans).abs() < 1e-6, "{}: {} vs {trans}", case.name, e.trans_err_mm);
+        assert!((e.rot_err_deg - rot).abs() < 1e-5, "{}: {} vs {rot}", case.name, e.rot_err_deg);
     }
     Ok(())
 }
@@ -137,8 +50,8 @@ fn levenberg_marquardt_improves_on_epnp() -> Result<(), Error> {
         let polished = refine_pose(&c, &case.intrinsics, &start, None, 50)?;
         let (before, after) = (rms(&c, &case.intrinsics, &start), rms(&c, &case.intrinsics, &polished.pose));
         assert!(polished.converged && after < before, "{}: {before} px -> {after} px", case.name);
-        epnp_sum += case.errors(&start).2;
-        lm_sum += case.errors(&polished.pose).2;
+        epnp_sum += case.errors(&start)?.mtre_mm;
+        lm_sum += case.errors(&polished.pose)?.mtre_mm;
     }
     // Least squares is the maximum-likelihood estimate under Gaussian noise: better on average,
     // though not on every case.
@@ -152,6 +65,10 @@ fn levenberg_marquardt_improves_on_epnp() -> Result<(), Error> {
 /// projection, inside the inliers' own spread (they reach 7.39 px), so any fit that keeps the
 /// 2 px inliers' tail keeps it too: least squares on the true inliers plus that one point has an
 /// mTRE of 0.51 mm. OpenCV's 4 px threshold happens to drop it (along with 27 true inliers).
+/// Residual-based ways to drop it (a cut at the 0.99 or 0.975 quantile of the estimated noise,
+/// hard-assignment EM, Tukey weights, leverage-corrected posteriors) either keep it too or miss
+/// other cases here and on sets regenerated with other seeds, where the default fit already meets
+/// the target as often as least squares on the true inliers does.
 const SHORTFALLS: &[(&str, f64)] = &[("case08", 0.5)];
 
 #[test]
@@ -159,11 +76,11 @@ fn robust_solver_meets_the_opencv_target() -> Result<(), Error> {
     let solver = PnpSolver::new(PnpConfig::default())?;
     for case in cases()? {
         let result = solver.solve(&case.correspondences()?, &case.intrinsics)?;
-        let (_, _, mtre) = case.errors(&result.pose);
-        let cv = case.json.results.opencv_usac_magsac.mtre_mm;
-        let target = SHORTFALLS.iter().find(|(n, _)| *n == case.name).map_or(1.1 * cv + 0.1, |(_, b)| *b);
+        let mtre = case.errors(&result.pose)?.mtre_mm;
+        let cv = case.meta.results.opencv_usac_magsac.mtre_mm.ok_or(format!("{}: OpenCV failed", case.name))?;
+        let target = SHORTFALLS.iter().find(|(n, _)| *n == case.name).map_or(target_mtre_mm(cv), |(_, b)| *b);
         assert!(mtre <= target, "{}: mTRE {mtre:.3} mm, target {target:.3} (OpenCV {cv:.3})", case.name);
-        let truth = case.inliers.iter().filter(|i| **i).count();
+        let truth = case.num_true_inliers();
         let found = case.inliers.iter().zip(&result.weights).filter(|(i, w)| **i && **w > 0.0).count();
         assert!(found as f64 >= 0.95 * truth as f64, "{}: {found} of {truth} inliers", case.name);
     }

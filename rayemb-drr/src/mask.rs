@@ -95,4 +95,40 @@ impl Mask {
     pub fn indices(&self) -> Vec<usize> {
         self.data().iter().enumerate().filter(|(_, b)| **b).map(|(i, _)| i).collect()
     }
+
+    /// `n` points (CT world, mm) drawn uniformly from the mask's voxels, each jittered
+    /// uniformly within its voxel, from `seed`: the candidate landmarks of training and
+    /// detection. An empty mask is an error.
+    ///
+    /// ```
+    /// # use rayemb_drr::Mask; use rayemb_drr::nalgebra::Matrix4;
+    /// let m = Mask::new([3, 1, 1], vec![false, true, false], Matrix4::identity())?;
+    /// let pts = m.sample_points(5, 0)?;
+    /// assert!(pts.iter().all(|p| (p.x - 1.0).abs() <= 0.5));
+    /// assert_eq!(pts, m.sample_points(5, 0)?);
+    /// # Ok::<(), rayemb_drr::DrrError>(())
+    /// ```
+    pub fn sample_points(&self, n: usize, seed: u64) -> Result<Vec<nalgebra::Point3<f64>>, DrrError> {
+        use rand::{Rng, SeedableRng};
+        let idx = self.indices();
+        if idx.is_empty() {
+            return Err(DrrError::Empty {
+                what: "mask to sample points from (no voxel set)",
+                dims: self.dims().to_vec(),
+            });
+        }
+        let [nx, ny, _] = self.dims();
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        Ok((0..n)
+            .map(|_| {
+                let i = idx[rng.random_range(0..idx.len())];
+                let v = nalgebra::Point3::new(
+                    (i % nx) as f64 + rng.random_range(-0.5..0.5),
+                    ((i / nx) % ny) as f64 + rng.random_range(-0.5..0.5),
+                    (i / (nx * ny)) as f64 + rng.random_range(-0.5..0.5),
+                );
+                self.voxel_to_world_point(&v)
+            })
+            .collect())
+    }
 }

@@ -353,6 +353,49 @@ impl<T: Copy + Default> Volume<T> {
 }
 
 impl Volume<f32> {
+    /// The volume block-averaged by integer `factors` per axis (the trailing voxels that do not
+    /// fill a block are dropped); the affine places each coarse voxel at the centre of its block,
+    /// so CT-world positions are unchanged.
+    ///
+    /// ```
+    /// use rayemb_drr::Volume;
+    /// use rayemb_drr::nalgebra::{Matrix4, Point3};
+    /// let v = Volume::new([4, 2, 1], vec![1.0, 3.0, 5.0, 7.0, 1.0, 3.0, 5.0, 7.0], Matrix4::identity())?;
+    /// let d = v.downsample([2, 2, 1])?;
+    /// assert_eq!((d.dims(), d.data()), ([2, 1, 1], &[2.0f32, 6.0][..]));
+    /// assert_eq!(d.voxel_to_world_point(&Point3::origin()), Point3::new(0.5, 0.5, 0.0));
+    /// # Ok::<(), rayemb_drr::DrrError>(())
+    /// ```
+    pub fn downsample(&self, factors: [usize; 3]) -> Result<Volume<f32>, DrrError> {
+        if factors.contains(&0) {
+            return Err(DrrError::InvalidParameter { what: "downsampling factors", reason: format!("{factors:?}") });
+        }
+        let nd = [self.dims[0] / factors[0], self.dims[1] / factors[1], self.dims[2] / factors[2]];
+        if nd.contains(&0) {
+            return Err(DrrError::Empty { what: "downsampled volume", dims: nd.to_vec() });
+        }
+        let mut data = vec![0f32; nd[0] * nd[1] * nd[2]];
+        let norm = 1.0 / (factors[0] * factors[1] * factors[2]) as f32;
+        for k in 0..nd[2] * factors[2] {
+            for j in 0..nd[1] * factors[1] {
+                let row = &self.data[self.index(0, j, k)..][..nd[0] * factors[0]];
+                let out = &mut data[nd[0] * (j / factors[1] + nd[1] * (k / factors[2]))..][..nd[0]];
+                for (i, v) in row.iter().enumerate() {
+                    out[i / factors[0]] += v * norm;
+                }
+            }
+        }
+        let mut affine = self.voxel_to_world;
+        for a in 0..3 {
+            let col: Vector3<f64> = self.voxel_to_world.fixed_view::<3, 1>(0, a).into_owned();
+            for r in 0..3 {
+                affine[(r, a)] = col[r] * factors[a] as f64;
+                affine[(r, 3)] += col[r] * (factors[a] as f64 - 1.0) / 2.0;
+            }
+        }
+        Volume::new(nd, data, affine)
+    }
+
     /// Checks that every voxel is finite.
     ///
     /// ```

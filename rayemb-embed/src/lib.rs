@@ -1,6 +1,43 @@
-//! Ray-embedding encoders (not built yet).
+//! Ray-embedding encoders in candle.
 //!
-//! This crate will hold the candle encoder that maps every pixel of an X-ray or DRR to a D = 32
-//! ray embedding, its self-supervised InfoNCE training on DRRs rendered by `rayemb-drr`, and
-//! safetensors weights with the hyper-parameters that define them.
+//! An [`Encoder`] maps every pixel of an X-ray or DRR to a D = 32 ray embedding (the paper's
+//! Sec. 3.1): a small feature-pyramid CNN (widths 16-32-64-128, residual blocks, group norm,
+//! top-down 1x1 laterals to stride 4) whose stride-4 output is interpolated bilinearly to pixels
+//! for the query and sampled bilinearly at projected points in the templates. Query and templates
+//! share the encoder. Layers are channels-last and every heavy layer is a hand-written candle
+//! custom op with its backward (im2col + GEMM convolutions, fused group norm + ReLU, and the
+//! subspace InfoNCE fused into one op, [`subspace_info_nce`]), because candle's own conv backward
+//! and its per-node bookkeeping dominated a CPU training step.
+//!
+//! [`Trainer`] is the paper's self-supervised training (Secs. 3 and 4.3): query DRRs at random
+//! poses with random bone contrast, gamma, blur and noise ([`Augmentation`]), templates from the
+//! 324-pose grid, 40 visible bone points per query, 4 templates per point (points outside a
+//! template's field of view masked, not clamped), Gram-Schmidt subspaces built differentiably
+//! ([`gram_schmidt`]), InfoNCE over all query pixels at temperature 1e-4, Adam with gradient
+//! clipping at 10; seeded, with checkpoints that resume the same run. [`Weights`] stores the
+//! parameters with the hyper-parameters that define them (safetensors metadata) and refuses a
+//! mismatch; [`Preprocess`] prepares real X-rays (resize keeping the intrinsics, min-max or
+//! percentile normalisation, optional log transform).
+//!
+//! A training step (6 queries + 4 templates at 128 x 128, 0.85 M parameters) took about
+//! 3.5 s on this project's 2-core machine while another job shared it: rendering 0.15-0.3 s,
+//! forward 0.9 s, backward 2.1 s, optimiser 0.02 s (`StepRecord` logs the split per step).
 #![deny(missing_docs)]
+
+mod encoder;
+mod error;
+mod layers;
+mod loss;
+pub(crate) mod ops;
+mod preprocess;
+mod training;
+mod weights;
+
+pub use encoder::{Encoder, EncoderConfig};
+pub use error::EmbedError;
+pub use loss::{bilinear_sampling_matrix, gram_schmidt, info_nce, subspace_info_nce, subspace_similarity};
+#[doc(hidden)]
+pub use ops::OP_NANOS;
+pub use preprocess::{Normalization, Preprocess};
+pub use training::{Augmentation, Range, StepRecord, TrainConfig, Trainer, TrainingScene};
+pub use weights::{EXTRA_PREFIX, WEIGHTS_FORMAT, Weights};

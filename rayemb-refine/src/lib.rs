@@ -1,5 +1,50 @@
-//! Intensity-based pose refinement (not built yet).
+//! Intensity-based pose refinement: the last stage of RayEmb's pipeline, which turns a pose
+//! within a few millimetres (from PnP on the landmark correspondences) into a precise one by
+//! gradient ascent on the similarity between DRRs and the X-ray.
 //!
-//! This crate will hold global and patch NCC between a DRR and an X-ray, the exact gradient of
-//! the similarity with respect to the 6-DoF pose, and an Adam optimiser over se(3).
+//! - [`ncc`](global_ncc): global NCC, patch NCC ([`local_ncc`], box sums over every window),
+//!   gradient NCC and the paper's weighted multi-scale sum ([`Similarity`]), each with its exact
+//!   gradient with respect to the DRR's pixels;
+//! - [`RayMarcher`]: trilinear ray marching at a fixed step whose pose Jacobian is exact, computed
+//!   in the same pass as the DRR;
+//! - [`Refiner`]: Adam (AMSGrad) on the se(3) log parameters of a perturbation of the pose, with
+//!   separate rotation and translation learning rates, StepLR, best-pose tracking, early
+//!   stopping, a coarse-to-fine schedule ([`Level`]) and optional sparse rendering ([`Sparse`]).
+//!
+//! Frames follow `rayemb_geom`'s crate docs: poses map CT world to camera (mm, rad); images are
+//! row-major `f32` with row 0 at the top. Perturbations ([`perturb`]) are in the camera frame,
+//! about a pivot (the CT's centre at the starting pose).
+//!
+//! ```
+//! use rayemb_drr::{Phantom, Renderer, Siddon};
+//! use rayemb_geom::{CArmPose, Camera, Detector, mtre};
+//! use rayemb_refine::{Level, RefineConfig, Refiner};
+//!
+//! let mu = Phantom::builder().dims([48, 48, 48]).build()?.attenuation()?;
+//! let truth = Camera::new(Detector::square(64, 300.0, 1020.0)?,
+//!                         CArmPose::new(0.2, 0.0, 0.0, 850.0, mu.center()).world_to_camera());
+//! let xray = Siddon::default().render(&mu, &truth)?;           // the "X-ray"
+//! let start = truth.with_pose(CArmPose::new(0.23, 0.02, 0.0, 850.0, mu.center()).world_to_camera());
+//! let config = RefineConfig::default()
+//!     .with_levels(vec![Level::new(2, [1, 1, 1], 2.0, 60)?])?
+//!     .with_learning_rates(7e-3, 1.0)?;
+//! let refined = Refiner::new(&mu, config)?.refine(&xray, &start)?;
+//! let corners = [mu.center(), mu.center() + rayemb_geom::nalgebra::Vector3::new(50.0, 50.0, 50.0)];
+//! let before = mtre(&corners, truth.world_to_camera(), start.world_to_camera())?;
+//! let after = mtre(&corners, truth.world_to_camera(), &refined.pose)?;
+//! assert!(after < before / 3.0, "{before} -> {after}");
+//! # Ok::<(), Box<dyn std::error::Error>>(())
+//! ```
 #![deny(missing_docs)]
+
+mod adam;
+mod error;
+mod ncc;
+mod ray_march;
+mod refine;
+
+pub use adam::{Adam, StepLr};
+pub use error::RefineError;
+pub use ncc::{PatchSize, Similarity, SimilarityWorkspace, global_ncc, local_ncc};
+pub use ray_march::{MarchVolume, RayMarcher, perturb, pose_gradient};
+pub use refine::{EarlyStop, Level, RefineConfig, Refinement, Refiner, Sparse};

@@ -8,10 +8,12 @@
 //! |---|---|---|
 //! | [`geom`] | `rayemb-geom` | poses, detector, projection, C-arm and template grids, metrics |
 //! | [`drr`] | `rayemb-drr` | volumes, NIfTI, Siddon and trilinear DRRs, the phantom |
-//! | [`embed`] | `rayemb-embed` | ray-embedding encoders and training (in progress) |
-//! | [`subspace`] | `rayemb-subspace` | subspaces, similarity search, top-k, TTA (in progress) |
-//! | [`pnp`] | `rayemb-pnp` | EPnP, MAGSAC++, LM polish (in progress) |
-//! | [`refine`] | `rayemb-refine` | NCC losses, pose gradients, optimiser (in progress) |
+//! | [`embed`] | `rayemb-embed` | ray-embedding encoders in candle, self-supervised training, safetensors weights |
+//! | [`subspace`] | `rayemb-subspace` | subspaces, fused similarity search, peaks, top-k, TTA, coarse-to-fine |
+//! | [`pnp`] | `rayemb-pnp` | EPnP, MAGSAC++ with PROSAC, LM polish |
+//! | [`refine`] | `rayemb-refine` | NCC similarities, exact pose gradients of trilinear DRRs, Adam refinement |
+//!
+//! and [`landmarks`] joins them into the paper's landmark detection (templates, subspaces, TTA).
 //!
 //! The frames and units every module uses are written once, in [`geom`]'s crate docs.
 //!
@@ -30,6 +32,10 @@
 //! ```
 #![deny(missing_docs)]
 
+mod error;
+pub mod landmarks;
+
+pub use error::RayembError;
 pub use rayemb_drr as drr;
 pub use rayemb_embed as embed;
 pub use rayemb_geom as geom;

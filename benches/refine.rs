@@ -1,0 +1,109 @@
+//! Pose-refinement speed: one iteration (DRR with its pose Jacobian, multi-scale NCC with its
+//! pixel gradient, the pose gradient) at each resolution of the default schedule and at full
+//! resolution, and one whole default refinement of an eval-dev view, on the example CT
+//! (`data/cxr.nii.gz`, from `scripts/fetch-example-ct`; skipped with a message when missing).
+//!
+//! ```text
+//! cargo bench --bench refine
+//! ```
+
+use criterion::{BenchmarkId, Criterion, criterion_group, criterion_main};
+use rayemb::drr::nalgebra::Point3;
+use rayemb::drr::{HuConversion, Image, Volume};
+use rayemb::geom::Camera;
+use rayemb::refine::{MarchVolume, RayMarcher, RefineConfig, Refiner, Similarity, SimilarityWorkspace, pose_gradient};
+use rayemb_dev::eval_dev::{EvalDev, perturbed_pose};
+
+fn binned(img: &Image, b: usize) -> Vec<f32> {
+    let (h, w) = (img.height() / b, img.width() / b);
+    let mut out = vec![0f32; h * w];
+    for r in 0..h * b {
+        for c in 0..w * b {
+            out[(r / b) * w + c / b] += img.data()[r * img.width() + c] / (b * b) as f32;
+        }
+    }
+    out
+}
+
+fn iteration(c: &mut Criterion, density: &Volume<f32>, camera: &Camera, xray: &Image) {
+    let mut group = c.benchmark_group("refine/iteration");
+    group.sample_size(10);
+    // (image binning, volume factors, step mm): the default schedule's levels, then full size.
+    for (b, f, step) in [(8usize, [8usize, 8, 4], 5.0), (4, [4, 4, 2], 2.5), (2, [2, 2, 1], 1.5), (1, [1, 1, 1], 1.0)] {
+        let vol = match density
+            .downsample(f)
+            .map_err(|e| e.to_string())
+            .and_then(|v| MarchVolume::new(&v).map_err(|e| e.to_string()))
+        {
+            Ok(v) => v,
+            Err(e) => panic!("volume: {e}"),
+        };
+        let size = xray.height() / b;
+        let cam = match camera.detector().rescaled(size, size) {
+            Ok(d) => camera.with_detector(d),
+            Err(e) => panic!("{e}"),
+        };
+        let y = binned(xray, b);
+        let n = size * size;
+        let (mut v, mut j, mut g) = (vec![0f32; n], vec![[0f32; 6]; n], vec![0.0; n]);
+        let mut ws = SimilarityWorkspace::new(size, size);
+        let sim = Similarity::default();
+        let rm = match RayMarcher::default().with_step_mm(step) {
+            Ok(r) => r,
+            Err(e) => panic!("{e}"),
+        };
+        let pivot: Point3<f64> = cam.world_to_camera().apply(&density.center());
+        let id = format!("{size}px_vol{}x{}x{}_step{step}", f[0], f[1], f[2]);
+        group.bench_function(BenchmarkId::new("render_similarity_gradient", &id), |bench| {
+            bench.iter(|| {
+                let ok = rm.render_into(&vol, &cam, &pivot, None, &mut v, Some(&mut j)).is_ok()
+                    && sim.evaluate_with(&mut ws, &v, &y, size, size, Some(&mut g)).is_ok();
+                (ok, pose_gradient(&g, &j).ok())
+            })
+        });
+        group.bench_function(BenchmarkId::new("render_only", &id), |bench| {
+            bench.iter(|| rm.render_into(&vol, &cam, &pivot, None, &mut v, None).is_ok())
+        });
+        group.bench_function(BenchmarkId::new("similarity_gradient_only", &id), |bench| {
+            bench.iter(|| sim.evaluate_with(&mut ws, &v, &y, size, size, Some(&mut g)).is_ok())
+        });
+    }
+    group.finish();
+}
+
+fn refine(c: &mut Criterion) {
+    let ct_path = rayemb_dev::example_ct_path("cxr.nii.gz");
+    let density = match Volume::from_nifti(&ct_path)
+        .map_err(|e| e.to_string())
+        .and_then(|ct| HuConversion::diffdrr().with_bone_multiplier(2.0).apply(&ct).map_err(|e| e.to_string()))
+    {
+        Ok(d) => d,
+        Err(e) => {
+            eprintln!("skipping ({}): {e}; run scripts/fetch-example-ct", ct_path.display());
+            return;
+        }
+    };
+    let case = match EvalDev::open(rayemb_dev::repo_root().join("tests/fixtures/eval-dev")).and_then(|s| s.load(0)) {
+        Ok(c) => c,
+        Err(e) => panic!("eval-dev fixture: {e}"),
+    };
+    iteration(c, &density, &case.camera, &case.image);
+    let refiner = match Refiner::new(&density, RefineConfig::default()) {
+        Ok(r) => r,
+        Err(e) => panic!("{e}"),
+    };
+    let start = case.camera.with_pose(perturbed_pose(
+        case.camera.world_to_camera(),
+        &density.center(),
+        5f64.to_radians(),
+        15.0,
+        0,
+    ));
+    let mut group = c.benchmark_group("refine/view");
+    group.sample_size(10);
+    group.bench_function("default_256px_case000", |b| b.iter(|| refiner.refine(&case.image, &start).ok()));
+    group.finish();
+}
+
+criterion_group!(benches, refine);
+criterion_main!(benches);

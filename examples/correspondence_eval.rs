@@ -1,0 +1,165 @@
+//! Measures landmark detection: for each view of a dataset in the eval-dev format (or of
+//! simulated views of a phantom), sample points in the bone mask, find them with the encoder,
+//! the template subspaces and test-time augmentation, keep the top 600, and compare each with
+//! its true projection.
+//!
+//! ```text
+//! cargo run --release --example correspondence_eval -- ../shared/eval-dev data/cxr.nii.gz data/mask.nii.gz
+//! # a phantom never trained on, 20 simulated 256 x 256 views:
+//! cargo run --release --example correspondence_eval -- --phantom-seed 9 --views 20 --weights weights/phantoms.safetensors
+//! ```
+//! One JSON line per view, then a summary line last:
+//! `{"cases", "median_err_px", "p90_err_px", "frac_within_5px", "ms_per_image", ...}`, errors in
+//! pixels of the dataset's images, `ms_per_image` the per-view time (preprocessing, encoder,
+//! search and TTA; the templates are rendered and embedded once per CT, `template_ms`).
+
+use std::path::PathBuf;
+use std::time::Instant;
+
+use clap::Parser;
+use rayemb::drr::{HuConversion, LabelMap, Mask, Phantom, TOTALSEGMENTATOR_BONES, Volume};
+use rayemb::embed::{Augmentation, TrainingScene, Weights};
+use rayemb::geom::{Camera, Detector, TemplateGrid, median, percentile};
+use rayemb::landmarks::{Templates, detect, sample_points};
+use rayemb::subspace::TtaConfig;
+use rayemb_dev::eval_dev::EvalDev;
+
+/// Measure 2D landmark detection against the true projections.
+#[derive(Parser)]
+struct Args {
+    /// A dataset directory in the eval-dev format.
+    dataset: Option<PathBuf>,
+    /// Its CT (NIfTI, HU).
+    ct: Option<PathBuf>,
+    /// The CT's label map (bones by TotalSegmentator ids).
+    mask: Option<PathBuf>,
+    /// Encoder weights (default: the shipped example-CT weights).
+    #[arg(long)]
+    weights: Option<PathBuf>,
+    /// Evaluate on simulated views of this phantom instead of a dataset.
+    #[arg(long)]
+    phantom_seed: Option<u64>,
+    /// Simulated views (with --phantom-seed).
+    #[arg(long, default_value_t = 20)]
+    views: usize,
+    /// Side of the simulated views (px, 300 mm detector at 1020 mm).
+    #[arg(long, default_value_t = 256)]
+    size: usize,
+    /// Block-average the CT by these factors before rendering templates (as in training).
+    #[arg(long, value_delimiter = ',', default_value = "4,4,2")]
+    downsample: Vec<usize>,
+    /// Points sampled in the bone mask per view.
+    #[arg(long, default_value_t = 3000)]
+    points: usize,
+    /// Points kept by peak similarity.
+    #[arg(long, default_value_t = 600)]
+    top_k: usize,
+    /// Test-time-augmentation rounds.
+    #[arg(long, default_value_t = 10)]
+    rounds: usize,
+    /// Seed of the points and the template subsets.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+}
+
+/// One view to evaluate: its image, its true camera.
+struct View {
+    name: String,
+    image: rayemb::drr::Image,
+    camera: Camera,
+}
+
+/// The CT's attenuation for rendering templates and its bone mask (full resolution, for points).
+fn ct_scene(args: &Args, ct: &PathBuf, mask: &PathBuf) -> Result<(Volume<f32>, Mask), rayemb_dev::DevError> {
+    let hu = Volume::from_nifti(ct)?;
+    let bone = Mask::from_labels(&LabelMap::from_nifti_labels(mask)?, TOTALSEGMENTATOR_BONES);
+    let f: [usize; 3] = args.downsample.as_slice().try_into().map_err(|_| "--downsample takes three factors")?;
+    let coarse = if f == [1, 1, 1] { hu } else { hu.downsample(f)? };
+    Ok((HuConversion::physical().apply(&coarse)?, bone))
+}
+
+fn main() -> Result<(), rayemb_dev::DevError> {
+    let args = Args::parse();
+    let weights_path = args.weights.clone().unwrap_or_else(|| rayemb_dev::repo_root().join("weights/cxr.safetensors"));
+    let weights = Weights::load(&weights_path, &candle_core::Device::Cpu)?;
+    let (attenuation, bone, views) = match (&args.phantom_seed, &args.dataset, &args.ct, &args.mask) {
+        (Some(seed), _, _, _) => {
+            let p = Phantom::builder().seed(*seed).build()?;
+            let (mu, bone) = (p.attenuation()?, p.bone_mask());
+            let scene = TrainingScene::new(&mu, &bone, 1, *seed)?;
+            let det = Detector::square(args.size, 300.0, 1020.0)?;
+            let views = (0..args.views)
+                .map(|i| {
+                    let (camera, image) =
+                        scene.synthetic_view(&Augmentation::default(), &det, 1_000_003 * (i as u64 + 1))?;
+                    Ok(View { name: format!("phantom{seed}-view{i:03}"), image, camera })
+                })
+                .collect::<Result<Vec<_>, rayemb_dev::DevError>>()?;
+            (mu, bone, views)
+        }
+        (None, Some(dir), Some(ct), Some(mask)) => {
+            let (mu, bone) = ct_scene(&args, ct, mask)?;
+            let data = EvalDev::open(dir)?;
+            let views = data
+                .cases()
+                .map(|c| c.map(|c| View { name: c.name, image: c.image, camera: c.camera }))
+                .collect::<Result<Vec<_>, _>>()?;
+            (mu, bone, views)
+        }
+        _ => return Err("give <dataset> <ct> <mask>, or --phantom-seed".into()),
+    };
+    let first = views.first().ok_or("no views")?;
+    let t0 = Instant::now();
+    let templates = Templates::render(&weights, &attenuation, &TemplateGrid::default(), first.camera.detector())?;
+    let template_ms = t0.elapsed().as_secs_f64() * 1e3;
+    let tta = TtaConfig::default().with_top_k(args.top_k).with_rounds(args.rounds).with_seed(args.seed);
+    let mut all = Vec::new();
+    let mut times = Vec::new();
+    for (i, view) in views.iter().enumerate() {
+        let points = sample_points(&bone, args.points, args.seed.wrapping_add(i as u64))?;
+        let bank = templates.bank(&points)?;
+        let t = Instant::now();
+        let found = detect(&weights, &bank, &view.image, view.camera.detector(), &tta)?;
+        let ms = t.elapsed().as_secs_f64() * 1e3;
+        let errors: Vec<f64> = found
+            .iter()
+            .filter_map(|l| view.camera.project(&points[l.point]).map(|uv| (uv - l.pixel).norm()))
+            .collect();
+        if errors.is_empty() {
+            println!("{}", serde_json::json!({"case": view.name, "points": 0}));
+            continue;
+        }
+        println!(
+            "{}",
+            serde_json::json!({
+                "case": view.name,
+                "points": errors.len(),
+                "median_err_px": median(&errors)?,
+                "frac_within_5px": errors.iter().filter(|e| **e <= 5.0).count() as f64 / errors.len() as f64,
+                "ms": ms,
+            })
+        );
+        all.extend(errors);
+        times.push(ms);
+    }
+    if all.is_empty() {
+        return Err("no view gave correspondences".into());
+    }
+    println!(
+        "{}",
+        serde_json::json!({
+            "cases": times.len(),
+            "median_err_px": median(&all)?,
+            "p90_err_px": percentile(&all, 90.0)?,
+            "frac_within_5px": all.iter().filter(|e| **e <= 5.0).count() as f64 / all.len() as f64,
+            "ms_per_image": median(&times)?,
+            "template_ms": template_ms,
+            "templates": templates.len(),
+            "points": args.points,
+            "top_k": args.top_k,
+            "rounds": args.rounds,
+            "weights": weights_path.display().to_string(),
+        })
+    );
+    Ok(())
+}

@@ -1,0 +1,154 @@
+//! Trains a ray-embedding encoder, self-supervised, on the phantom or on a CT.
+//!
+//! ```text
+//! # the phantom (seed 0), 128 x 128 DRRs:
+//! cargo run --release --example train_encoder -- --out weights/phantom.safetensors --steps 3000
+//! # the example CT, 4 x 4 x 2 downsampled for rendering speed, bones from its label map:
+//! cargo run --release --example train_encoder -- --ct data/cxr.nii.gz --mask data/mask.nii.gz \
+//!     --downsample 4,4,2 --out weights/cxr.safetensors --steps 3000
+//! ```
+//! Writes the weights (safetensors with the hyper-parameters as metadata), a checkpoint next to
+//! them every `--checkpoint-every` steps (`--resume` continues from it) and a JSON-lines metrics
+//! log (`<out>.metrics.jsonl`: step, loss, validation error in px, times).
+
+use std::io::Write;
+use std::path::PathBuf;
+
+use clap::Parser;
+use indicatif::{ProgressBar, ProgressStyle};
+use rayemb::drr::{BONE_HU, HuConversion, LabelMap, Mask, Phantom, TOTALSEGMENTATOR_BONES, Volume};
+use rayemb::embed::{EncoderConfig, TrainConfig, Trainer, TrainingScene};
+
+/// Train a ray-embedding encoder.
+#[derive(Parser)]
+struct Args {
+    /// Output weights file.
+    #[arg(long)]
+    out: PathBuf,
+    /// A CT (NIfTI, HU) instead of the phantom.
+    #[arg(long)]
+    ct: Option<PathBuf>,
+    /// Its label map (bones by TotalSegmentator ids); without it bones are voxels >= 350 HU.
+    #[arg(long)]
+    mask: Option<PathBuf>,
+    /// Block-average the CT by these factors first (for example 4,4,2).
+    #[arg(long, value_delimiter = ',')]
+    downsample: Option<Vec<usize>>,
+    /// Phantom seeds to train on (one scene each, alternating by step).
+    #[arg(long, value_delimiter = ',', default_value = "0")]
+    phantom_seeds: Vec<u64>,
+    /// Optimiser steps.
+    #[arg(long, default_value_t = 3000)]
+    steps: usize,
+    /// Seed of the run.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Learning rate (the paper: 1e-4).
+    #[arg(long, default_value_t = 1e-4)]
+    lr: f64,
+    /// InfoNCE temperature (the paper: 1e-4).
+    #[arg(long, default_value_t = 1e-4)]
+    temperature: f64,
+    /// Queries per step.
+    #[arg(long, default_value_t = 6)]
+    queries: usize,
+    /// Validate every this many steps.
+    #[arg(long, default_value_t = 100)]
+    validate_every: usize,
+    /// Checkpoint every this many steps.
+    #[arg(long, default_value_t = 250)]
+    checkpoint_every: usize,
+    /// Stop after this many minutes (validating and saving as at the last step).
+    #[arg(long)]
+    minutes: Option<f64>,
+    /// Continue from the checkpoint next to --out.
+    #[arg(long)]
+    resume: bool,
+}
+
+fn scenes(args: &Args) -> Result<(Vec<TrainingScene>, String), rayemb_dev::DevError> {
+    match &args.ct {
+        Some(path) => {
+            let mut hu = Volume::from_nifti(path)?;
+            let mut bone = match &args.mask {
+                Some(m) => Mask::from_labels(&LabelMap::from_nifti_labels(m)?, TOTALSEGMENTATOR_BONES),
+                None => Mask::from_hu_threshold(&hu, BONE_HU),
+            };
+            if let Some(f) = &args.downsample {
+                let f: [usize; 3] = f.as_slice().try_into().map_err(|_| "--downsample takes three factors")?;
+                hu = hu.downsample(f)?;
+                // A coarse voxel is bone when most of its block is.
+                let frac = bone.map(|b| f32::from(u8::from(b))).downsample(f)?;
+                bone = frac.map(|v| v >= 0.5);
+            }
+            let mu = HuConversion::physical().apply(&hu)?;
+            Ok((
+                vec![TrainingScene::new(&mu, &bone, 50_000, args.seed)?],
+                format!("{} ({:?} voxels)", path.display(), mu.dims()),
+            ))
+        }
+        None => {
+            let mut scenes = Vec::with_capacity(args.phantom_seeds.len());
+            for (i, seed) in args.phantom_seeds.iter().enumerate() {
+                let p = Phantom::builder().seed(*seed).build()?;
+                scenes.push(TrainingScene::new(
+                    &p.attenuation()?,
+                    &p.bone_mask(),
+                    50_000,
+                    args.seed.wrapping_add(i as u64),
+                )?);
+            }
+            Ok((scenes, format!("phantom seeds {:?}", args.phantom_seeds)))
+        }
+    }
+}
+
+fn main() -> Result<(), rayemb_dev::DevError> {
+    let args = Args::parse();
+    let (scenes, data) = scenes(&args)?;
+    let mut config =
+        TrainConfig::default().with_steps(args.steps).with_seed(args.seed).with_optimiser(args.lr, args.temperature);
+    config.queries_per_step = args.queries;
+    config.validate_every = args.validate_every;
+    config.checkpoint_every = args.checkpoint_every;
+    config.time_budget_s = args.minutes.map(|m| m * 60.0);
+    let checkpoint = args.out.with_extension("checkpoint.safetensors");
+    let mut trainer = if args.resume {
+        Trainer::resume(&checkpoint, config, scenes)?
+    } else {
+        Trainer::new(EncoderConfig::default(), config, scenes)?
+    };
+    if let Some(dir) = args.out.parent() {
+        std::fs::create_dir_all(dir)?;
+    }
+    let log_path = args.out.with_extension("metrics.jsonl");
+    let mut log = std::fs::OpenOptions::new()
+        .create(true)
+        .append(args.resume)
+        .write(true)
+        .truncate(!args.resume)
+        .open(&log_path)?;
+    let bar = ProgressBar::new(args.steps as u64);
+    bar.set_style(ProgressStyle::with_template("{bar:40} {pos}/{len} {elapsed_precise} eta {eta} {msg}")?);
+    bar.set_position(trainer.steps_done() as u64);
+    let mut io_error = None;
+    trainer.run(Some(&checkpoint), |rec| {
+        bar.set_position(rec.step as u64);
+        let val = rec.val_median_px.map(|v| format!(" val {v:.2} px")).unwrap_or_default();
+        bar.set_message(format!("loss {:.3}{val}", rec.loss));
+        let line = serde_json::to_string(rec).unwrap_or_default();
+        if let Err(e) = writeln!(log, "{line}") {
+            io_error = Some(e);
+        }
+    })?;
+    bar.finish();
+    if let Some(e) = io_error {
+        return Err(format!("{}: {e}", log_path.display()).into());
+    }
+    trainer.weights(&data).save(&args.out)?;
+    println!(
+        "{}",
+        serde_json::json!({"weights": args.out.display().to_string(), "steps": trainer.steps_done(), "data": data})
+    );
+    Ok(())
+}

@@ -1,0 +1,321 @@
+//! The ray-embedding encoder: a small feature-pyramid CNN that maps a grayscale X-ray or DRR to
+//! a D-dimensional embedding per pixel (at stride 4, interpolated to pixels).
+
+use candle_core::{Device, Result, Tensor};
+use serde::{Deserialize, Serialize};
+
+use crate::error::EmbedError;
+use crate::layers::{ConvBlock, Dense, Params, Patchify, Residual, interpolation_matrix, upsample2};
+
+/// The hyper-parameters that define an encoder's weights. Defaults: D = 32 embeddings from
+/// 128 x 128 inputs, widths 16-32-64-128-128 over strides 1-2-4-8-16, a 64-wide feature pyramid
+/// summed top-down to stride 4, group norm with 4 groups (about 0.86 M parameters).
+///
+/// ```
+/// use rayemb_embed::EncoderConfig;
+/// let c = EncoderConfig::default().with_embedding_dim(16);
+/// assert_eq!((c.embedding_dim, c.input_size), (16, 128));
+/// ```
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct EncoderConfig {
+    /// D, the embedding dimension.
+    pub embedding_dim: usize,
+    /// Side of the square input image (pixels, a multiple of 16).
+    pub input_size: usize,
+    /// Channels at strides 1, 2, 4, 8 (stride 16 reuses the last).
+    pub widths: [usize; 4],
+    /// Channels of the feature pyramid and head.
+    pub fpn_width: usize,
+    /// Groups of every group norm (must divide every width).
+    pub groups: usize,
+}
+
+impl Default for EncoderConfig {
+    fn default() -> Self {
+        Self { embedding_dim: 32, input_size: 128, widths: [16, 32, 64, 128], fpn_width: 64, groups: 4 }
+    }
+}
+
+impl EncoderConfig {
+    /// Sets D.
+    ///
+    /// ```
+    /// assert_eq!(rayemb_embed::EncoderConfig::default().with_embedding_dim(8).embedding_dim, 8);
+    /// ```
+    pub fn with_embedding_dim(mut self, d: usize) -> Self {
+        self.embedding_dim = d;
+        self
+    }
+
+    /// Sets the input size.
+    ///
+    /// ```
+    /// assert_eq!(rayemb_embed::EncoderConfig::default().with_input_size(64).input_size, 64);
+    /// ```
+    pub fn with_input_size(mut self, size: usize) -> Self {
+        self.input_size = size;
+        self
+    }
+
+    /// Sets the widths at strides 1, 2, 4 and 8 and of the pyramid.
+    ///
+    /// ```
+    /// let c = rayemb_embed::EncoderConfig::default().with_widths([8, 16, 32, 64], 32);
+    /// assert_eq!(c.fpn_width, 32);
+    /// ```
+    pub fn with_widths(mut self, widths: [usize; 4], fpn_width: usize) -> Self {
+        self.widths = widths;
+        self.fpn_width = fpn_width;
+        self
+    }
+
+    /// The stride of the encoder's raw output (pixels per embedding cell).
+    ///
+    /// ```
+    /// assert_eq!(rayemb_embed::EncoderConfig::default().output_stride(), 4);
+    /// ```
+    pub fn output_stride(&self) -> usize {
+        4
+    }
+
+    /// Checks that the sizes fit together.
+    ///
+    /// ```
+    /// assert!(rayemb_embed::EncoderConfig::default().with_input_size(100).validate().is_err());
+    /// ```
+    pub fn validate(&self) -> std::result::Result<(), EmbedError> {
+        let bad = |reason: String| Err(EmbedError::Config { reason });
+        if self.embedding_dim == 0 {
+            return bad("embedding_dim must be > 0".into());
+        }
+        if self.input_size == 0 || !self.input_size.is_multiple_of(16) {
+            return bad(format!("input_size {} is not a positive multiple of 16", self.input_size));
+        }
+        if self.groups == 0 || self.widths.iter().chain([&self.fpn_width]).any(|w| *w == 0 || w % self.groups != 0) {
+            return bad(format!(
+                "groups {} must divide every width {:?} and {}",
+                self.groups, self.widths, self.fpn_width
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// The encoder: weights and the layers built from them.
+///
+/// ```
+/// use candle_core::{Device, Tensor};
+/// use rayemb_embed::{Encoder, EncoderConfig};
+/// let enc = Encoder::new(EncoderConfig::default().with_input_size(32), 0, &Device::Cpu)?;
+/// let x = Tensor::zeros((2, 32, 32), candle_core::DType::F32, &Device::Cpu)?;
+/// assert_eq!(enc.forward(&x)?.dims(), &[2, 8, 8, 32]);
+/// # Ok::<(), Box<dyn std::error::Error>>(())
+/// ```
+#[derive(Debug, Clone)]
+pub struct Encoder {
+    config: EncoderConfig,
+    pub(crate) params: Params,
+    stem: ConvBlock,
+    down: Vec<Patchify>,
+    down_norm: Vec<crate::layers::GroupNorm>,
+    blocks: Vec<Residual>,
+    lateral: [Dense; 3],
+    head: ConvBlock,
+    out: Dense,
+}
+
+impl Encoder {
+    /// A freshly initialised encoder (He-normal weights from `seed`).
+    ///
+    /// ```
+    /// # use candle_core::Device; use rayemb_embed::{Encoder, EncoderConfig};
+    /// let a = Encoder::new(EncoderConfig::default(), 7, &Device::Cpu)?;
+    /// assert!(a.num_parameters() > 500_000);
+    /// # Ok::<(), Box<dyn std::error::Error>>(())
+    /// ```
+    pub fn new(config: EncoderConfig, seed: u64, device: &Device) -> std::result::Result<Self, EmbedError> {
+        config.validate()?;
+        let mut p = Params::new(seed, device);
+        let [w0, w1, w2, w3] = config.widths;
+        let (g, f) = (config.groups, config.fpn_width);
+        let stem = ConvBlock::new(&mut p, "stem", 1, w0, g)?;
+        let ins = [w0, w1, w2, w3];
+        let outs = [w1, w2, w3, w3];
+        let mut down = Vec::new();
+        let mut down_norm = Vec::new();
+        let mut blocks = Vec::new();
+        for s in 0..4 {
+            down.push(Patchify::new(&mut p, &format!("down{s}"), 2, ins[s], outs[s])?);
+            down_norm.push(crate::layers::GroupNorm::new(&mut p, &format!("down{s}.norm"), outs[s], g)?);
+            blocks.push(Residual::new(&mut p, &format!("block{s}"), outs[s], g)?);
+        }
+        let lateral = [
+            Dense::new(&mut p, "fpn.lateral4", w2, f)?,
+            Dense::new(&mut p, "fpn.lateral8", w3, f)?,
+            Dense::new(&mut p, "fpn.lateral16", w3, f)?,
+        ];
+        let head = ConvBlock::new(&mut p, "head", f, f, g)?;
+        let out = Dense::new(&mut p, "head.out", f, config.embedding_dim)?;
+        Ok(Self { config, params: p, stem, down, down_norm, blocks, lateral, head, out })
+    }
+
+    /// Its hyper-parameters.
+    ///
+    /// ```
+    /// # use candle_core::Device; use rayemb_embed::{Encoder, EncoderConfig};
+    /// let e = Encoder::new(EncoderConfig::default(), 0, &Device::Cpu)?;
+    /// assert_eq!(e.config().embedding_dim, 32);
+    /// # Ok::<(), Box<dyn std::error::Error>>(())
+    /// ```
+    pub fn config(&self) -> &EncoderConfig {
+        &self.config
+    }
+
+    /// The number of trainable scalars.
+    ///
+    /// ```
+    /// # use candle_core::Device; use rayemb_embed::{Encoder, EncoderConfig};
+    /// let e = Encoder::new(EncoderConfig::default().with_widths([4, 8, 8, 8], 8), 0, &Device::Cpu)?;
+    /// assert!(e.num_parameters() < 20_000);
+    /// # Ok::<(), Box<dyn std::error::Error>>(())
+    /// ```
+    pub fn num_parameters(&self) -> usize {
+        self.params.vars.values().map(|v| v.as_tensor().elem_count()).sum()
+    }
+
+    /// The raw embeddings: `images` (`B x H x W`, f32, normalised to about `[0, 1]`) to
+    /// `B x H/4 x W/4 x D`. Cell `(i, j)` covers pixels `[4j, 4j + 4) x [4i, 4i + 4)`.
+    ///
+    /// ```
+    /// # use candle_core::{Device, Tensor}; use rayemb_embed::{Encoder, EncoderConfig};
+    /// let e = Encoder::new(EncoderConfig::default().with_input_size(16), 0, &Device::Cpu)?;
+    /// let x = Tensor::ones((1, 16, 16), candle_core::DType::F32, &Device::Cpu)?;
+    /// assert_eq!(e.forward(&x)?.dims(), &[1, 4, 4, 32]);
+    /// # Ok::<(), Box<dyn std::error::Error>>(())
+    /// ```
+    pub fn forward(&self, images: &Tensor) -> Result<Tensor> {
+        let (b, h, w) = images.dims3()?;
+        let x = self.stem.forward(&images.reshape((b, h, w, 1))?)?;
+        let mut x = x;
+        let mut levels = Vec::with_capacity(4);
+        for s in 0..4 {
+            x = self.down_norm[s].forward(&self.down[s].forward(&x)?, true)?;
+            x = self.blocks[s].forward(&x)?;
+            levels.push(x.clone());
+        }
+        // levels: strides 2, 4, 8, 16. Top-down: 16 -> 8 -> 4.
+        let p16 = self.lateral[2].forward(&levels[3])?;
+        let p8 = (self.lateral[1].forward(&levels[2])? + upsample2(&p16)?)?;
+        let p4 = (self.lateral[0].forward(&levels[1])? + upsample2(&p8)?)?;
+        self.out.forward(&self.head.forward(&p4)?)
+    }
+
+    /// Interpolates raw embeddings (`B x h x w x D`) bilinearly to `B x H x W x D` pixel
+    /// embeddings (pixel centres at `c + 0.5`, cells at stride `H / h`), as two matrix products
+    /// so that gradients flow through it.
+    ///
+    /// ```
+    /// # use candle_core::{Device, Tensor}; use rayemb_embed::Encoder;
+    /// let raw = Tensor::ones((1, 4, 4, 3), candle_core::DType::F32, &Device::Cpu)?;
+    /// let px = Encoder::upsample_to_pixels(&raw, 16, 16)?;
+    /// assert_eq!(px.dims(), &[1, 16, 16, 3]);
+    /// # Ok::<(), Box<dyn std::error::Error>>(())
+    /// ```
+    pub fn upsample_to_pixels(raw: &Tensor, height: usize, width: usize) -> Result<Tensor> {
+        let (b, h, w, d) = raw.dims4()?;
+        let dev = raw.device();
+        let ah = interpolation_matrix(height, h, dev)?; // H x h
+        let aw = interpolation_matrix(width, w, dev)?; // W x w
+        // Rows: (H x h) . (h x (b w d)) after moving h first.
+        let x = raw.permute((1, 0, 2, 3))?.reshape((h, b * w * d))?;
+        let x = ah.matmul(&x)?.reshape((height, b, w, d))?.permute((1, 0, 2, 3))?; // b H w d
+        let x = x.permute((0, 1, 3, 2))?.reshape((b * height * d, w))?; // (b H d) x w
+        let x = x.matmul(&aw.t()?)?.reshape((b, height, d, width))?;
+        x.permute((0, 1, 3, 2))?.contiguous()
+    }
+
+    /// Inference: the raw embeddings (`h x w x D` per image, `h = w = input_size / 4`,
+    /// interleaved, row-major cells) of preprocessed `input_size x input_size` images, in
+    /// batches of `batch` (memory), without recording gradients.
+    ///
+    /// ```
+    /// # use candle_core::Device; use rayemb_embed::{Encoder, EncoderConfig};
+    /// let e = Encoder::new(EncoderConfig::default().with_input_size(16), 0, &Device::Cpu)?;
+    /// let img = vec![0.5f32; 16 * 16];
+    /// let raw = e.embed_raw(&[&img, &img], 8)?;
+    /// assert_eq!(raw.len(), 2 * 4 * 4 * 32);
+    /// # Ok::<(), Box<dyn std::error::Error>>(())
+    /// ```
+    pub fn embed_raw(&self, images: &[&[f32]], batch: usize) -> std::result::Result<Vec<f32>, EmbedError> {
+        let s = self.config.input_size;
+        let dev = self.device();
+        let mut out = Vec::new();
+        for chunk in images.chunks(batch.max(1)) {
+            let mut flat = Vec::with_capacity(chunk.len() * s * s);
+            for (i, img) in chunk.iter().enumerate() {
+                if img.len() != s * s {
+                    return Err(EmbedError::Image {
+                        reason: format!("image {i} has {} values, the encoder takes {s} x {s}", img.len()),
+                    });
+                }
+                if img.iter().any(|v| !v.is_finite()) {
+                    return Err(EmbedError::Image { reason: format!("image {i} has non-finite pixels") });
+                }
+                flat.extend_from_slice(img);
+            }
+            let x = Tensor::from_vec(flat, (chunk.len(), s, s), &dev)?;
+            out.extend(self.forward(&x)?.detach().flatten_all()?.to_vec1::<f32>()?);
+        }
+        Ok(out)
+    }
+
+    /// Inference: pixel embeddings (`input_size x input_size x D`, interleaved, row-major
+    /// pixels) of one preprocessed image: [`forward`](Self::forward), then
+    /// [`upsample_to_pixels`](Self::upsample_to_pixels).
+    ///
+    /// ```
+    /// # use candle_core::Device; use rayemb_embed::{Encoder, EncoderConfig};
+    /// let e = Encoder::new(EncoderConfig::default().with_input_size(16), 0, &Device::Cpu)?;
+    /// assert_eq!(e.embed_pixels(&vec![0.5f32; 256])?.len(), 256 * 32);
+    /// # Ok::<(), Box<dyn std::error::Error>>(())
+    /// ```
+    pub fn embed_pixels(&self, image: &[f32]) -> std::result::Result<Vec<f32>, EmbedError> {
+        let s = self.config.input_size;
+        let (h, d) = (s / self.config.output_stride(), self.config.embedding_dim);
+        let raw = self.embed_raw(&[image], 1)?;
+        let raw = Tensor::from_vec(raw, (1, h, h, d), &self.device())?;
+        Ok(Self::upsample_to_pixels(&raw, s, s)?.flatten_all()?.to_vec1::<f32>()?)
+    }
+
+    /// The embedding at pixel position `(u, v)` (pixel frame of the `input_size` image) read
+    /// bilinearly from one image's raw cells (`h x w x D`, as [`embed_raw`](Self::embed_raw)
+    /// returns), with the cell centres and clamping of [`crate::bilinear_sampling_matrix`].
+    ///
+    /// ```
+    /// # use rayemb_embed::Encoder;
+    /// let raw = vec![1.0f32, 3.0]; // 1 x 2 cells, D = 1, stride 4
+    /// assert_eq!(Encoder::sample_raw(&raw, 1, 2, 1, 4.0, 4.0, 2.0), vec![2.0]);
+    /// ```
+    pub fn sample_raw(raw: &[f32], h: usize, w: usize, d: usize, stride: f64, u: f64, v: f64) -> Vec<f32> {
+        let x = (u / stride - 0.5).clamp(0.0, (w - 1) as f64);
+        let y = (v / stride - 0.5).clamp(0.0, (h - 1) as f64);
+        let (x0, y0) = (x.floor() as usize, y.floor() as usize);
+        let (x1, y1) = ((x0 + 1).min(w - 1), (y0 + 1).min(h - 1));
+        let (fx, fy) = ((x - x0 as f64) as f32, (y - y0 as f64) as f32);
+        let cell = |r: usize, c: usize| &raw[(r * w + c) * d..(r * w + c + 1) * d];
+        let (a, b, c, e) = (cell(y0, x0), cell(y0, x1), cell(y1, x0), cell(y1, x1));
+        (0..d).map(|k| (a[k] * (1.0 - fx) + b[k] * fx) * (1.0 - fy) + (c[k] * (1.0 - fx) + e[k] * fx) * fy).collect()
+    }
+
+    /// The device the weights live on.
+    ///
+    /// ```
+    /// # use candle_core::Device; use rayemb_embed::{Encoder, EncoderConfig};
+    /// let e = Encoder::new(EncoderConfig::default(), 0, &Device::Cpu)?;
+    /// assert!(e.device().is_cpu());
+    /// # Ok::<(), Box<dyn std::error::Error>>(())
+    /// ```
+    pub fn device(&self) -> Device {
+        self.params.vars.values().next().map(|v| v.as_tensor().device().clone()).unwrap_or(Device::Cpu)
+    }
+}

@@ -1,0 +1,213 @@
+//! The encoder's building blocks, written with candle's basic tensor ops in channels-last
+//! (`B x H x W x C`) layout so that every layer is a matrix product whose backward pass is a
+//! matrix product too.
+//!
+//! candle's own `conv2d` backpropagates to its input through `conv_transpose2d`, which is slow on
+//! CPU, and its fused layer norm and softmax pass no gradient at all (see PITFALLS). Here a 3x3
+//! convolution is "im2col by concatenation" (nine shifted views side by side, then one matmul), a
+//! strided convolution is a space-to-depth reshape and a matmul, and the im2col and group norm
+//! are hand-written kernels ([`crate::ops`]).
+
+use std::collections::BTreeMap;
+
+use candle_core::{Device, Result, Tensor, Var};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+
+use crate::ops::{ConvOp, GroupNormOp, Window};
+
+/// Named parameters, in name order (the safetensors keys).
+#[derive(Debug, Clone)]
+pub(crate) struct Params {
+    pub(crate) vars: BTreeMap<String, Var>,
+    rng: ChaCha8Rng,
+    device: Device,
+}
+
+impl Params {
+    pub(crate) fn new(seed: u64, device: &Device) -> Self {
+        Self { vars: BTreeMap::new(), rng: ChaCha8Rng::seed_from_u64(seed), device: device.clone() }
+    }
+
+    /// A parameter of `shape` drawn from N(0, std²) with the store's seeded generator (candle's
+    /// CPU initialisers cannot be seeded).
+    fn normal(&mut self, name: String, shape: &[usize], std: f64) -> Result<Tensor> {
+        use rand::Rng;
+        let n: usize = shape.iter().product();
+        // Box-Muller: rand's distributions live in another crate.
+        let mut v = Vec::with_capacity(n);
+        while v.len() < n {
+            let u1: f64 = self.rng.random::<f64>().max(1e-300);
+            let u2: f64 = self.rng.random::<f64>();
+            let r = (-2.0 * u1.ln()).sqrt();
+            v.push((r * (std::f64::consts::TAU * u2).cos() * std) as f32);
+            v.push((r * (std::f64::consts::TAU * u2).sin() * std) as f32);
+        }
+        v.truncate(n);
+        self.insert(name, Tensor::from_vec(v, shape, &self.device)?)
+    }
+
+    fn constant(&mut self, name: String, shape: &[usize], value: f32) -> Result<Tensor> {
+        let n: usize = shape.iter().product();
+        self.insert(name, Tensor::from_vec(vec![value; n], shape, &self.device)?)
+    }
+
+    fn insert(&mut self, name: String, t: Tensor) -> Result<Tensor> {
+        let var = Var::from_tensor(&t)?;
+        let out = var.as_tensor().clone();
+        self.vars.insert(name, var);
+        Ok(out)
+    }
+}
+
+/// A dense layer over the last (channel) dimension: `x W + b`, `W` of `in x out`.
+#[derive(Debug, Clone)]
+pub(crate) struct Dense {
+    w: Tensor,
+    b: Option<Tensor>,
+}
+
+impl Dense {
+    /// He-initialised (`fan_in` inputs feed each output), with a zero bias.
+    pub(crate) fn new(p: &mut Params, name: &str, fan_in: usize, out: usize) -> Result<Self> {
+        let w = p.normal(format!("{name}.weight"), &[fan_in, out], (2.0 / fan_in as f64).sqrt())?;
+        let b = Some(p.constant(format!("{name}.bias"), &[out], 0.0)?);
+        Ok(Self { w, b })
+    }
+
+    /// `x`: `... x in` -> `... x out`.
+    pub(crate) fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let dims = x.dims().to_vec();
+        let (rows, cin) = (dims[..dims.len() - 1].iter().product::<usize>(), dims[dims.len() - 1]);
+        let y = x.reshape((rows, cin))?.matmul(&self.w)?;
+        let y = match &self.b {
+            Some(b) => y.broadcast_add(b)?,
+            None => y,
+        };
+        let mut out = dims;
+        let last = out.len() - 1;
+        out[last] = self.w.dim(1)?;
+        y.reshape(out)
+    }
+}
+
+/// A 3x3 convolution, stride 1, zero padding 1, no bias (a group norm follows it).
+#[derive(Debug, Clone)]
+pub(crate) struct Conv3x3 {
+    w: Tensor,
+}
+
+impl Conv3x3 {
+    pub(crate) fn new(p: &mut Params, name: &str, cin: usize, out: usize) -> Result<Self> {
+        Ok(Self { w: p.normal(format!("{name}.weight"), &[9 * cin, out], (2.0 / (9 * cin) as f64).sqrt())? })
+    }
+
+    pub(crate) fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        x.contiguous()?.apply_op2(&self.w, ConvOp(Window::Same3x3))
+    }
+}
+
+/// A `k x k` convolution with stride `k`, no bias: the downsampling step.
+#[derive(Debug, Clone)]
+pub(crate) struct Patchify {
+    k: usize,
+    w: Tensor,
+}
+
+impl Patchify {
+    pub(crate) fn new(p: &mut Params, name: &str, k: usize, cin: usize, out: usize) -> Result<Self> {
+        let fan_in = k * k * cin;
+        Ok(Self { k, w: p.normal(format!("{name}.weight"), &[fan_in, out], (2.0 / fan_in as f64).sqrt())? })
+    }
+
+    pub(crate) fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        x.contiguous()?.apply_op2(&self.w, ConvOp(Window::Patch(self.k)))
+    }
+}
+
+/// Group normalisation over `H x W x C/G` per sample and group, then a per-channel affine map
+/// and optionally a ReLU.
+#[derive(Debug, Clone)]
+pub(crate) struct GroupNorm {
+    groups: usize,
+    gamma: Tensor,
+    beta: Tensor,
+}
+
+impl GroupNorm {
+    pub(crate) fn new(p: &mut Params, name: &str, channels: usize, groups: usize) -> Result<Self> {
+        let gamma = p.constant(format!("{name}.weight"), &[channels], 1.0)?;
+        let beta = p.constant(format!("{name}.bias"), &[channels], 0.0)?;
+        Ok(Self { groups, gamma, beta })
+    }
+
+    pub(crate) fn forward(&self, x: &Tensor, relu: bool) -> Result<Tensor> {
+        x.contiguous()?.apply_op3(&self.gamma, &self.beta, GroupNormOp { groups: self.groups, eps: 1e-5, relu })
+    }
+}
+
+/// Conv 3x3, group norm, ReLU.
+#[derive(Debug, Clone)]
+pub(crate) struct ConvBlock {
+    conv: Conv3x3,
+    norm: GroupNorm,
+}
+
+impl ConvBlock {
+    pub(crate) fn new(p: &mut Params, name: &str, cin: usize, out: usize, groups: usize) -> Result<Self> {
+        Ok(Self {
+            conv: Conv3x3::new(p, &format!("{name}.conv"), cin, out)?,
+            norm: GroupNorm::new(p, &format!("{name}.norm"), out, groups)?,
+        })
+    }
+
+    pub(crate) fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        self.norm.forward(&self.conv.forward(x)?, true)
+    }
+}
+
+/// A residual block: `relu(x + norm(conv(relu(norm(conv(x))))))`.
+#[derive(Debug, Clone)]
+pub(crate) struct Residual {
+    first: ConvBlock,
+    conv: Conv3x3,
+    norm: GroupNorm,
+}
+
+impl Residual {
+    pub(crate) fn new(p: &mut Params, name: &str, channels: usize, groups: usize) -> Result<Self> {
+        Ok(Self {
+            first: ConvBlock::new(p, &format!("{name}.a"), channels, channels, groups)?,
+            conv: Conv3x3::new(p, &format!("{name}.b.conv"), channels, channels)?,
+            norm: GroupNorm::new(p, &format!("{name}.b.norm"), channels, groups)?,
+        })
+    }
+
+    pub(crate) fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let y = self.norm.forward(&self.conv.forward(&self.first.forward(x)?)?, false)?;
+        (x + y)?.relu()
+    }
+}
+
+/// Nearest-neighbour upsampling by 2 (a broadcast, whose backward is a sum).
+pub(crate) fn upsample2(x: &Tensor) -> Result<Tensor> {
+    let (b, h, w, c) = x.dims4()?;
+    x.reshape((b, h, 1, w, 1, c))?.broadcast_as((b, h, 2, w, 2, c))?.reshape((b, 2 * h, 2 * w, c))
+}
+
+/// The `out x inp` matrix of 1D linear interpolation from `inp` samples to `out`, with sample
+/// `i` of a grid of `n` covering `[i, i + 1)` in units of its own pitch (centres at `i + 0.5`).
+pub(crate) fn interpolation_matrix(out: usize, inp: usize, device: &Device) -> Result<Tensor> {
+    let mut m = vec![0f32; out * inp];
+    let scale = inp as f64 / out as f64;
+    for o in 0..out {
+        // Centre of output sample o in input sample units, minus 0.5 to index centres.
+        let x = ((o as f64 + 0.5) * scale - 0.5).clamp(0.0, (inp - 1) as f64);
+        let i0 = x.floor() as usize;
+        let i1 = (i0 + 1).min(inp - 1);
+        let f = (x - i0 as f64) as f32;
+        m[o * inp + i0] += 1.0 - f;
+        m[o * inp + i1] += f;
+    }
+    Tensor::from_vec(m, (out, inp), device)
+}

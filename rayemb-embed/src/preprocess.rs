@@ -1,0 +1,158 @@
+//! Preparing X-rays and DRRs for the encoder: resizing to its input size with the intrinsics kept
+//! consistent, an optional log transform for raw intensity images, and normalisation.
+
+use rayemb_drr::Image;
+use rayemb_geom::Detector;
+use serde::{Deserialize, Serialize};
+
+use crate::error::EmbedError;
+
+/// How intensities are mapped to about `[0, 1]`.
+///
+/// ```
+/// assert_eq!(rayemb_embed::Normalization::default(), rayemb_embed::Normalization::MinMax);
+/// ```
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+pub enum Normalization {
+    /// The minimum to 0 and the maximum to 1.
+    #[default]
+    MinMax,
+    /// The `lo`-th percentile to 0 and the `hi`-th to 1 (0-100), clamped: robust to a few hot
+    /// pixels or metal.
+    Percentile {
+        /// Lower percentile.
+        lo: f32,
+        /// Upper percentile.
+        hi: f32,
+    },
+}
+
+/// Image preparation for an encoder. The default suits line-integral images (DRRs and the
+/// log-converted X-rays of `shared/eval-dev`): no log transform, min-max normalisation.
+///
+/// ```
+/// use rayemb_drr::Image;
+/// use rayemb_embed::Preprocess;
+/// use rayemb_geom::Detector;
+/// let img = Image::new(4, 4, (0..16).map(|v| v as f32).collect())?;
+/// let det = Detector::new(4, 4, 1000.0, 1.0, 1.0)?;
+/// let (small, det2) = Preprocess::default().apply(&img, &det, 2)?;
+/// assert_eq!((small.height(), det2.pixel_spacing()), (2, [2.0, 2.0]));
+/// assert_eq!((small.min(), small.max()), (0.0, 1.0));
+/// # Ok::<(), Box<dyn std::error::Error>>(())
+/// ```
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+pub struct Preprocess {
+    /// Apply `-ln(I / max I)` first (for raw transmitted-intensity images).
+    pub log_transform: bool,
+    /// Intensity normalisation.
+    pub normalization: Normalization,
+}
+
+impl Preprocess {
+    /// Sets the log transform.
+    ///
+    /// ```
+    /// assert!(rayemb_embed::Preprocess::default().with_log_transform(true).log_transform);
+    /// ```
+    pub fn with_log_transform(mut self, on: bool) -> Self {
+        self.log_transform = on;
+        self
+    }
+
+    /// Sets the normalisation.
+    ///
+    /// ```
+    /// use rayemb_embed::{Normalization, Preprocess};
+    /// let p = Preprocess::default().with_normalization(Normalization::Percentile { lo: 1.0, hi: 99.0 });
+    /// assert_ne!(p.normalization, Normalization::MinMax);
+    /// ```
+    pub fn with_normalization(mut self, n: Normalization) -> Self {
+        self.normalization = n;
+        self
+    }
+
+    /// Resizes `image` (taken by `detector`) to `size x size` (area averaging when shrinking by
+    /// an integer factor, bilinear otherwise), applies the log transform and normalises; returns
+    /// the image and the detector rescaled to match, so poses and projections stay valid.
+    ///
+    /// See [`Preprocess`] for an example; a non-square image or NaN pixels are errors.
+    pub fn apply(&self, image: &Image, detector: &Detector, size: usize) -> Result<(Image, Detector), EmbedError> {
+        if image.height() != detector.height() || image.width() != detector.width() {
+            return Err(EmbedError::Image {
+                reason: format!(
+                    "image is {} x {} but the detector has {} x {} pixels",
+                    image.height(),
+                    image.width(),
+                    detector.height(),
+                    detector.width()
+                ),
+            });
+        }
+        image.check_finite().map_err(|e| EmbedError::Image { reason: e.to_string() })?;
+        if size == 0 {
+            return Err(EmbedError::Image { reason: "target size is 0".into() });
+        }
+        let mut data = image.data().to_vec();
+        if self.log_transform {
+            let max = image.max();
+            if max <= 0.0 {
+                return Err(EmbedError::Image { reason: "log transform of an image without positive values".into() });
+            }
+            for v in &mut data {
+                *v = -(v.max(max * 1e-6) / max).ln();
+            }
+        }
+        let resized = resize(&data, image.height(), image.width(), size, size);
+        let normalized = normalize(resized, self.normalization);
+        let out = Image::new(size, size, normalized)?;
+        Ok((out, detector.rescaled(size, size)?))
+    }
+}
+
+fn resize(data: &[f32], h: usize, w: usize, oh: usize, ow: usize) -> Vec<f32> {
+    if h.is_multiple_of(oh) && w.is_multiple_of(ow) {
+        let (fy, fx) = (h / oh, w / ow);
+        let mut out = vec![0f32; oh * ow];
+        for (i, o) in out.iter_mut().enumerate() {
+            let (r, c) = (i / ow, i % ow);
+            let mut s = 0f32;
+            for y in r * fy..(r + 1) * fy {
+                s += data[y * w + c * fx..y * w + (c + 1) * fx].iter().sum::<f32>();
+            }
+            *o = s / (fy * fx) as f32;
+        }
+        return out;
+    }
+    // Bilinear at the output pixel centres (pixel centres at c + 0.5 in both grids).
+    let mut out = vec![0f32; oh * ow];
+    for (i, o) in out.iter_mut().enumerate() {
+        let (r, c) = (i / ow, i % ow);
+        let y = ((r as f32 + 0.5) * h as f32 / oh as f32 - 0.5).clamp(0.0, (h - 1) as f32);
+        let x = ((c as f32 + 0.5) * w as f32 / ow as f32 - 0.5).clamp(0.0, (w - 1) as f32);
+        let (y0, x0) = (y as usize, x as usize);
+        let (y1, x1) = ((y0 + 1).min(h - 1), (x0 + 1).min(w - 1));
+        let (fy, fx) = (y - y0 as f32, x - x0 as f32);
+        let top = data[y0 * w + x0] * (1.0 - fx) + data[y0 * w + x1] * fx;
+        let bottom = data[y1 * w + x0] * (1.0 - fx) + data[y1 * w + x1] * fx;
+        *o = top * (1.0 - fy) + bottom * fy;
+    }
+    out
+}
+
+fn normalize(mut v: Vec<f32>, n: Normalization) -> Vec<f32> {
+    let (lo, hi) = match n {
+        Normalization::MinMax => v.iter().fold((f32::INFINITY, f32::NEG_INFINITY), |(a, b), x| (a.min(*x), b.max(*x))),
+        Normalization::Percentile { lo, hi } => {
+            let mut s = v.clone();
+            s.sort_by(f32::total_cmp);
+            let at = |q: f32| s[((q.clamp(0.0, 100.0) / 100.0) * (s.len() - 1) as f32).round() as usize];
+            (at(lo), at(hi))
+        }
+    };
+    let range = hi - lo;
+    for x in &mut v {
+        *x = if range > 0.0 { ((*x - lo) / range).clamp(0.0, 1.0) } else { 0.0 };
+    }
+    v
+}

@@ -1,0 +1,859 @@
+//! Self-supervised training (the paper's Sec. 3 and 4.3): DRRs of a CT at random C-arm poses are
+//! the queries, DRRs at the 18 x 18 template grid are the templates, bone points visible in the
+//! query are the landmarks, and InfoNCE over all query pixels is the loss.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use candle_core::{Device, Tensor, Var};
+use nalgebra::{Point3, Vector3};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rayemb_drr::{Image, Mask, Renderer, Siddon, Volume};
+use rayemb_geom::{CArmPose, Camera, Detector, TemplateGrid};
+use serde::{Deserialize, Serialize};
+
+use crate::encoder::{Encoder, EncoderConfig};
+use crate::error::EmbedError;
+use crate::loss::{bilinear_sampling_matrix, gram_schmidt, subspace_info_nce, subspace_similarity};
+use crate::preprocess::Preprocess;
+use crate::weights::{EXTRA_PREFIX, Weights};
+
+/// A range `[lo, hi]` sampled uniformly.
+pub type Range = [f64; 2];
+
+/// The distribution of query poses and image degradations. Defaults span the paper's template
+/// range (±45° LAO/RAO, ±22.5° CRA/CAU) plus ±10° in-plane, 780-920 mm source distance and
+/// ±30 mm isocentre shifts (±80 mm for a quarter of the views, which then leave the field of
+/// view in part), bone contrast ×1-3, gamma 0.8-1.25, blur σ 0-1.2 px, noise σ 0.005-0.03.
+///
+/// ```
+/// let a = rayemb_embed::Augmentation::default();
+/// assert_eq!(a.bone_multiplier, [1.0, 3.0]);
+/// ```
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Augmentation {
+    /// LAO/RAO (radians).
+    pub lao_rao: Range,
+    /// CRA/CAU (radians).
+    pub cra_cau: Range,
+    /// In-plane rotation (radians).
+    pub in_plane: Range,
+    /// Source-to-isocentre distance (mm).
+    pub distance: Range,
+    /// Isocentre shift along each axis (mm).
+    pub shift: f64,
+    /// Fraction of views with the large shift.
+    pub large_shift_fraction: f64,
+    /// The large shift (mm).
+    pub large_shift: f64,
+    /// Factor on bone attenuation.
+    pub bone_multiplier: Range,
+    /// Gamma on the normalised image.
+    pub gamma: Range,
+    /// Gaussian blur sigma (px at the training size).
+    pub blur: Range,
+    /// Additive Gaussian noise sigma (normalised units).
+    pub noise: Range,
+    /// Probability of inverting the image.
+    pub invert: f64,
+}
+
+impl Default for Augmentation {
+    fn default() -> Self {
+        let deg = |d: f64| d.to_radians();
+        Self {
+            lao_rao: [deg(-45.0), deg(45.0)],
+            cra_cau: [deg(-22.5), deg(22.5)],
+            in_plane: [deg(-10.0), deg(10.0)],
+            distance: [780.0, 920.0],
+            shift: 30.0,
+            large_shift_fraction: 0.25,
+            large_shift: 80.0,
+            bone_multiplier: [1.0, 3.0],
+            gamma: [0.8, 1.25],
+            blur: [0.0, 1.2],
+            noise: [0.005, 0.03],
+            invert: 0.0,
+        }
+    }
+}
+
+/// Training settings. Defaults are the paper's where it says (4 templates per point, 40 points
+/// per query, temperature 1e-4, Adam at 1e-4, gradient-norm clipping at 10) and this machine's
+/// otherwise (6 queries per step, 128 x 128 images of a 300 mm detector at 1020 mm).
+///
+/// ```
+/// let c = rayemb_embed::TrainConfig::default().with_steps(100).with_seed(3);
+/// assert_eq!((c.steps, c.points_per_query, c.temperature), (100, 40, 1e-4));
+/// ```
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TrainConfig {
+    /// Optimiser steps.
+    pub steps: usize,
+    /// Queries per step.
+    pub queries_per_step: usize,
+    /// Bone points per query.
+    pub points_per_query: usize,
+    /// Templates per query (T).
+    pub templates: usize,
+    /// InfoNCE temperature.
+    pub temperature: f64,
+    /// Adam learning rate.
+    pub learning_rate: f64,
+    /// Gradient-norm clipping.
+    pub grad_clip: f64,
+    /// Seed of every random choice.
+    pub seed: u64,
+    /// Image side (must equal the encoder's input size).
+    pub image_size: usize,
+    /// Detector field of view (mm) and source-to-detector distance (mm).
+    pub field_mm: f64,
+    /// Source-to-detector distance (mm).
+    pub sdd: f64,
+    /// The template grid.
+    pub grid: TemplateGrid,
+    /// Query poses and degradations.
+    pub augmentation: Augmentation,
+    /// Validate every this many steps (0: never).
+    pub validate_every: usize,
+    /// Held-out validation views.
+    pub validation_views: usize,
+    /// Write a checkpoint every this many steps (0: only at the end).
+    pub checkpoint_every: usize,
+    /// Largest gap allowed between a point's projection and the image border for it to count
+    /// as visible (px).
+    pub margin_px: f64,
+    /// Stop after this much wall time of this run (s), validating and checkpointing as at the
+    /// last step; `None`: run all `steps`.
+    pub time_budget_s: Option<f64>,
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        Self {
+            steps: 1000,
+            queries_per_step: 6,
+            points_per_query: 40,
+            templates: 4,
+            temperature: 1e-4,
+            learning_rate: 1e-4,
+            grad_clip: 10.0,
+            seed: 0,
+            image_size: 128,
+            field_mm: 300.0,
+            sdd: 1020.0,
+            grid: TemplateGrid::default(),
+            augmentation: Augmentation::default(),
+            validate_every: 100,
+            validation_views: 8,
+            checkpoint_every: 500,
+            margin_px: 2.0,
+            time_budget_s: None,
+        }
+    }
+}
+
+impl TrainConfig {
+    /// Sets the number of steps.
+    ///
+    /// ```
+    /// assert_eq!(rayemb_embed::TrainConfig::default().with_steps(5).steps, 5);
+    /// ```
+    pub fn with_steps(mut self, steps: usize) -> Self {
+        self.steps = steps;
+        self
+    }
+
+    /// Sets the seed.
+    ///
+    /// ```
+    /// assert_eq!(rayemb_embed::TrainConfig::default().with_seed(5).seed, 5);
+    /// ```
+    pub fn with_seed(mut self, seed: u64) -> Self {
+        self.seed = seed;
+        self
+    }
+
+    /// Sets the learning rate and the temperature.
+    ///
+    /// ```
+    /// let c = rayemb_embed::TrainConfig::default().with_optimiser(1e-3, 0.01);
+    /// assert_eq!((c.learning_rate, c.temperature), (1e-3, 0.01));
+    /// ```
+    pub fn with_optimiser(mut self, learning_rate: f64, temperature: f64) -> Self {
+        self.learning_rate = learning_rate;
+        self.temperature = temperature;
+        self
+    }
+
+    fn detector(&self) -> Result<Detector, EmbedError> {
+        Ok(Detector::square(self.image_size, self.field_mm, self.sdd)?)
+    }
+}
+
+/// A CT prepared for training: attenuation split into soft tissue and bone (so that bone contrast
+/// can be changed per view for the price of two renders) and bone points to use as landmarks.
+///
+/// ```
+/// use rayemb_drr::{Mask, Phantom};
+/// let p = Phantom::builder().dims([32, 32, 32]).build()?;
+/// let scene = rayemb_embed::TrainingScene::new(&p.attenuation()?, &p.bone_mask(), 500, 0)?;
+/// assert_eq!(scene.bone_points().len(), 500);
+/// # Ok::<(), Box<dyn std::error::Error>>(())
+/// ```
+#[derive(Debug, Clone)]
+pub struct TrainingScene {
+    soft: Volume<f32>,
+    bone: Volume<f32>,
+    points: Vec<Point3<f64>>,
+    isocenter: Point3<f64>,
+}
+
+impl TrainingScene {
+    /// From an attenuation volume, its bone mask (same grid) and how many bone points to draw
+    /// (CT world, voxel centres jittered within their voxel, seeded).
+    ///
+    /// See [`TrainingScene`] for an example.
+    pub fn new(attenuation: &Volume<f32>, bone: &Mask, n_points: usize, seed: u64) -> Result<Self, EmbedError> {
+        attenuation.check_same_grid(bone)?;
+        if bone.count() == 0 {
+            return Err(EmbedError::Training { reason: "the bone mask is empty".into() });
+        }
+        let points = bone.sample_points(n_points, seed)?;
+        let mut soft = attenuation.clone();
+        let mut hard = attenuation.clone();
+        for ((s, h), b) in soft.data_mut().iter_mut().zip(hard.data_mut().iter_mut()).zip(bone.data()) {
+            if *b {
+                *s = 0.0;
+            } else {
+                *h = 0.0;
+            }
+        }
+        Ok(Self { soft, bone: hard, points, isocenter: attenuation.center() })
+    }
+
+    /// The landmark candidates (CT world, mm).
+    ///
+    /// See [`TrainingScene`] for an example.
+    pub fn bone_points(&self) -> &[Point3<f64>] {
+        &self.points
+    }
+
+    /// A simulated X-ray for evaluation: a random view of the scene drawn from `augmentation`
+    /// (pose, bone contrast, blur, gamma, noise; the training distribution), rendered on
+    /// `detector` (any size: blur and noise are in pixels of that size), from `seed`.
+    ///
+    /// ```
+    /// use rayemb_drr::Phantom;
+    /// use rayemb_embed::{Augmentation, TrainingScene};
+    /// let p = Phantom::builder().dims([32, 32, 32]).build()?;
+    /// let scene = TrainingScene::new(&p.attenuation()?, &p.bone_mask(), 10, 0)?;
+    /// let det = rayemb_geom::Detector::square(48, 300.0, 1020.0)?;
+    /// let (cam, img) = scene.synthetic_view(&Augmentation::default(), &det, 3)?;
+    /// assert_eq!((img.height(), cam.detector().width()), (48, 48));
+    /// # Ok::<(), Box<dyn std::error::Error>>(())
+    /// ```
+    pub fn synthetic_view(
+        &self,
+        augmentation: &Augmentation,
+        detector: &Detector,
+        seed: u64,
+    ) -> Result<(Camera, Image), EmbedError> {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let view = random_view(&mut rng, augmentation, self.isocenter);
+        let cam = Camera::new(*detector, view.world_to_camera());
+        let m = uniform(&mut rng, augmentation.bone_multiplier) as f32;
+        let data = degrade(&self.render(&cam, m)?, &mut rng, augmentation)?;
+        Ok((cam, Image::new(detector.height(), detector.width(), data)?))
+    }
+
+    /// The DRR `soft + bone_multiplier * bone` of `camera`.
+    fn render(&self, camera: &Camera, bone_multiplier: f32) -> Result<Image, EmbedError> {
+        let s = Siddon::default();
+        let soft = s.render(&self.soft, camera)?;
+        let bone = s.render(&self.bone, camera)?;
+        let data = soft.data().iter().zip(bone.data()).map(|(a, b)| a + bone_multiplier * b).collect();
+        Ok(Image::new(soft.height(), soft.width(), data)?)
+    }
+}
+
+fn uniform(rng: &mut ChaCha8Rng, r: Range) -> f64 {
+    if r[1] > r[0] { rng.random_range(r[0]..r[1]) } else { r[0] }
+}
+
+/// A random query view around `isocenter` (CT world).
+fn random_view(rng: &mut ChaCha8Rng, a: &Augmentation, isocenter: Point3<f64>) -> CArmPose {
+    let shift = if rng.random::<f64>() < a.large_shift_fraction { a.large_shift } else { a.shift };
+    let offset = Vector3::new(
+        rng.random_range(-shift..=shift),
+        rng.random_range(-shift..=shift),
+        rng.random_range(-shift..=shift),
+    );
+    CArmPose::new(
+        uniform(rng, a.lao_rao),
+        uniform(rng, a.cra_cau),
+        uniform(rng, a.in_plane),
+        uniform(rng, a.distance),
+        isocenter + offset,
+    )
+}
+
+/// Min-max normalisation, gamma, blur, noise and inversion of a rendered DRR.
+fn degrade(img: &Image, rng: &mut ChaCha8Rng, a: &Augmentation) -> Result<Vec<f32>, EmbedError> {
+    let (h, w) = (img.height(), img.width());
+    let norm = img.normalized();
+    let sigma = uniform(rng, a.blur) as f32;
+    let mut v = if sigma > 0.05 { gaussian_blur(norm.data(), h, w, sigma) } else { norm.data().to_vec() };
+    let gamma = uniform(rng, a.gamma) as f32;
+    let noise = uniform(rng, a.noise) as f32;
+    let invert = rng.random::<f64>() < a.invert;
+    for x in &mut v {
+        let g = x.max(0.0).powf(gamma);
+        // Box-Muller noise; one draw per pixel.
+        let (u1, u2): (f32, f32) = (rng.random::<f32>().max(1e-12), rng.random::<f32>());
+        let n = (-2.0 * u1.ln()).sqrt() * (std::f32::consts::TAU * u2).cos();
+        let y = g + noise * n;
+        *x = if invert { 1.0 - y } else { y };
+    }
+    Ok(v)
+}
+
+fn gaussian_blur(v: &[f32], h: usize, w: usize, sigma: f32) -> Vec<f32> {
+    let r = (3.0 * sigma).ceil() as isize;
+    let k: Vec<f32> = (-r..=r).map(|i| (-(i * i) as f32 / (2.0 * sigma * sigma)).exp()).collect();
+    let s: f32 = k.iter().sum();
+    let k: Vec<f32> = k.iter().map(|x| x / s).collect();
+    let pass = |src: &[f32], horizontal: bool| -> Vec<f32> {
+        let mut out = vec![0f32; h * w];
+        for y in 0..h {
+            for x in 0..w {
+                let mut acc = 0.0;
+                for (t, kk) in k.iter().enumerate() {
+                    let o = t as isize - r;
+                    let (yy, xx) = if horizontal {
+                        (y as isize, (x as isize + o).clamp(0, w as isize - 1))
+                    } else {
+                        ((y as isize + o).clamp(0, h as isize - 1), x as isize)
+                    };
+                    acc += kk * src[yy as usize * w + xx as usize];
+                }
+                out[y * w + x] = acc;
+            }
+        }
+        out
+    };
+    pass(&pass(v, true), false)
+}
+
+/// One query's supervision: its image, its points' true pixels in it, and each point's pixel in
+/// each of the query's templates (or `None` where the template does not see it).
+struct Sample {
+    image: Vec<f32>,
+    scene: usize,
+    targets: Vec<(f64, f64)>,
+    templates: Vec<usize>,
+    template_uv: Vec<Vec<Option<(f64, f64)>>>,
+}
+
+/// Adam (no weight decay; the paper's optimiser) with its moments, so that training resumes
+/// exactly.
+struct Adam {
+    lr: f64,
+    beta: (f64, f64),
+    eps: f64,
+    t: usize,
+    m: Vec<Tensor>,
+    v: Vec<Tensor>,
+}
+
+impl Adam {
+    fn new(vars: &[Var], lr: f64) -> Result<Self, EmbedError> {
+        let zeros = |v: &Var| v.as_tensor().zeros_like();
+        Ok(Self {
+            lr,
+            beta: (0.9, 0.999),
+            eps: 1e-8,
+            t: 0,
+            m: vars.iter().map(zeros).collect::<candle_core::Result<_>>()?,
+            v: vars.iter().map(zeros).collect::<candle_core::Result<_>>()?,
+        })
+    }
+
+    fn step(&mut self, vars: &[Var], grads: &[Tensor]) -> Result<(), EmbedError> {
+        self.t += 1;
+        let (b1, b2) = self.beta;
+        let c1 = 1.0 - b1.powi(self.t as i32);
+        let c2 = 1.0 - b2.powi(self.t as i32);
+        for (i, (var, g)) in vars.iter().zip(grads).enumerate() {
+            // Detached: otherwise each moment would keep the previous step's moment, and through
+            // the gradients that step's whole graph, alive (a leak of one graph per step).
+            self.m[i] = ((&self.m[i] * b1)? + (g * (1.0 - b1))?)?.detach();
+            self.v[i] = ((&self.v[i] * b2)? + (g.sqr()? * (1.0 - b2))?)?.detach();
+            let mhat = (&self.m[i] / c1)?;
+            let vhat = (&self.v[i] / c2)?;
+            let update = (mhat / (vhat.sqrt()? + self.eps)?)?;
+            var.set(&(var.as_tensor() - (update * self.lr)?)?)?;
+        }
+        Ok(())
+    }
+}
+
+/// One JSON line of the metrics log.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct StepRecord {
+    /// Optimiser steps done.
+    pub step: usize,
+    /// Mean InfoNCE of this step.
+    pub loss: f64,
+    /// Median 2D error (px at the training size) of the validation views' points, when
+    /// validated at this step.
+    pub val_median_px: Option<f64>,
+    /// Fraction of validation points within 5 px.
+    pub val_within_5px: Option<f64>,
+    /// Wall time since the start of this run (s).
+    pub elapsed_s: f64,
+    /// Time spent rendering and degrading this step's images (ms).
+    pub render_ms: f64,
+    /// Time in the forward pass: encoder and loss (ms).
+    pub forward_ms: f64,
+    /// Time in the backward pass (ms).
+    pub backward_ms: f64,
+    /// Time in gradient clipping and the optimiser (ms).
+    pub optimizer_ms: f64,
+}
+
+/// Trains an encoder on one or more scenes (CTs or phantoms): each step draws its queries and
+/// templates from one scene, chosen at random.
+///
+/// ```no_run
+/// use rayemb_drr::Phantom;
+/// use rayemb_embed::{EncoderConfig, TrainConfig, Trainer, TrainingScene};
+/// let p = Phantom::builder().build()?;
+/// let scene = TrainingScene::new(&p.attenuation()?, &p.bone_mask(), 20_000, 0)?;
+/// let mut t = Trainer::new(EncoderConfig::default(), TrainConfig::default().with_steps(10), [scene])?;
+/// let log = t.run(None, |_| {})?;
+/// assert_eq!(log.len(), 10);
+/// # Ok::<(), Box<dyn std::error::Error>>(())
+/// ```
+pub struct Trainer {
+    encoder: Encoder,
+    config: TrainConfig,
+    scenes: Vec<TrainingScene>,
+    detector: Detector,
+    /// Per scene, the template grid's cameras and normalised DRRs.
+    templates: Vec<Vec<(Camera, Vec<f32>)>>,
+    validation: Vec<Sample>,
+    vars: Vec<Var>,
+    names: Vec<String>,
+    adam: Adam,
+    step: usize,
+    device: Device,
+}
+
+impl Trainer {
+    /// A trainer with a freshly initialised encoder; renders the template grid once.
+    ///
+    /// See [`Trainer`] for an example.
+    pub fn new(
+        encoder: EncoderConfig,
+        config: TrainConfig,
+        scenes: impl IntoIterator<Item = TrainingScene>,
+    ) -> Result<Self, EmbedError> {
+        if encoder.input_size != config.image_size {
+            return Err(EmbedError::Config {
+                reason: format!("encoder input {} != training image size {}", encoder.input_size, config.image_size),
+            });
+        }
+        if config.templates == 0 || config.points_per_query == 0 || config.queries_per_step == 0 {
+            return Err(EmbedError::Config { reason: "templates, points and queries per step must be > 0".into() });
+        }
+        let device = Device::Cpu;
+        let encoder = Encoder::new(encoder, config.seed, &device)?;
+        Self::with_encoder(encoder, config, scenes)
+    }
+
+    /// A trainer that continues from an existing encoder (fine-tuning), with fresh optimiser
+    /// state.
+    ///
+    /// See [`Trainer`] for an example.
+    pub fn with_encoder(
+        encoder: Encoder,
+        config: TrainConfig,
+        scenes: impl IntoIterator<Item = TrainingScene>,
+    ) -> Result<Self, EmbedError> {
+        let scenes: Vec<TrainingScene> = scenes.into_iter().collect();
+        if scenes.is_empty() {
+            return Err(EmbedError::Config { reason: "training needs at least one scene".into() });
+        }
+        let device = encoder.device();
+        let detector = config.detector()?;
+        let mut templates = Vec::with_capacity(scenes.len());
+        for scene in &scenes {
+            let mut grid = Vec::new();
+            for view in config.grid.views(scene.isocenter)? {
+                let cam = Camera::new(detector, view.world_to_camera());
+                let img = scene.render(&cam, 1.0)?.normalized();
+                grid.push((cam, img.into_data()));
+            }
+            templates.push(grid);
+        }
+        let (names, vars): (Vec<String>, Vec<Var>) =
+            encoder.params.vars.iter().map(|(n, v)| (n.clone(), v.clone())).unzip();
+        let adam = Adam::new(&vars, config.learning_rate)?;
+        let mut t = Self {
+            encoder,
+            config,
+            scenes,
+            detector,
+            templates,
+            validation: vec![],
+            vars,
+            names,
+            adam,
+            step: 0,
+            device,
+        };
+        // Held-out views from a seed no training step uses.
+        let mut rng = ChaCha8Rng::seed_from_u64(t.config.seed ^ 0x005e_ed0f_7a11_da7a);
+        t.validation = (0..t.config.validation_views)
+            .map(|i| {
+                let scene = i % t.scenes.len();
+                let templates = t.pick_templates(&mut rng, scene);
+                t.sample(&mut rng, scene, &templates)
+            })
+            .collect::<Result<_, _>>()?;
+        Ok(t)
+    }
+
+    /// The encoder being trained.
+    ///
+    /// See [`Trainer`] for an example.
+    pub fn encoder(&self) -> &Encoder {
+        &self.encoder
+    }
+
+    /// Steps done so far.
+    ///
+    /// See [`Trainer`] for an example.
+    pub fn steps_done(&self) -> usize {
+        self.step
+    }
+
+    fn visible(&self, uv: &nalgebra::Point2<f64>) -> bool {
+        let (s, m) = (self.config.image_size as f64, self.config.margin_px);
+        uv.x >= m && uv.y >= m && uv.x < s - m && uv.y < s - m
+    }
+
+    /// `templates` distinct random template views.
+    fn pick_templates(&self, rng: &mut ChaCha8Rng, scene: usize) -> Vec<usize> {
+        let mut templates = Vec::with_capacity(self.config.templates);
+        let grid = &self.templates[scene];
+        while templates.len() < self.config.templates.min(grid.len()) {
+            let t = rng.random_range(0..grid.len());
+            if !templates.contains(&t) {
+                templates.push(t);
+            }
+        }
+        templates
+    }
+
+    /// Draws one query: pose, image, visible points; `templates` are its template views.
+    fn sample(&self, rng: &mut ChaCha8Rng, scene: usize, templates: &[usize]) -> Result<Sample, EmbedError> {
+        let a = &self.config.augmentation;
+        let (data, grid) = (&self.scenes[scene], &self.templates[scene]);
+        for _attempt in 0..20 {
+            let view = random_view(rng, a, data.isocenter);
+            let cam = Camera::new(self.detector, view.world_to_camera());
+            let mut targets = Vec::new();
+            let mut points = Vec::new();
+            let pts = &data.points;
+            for _ in 0..self.config.points_per_query * 20 {
+                if targets.len() == self.config.points_per_query {
+                    break;
+                }
+                let p = pts[rng.random_range(0..pts.len())];
+                if let Some(uv) = cam.project(&p).filter(|uv| self.visible(uv)) {
+                    targets.push((uv.x, uv.y));
+                    points.push(p);
+                }
+            }
+            if targets.len() < self.config.points_per_query {
+                continue;
+            }
+            let m = uniform(rng, a.bone_multiplier) as f32;
+            let image = degrade(&data.render(&cam, m)?, rng, a)?;
+            let templates = templates.to_vec();
+            let template_uv = points
+                .iter()
+                .map(|p| {
+                    templates
+                        .iter()
+                        .map(|t| grid[*t].0.project(p).filter(|uv| self.visible(uv)).map(|uv| (uv.x, uv.y)))
+                        .collect()
+                })
+                .collect();
+            return Ok(Sample { image, scene, targets, templates, template_uv });
+        }
+        Err(EmbedError::Training { reason: "no view with enough visible bone points in 20 tries".into() })
+    }
+
+    /// The raw embeddings of a batch of images (`B x h x w x D`).
+    fn embed_batch(&self, images: &[&[f32]]) -> Result<Tensor, EmbedError> {
+        let s = self.config.image_size;
+        let flat: Vec<f32> = images.iter().flat_map(|i| i.iter().copied()).collect();
+        let x = Tensor::from_vec(flat, (images.len(), s, s), &self.device)?;
+        Ok(self.encoder.forward(&x)?)
+    }
+
+    /// The mean InfoNCE of `samples` (a differentiable scalar) and, per sample, the similarity
+    /// maps (`N x P`) for measuring localisation.
+    fn loss(&self, samples: &[Sample], with_similarity: bool) -> Result<(Tensor, Vec<Tensor>), EmbedError> {
+        let s = self.config.image_size;
+        let mut images: Vec<&[f32]> = samples.iter().map(|x| x.image.as_slice()).collect();
+        // Each distinct template is embedded once, however many queries use it.
+        let mut distinct: Vec<(usize, usize)> =
+            samples.iter().flat_map(|x| x.templates.iter().map(|t| (x.scene, *t))).collect();
+        distinct.sort_unstable();
+        distinct.dedup();
+        for (scene, t) in &distinct {
+            images.push(&self.templates[*scene][*t].1);
+        }
+        let raw = self.embed_batch(&images)?;
+        let (_, h, w, d) = raw.dims4()?;
+        let stride = (s / h) as f64;
+        let nq = samples.len();
+        let tpl = self.config.templates;
+        let mut losses = Vec::with_capacity(nq);
+        let mut sims = Vec::with_capacity(nq);
+        for (q, x) in samples.iter().enumerate() {
+            let query = Encoder::upsample_to_pixels(&raw.narrow(0, q, 1)?, s, s)?.reshape((s * s, d))?;
+            let n = x.targets.len();
+            let mut per_template = Vec::with_capacity(tpl);
+            let mut mask = vec![0f32; n * tpl];
+            for (k, t) in x.templates.iter().enumerate() {
+                let uv: Vec<(f64, f64)> = x.template_uv.iter().map(|p| p[k].unwrap_or((0.0, 0.0))).collect();
+                for (i, p) in x.template_uv.iter().enumerate() {
+                    mask[i * tpl + k] = f32::from(u8::from(p[k].is_some()));
+                }
+                let sm = bilinear_sampling_matrix(&uv, h, w, stride, &self.device)?;
+                let slot = nq
+                    + distinct
+                        .binary_search(&(x.scene, *t))
+                        .map_err(|_| EmbedError::Training { reason: "template index".into() })?;
+                let map = raw.narrow(0, slot, 1)?.reshape((h * w, d))?;
+                per_template.push(sm.matmul(&map)?); // N x D
+            }
+            let f = Tensor::stack(&per_template, 1)?; // N x T x D
+            let mask_t = Tensor::from_vec(mask.clone(), (n, tpl), &self.device)?;
+            let basis = gram_schmidt(&f, &mask_t)?;
+            let targets: Vec<u32> = x
+                .targets
+                .iter()
+                .map(|(u, v)| ((v.floor() as usize).min(s - 1) * s + (u.floor() as usize).min(s - 1)) as u32)
+                .collect();
+            let weights: Vec<f32> =
+                (0..n).map(|i| f32::from(u8::from(mask[i * tpl..(i + 1) * tpl].iter().any(|m| *m > 0.0)))).collect();
+            let per_point = subspace_info_nce(&basis, &query, &targets, self.config.temperature)?;
+            let total: f32 = weights.iter().sum();
+            let w = Tensor::from_vec(weights, n, &self.device)?;
+            losses.push((per_point * w)?.sum_all()?.affine(1.0 / f64::from(total.max(1.0)), 0.0)?);
+            if with_similarity {
+                sims.push(subspace_similarity(&basis, &query)?);
+            }
+        }
+        let total = (Tensor::stack(&losses, 0)?.sum_all()? / nq as f64)?;
+        Ok((total, sims))
+    }
+
+    /// The mean InfoNCE on the held-out validation views (fixed for a run's seed).
+    ///
+    /// See [`Trainer`] for an example.
+    pub fn validation_loss(&self) -> Result<f64, EmbedError> {
+        let mut total = 0.0;
+        for chunk in self.validation.chunks(2) {
+            total += self.loss(chunk, false)?.0.to_scalar::<f32>()? as f64 * chunk.len() as f64;
+        }
+        Ok(total / self.validation.len().max(1) as f64)
+    }
+
+    /// Median 2D error (px) and fraction within 5 px of the argmax on the validation views.
+    ///
+    /// See [`Trainer`] for an example.
+    pub fn validate(&self) -> Result<(f64, f64), EmbedError> {
+        let s = self.config.image_size;
+        let mut errors = Vec::new();
+        for chunk in self.validation.chunks(2) {
+            let (_, sims) = self.loss(chunk, true)?;
+            for (x, sim) in chunk.iter().zip(&sims) {
+                let rows = sim.to_vec2::<f32>()?;
+                for (row, (u, v)) in rows.iter().zip(&x.targets) {
+                    let best = row
+                        .iter()
+                        .enumerate()
+                        .fold((0, f32::NEG_INFINITY), |b, (i, v)| if *v > b.1 { (i, *v) } else { b })
+                        .0;
+                    let (bu, bv) = ((best % s) as f64 + 0.5, (best / s) as f64 + 0.5);
+                    errors.push(((bu - u).powi(2) + (bv - v).powi(2)).sqrt());
+                }
+            }
+        }
+        errors.sort_by(f64::total_cmp);
+        let median = errors.get(errors.len() / 2).copied().unwrap_or(f64::NAN);
+        let within = errors.iter().filter(|e| **e <= 5.0).count() as f64 / errors.len().max(1) as f64;
+        Ok((median, within))
+    }
+
+    /// One optimiser step; returns the loss and the render, forward, backward and optimiser
+    /// times (ms).
+    fn train_step(&mut self) -> Result<(f64, [f64; 4]), EmbedError> {
+        let t0 = Instant::now();
+        // Each step's randomness depends only on (seed, step): resuming gives the same run.
+        let mut rng =
+            ChaCha8Rng::seed_from_u64(self.config.seed.wrapping_mul(0x9e37_79b9_7f4a_7c15) ^ self.step as u64);
+        // One set of templates for the step's queries: each query still sees T random templates,
+        // and the encoder runs on T images instead of T per query.
+        let scene = rng.random_range(0..self.scenes.len());
+        let templates = self.pick_templates(&mut rng, scene);
+        let samples = (0..self.config.queries_per_step)
+            .map(|_| self.sample(&mut rng, scene, &templates))
+            .collect::<Result<Vec<_>, _>>()?;
+        let t1 = Instant::now();
+        let (loss, _) = self.loss(&samples, false)?;
+        let value = loss.to_scalar::<f32>()? as f64;
+        if !value.is_finite() {
+            return Err(EmbedError::Training { reason: format!("loss is {value} at step {}", self.step) });
+        }
+        let t2 = Instant::now();
+        let grads = loss.backward()?;
+        let t3 = Instant::now();
+        let mut g: Vec<Tensor> = Vec::with_capacity(self.vars.len());
+        let mut norm2 = 0.0f64;
+        for v in &self.vars {
+            let gi = match grads.get(v.as_tensor()) {
+                Some(t) => t.detach(),
+                None => v.as_tensor().zeros_like()?,
+            };
+            norm2 += gi.sqr()?.sum_all()?.to_scalar::<f32>()? as f64;
+            g.push(gi);
+        }
+        let norm = norm2.sqrt();
+        if norm > self.config.grad_clip {
+            let scale = self.config.grad_clip / norm;
+            g = g.into_iter().map(|t| t * scale).collect::<candle_core::Result<_>>()?;
+        }
+        self.adam.step(&self.vars, &g)?;
+        self.step += 1;
+        let t4 = Instant::now();
+        let ms = |a: Instant, b: Instant| (b - a).as_secs_f64() * 1e3;
+        Ok((value, [ms(t0, t1), ms(t1, t2), ms(t2, t3), ms(t3, t4)]))
+    }
+
+    /// Runs until `config.steps` steps are done, validating and checkpointing as configured
+    /// (checkpoints to `checkpoint` when given), calling `on_step` with every record.
+    ///
+    /// See [`Trainer`] for an example.
+    pub fn run(
+        &mut self,
+        checkpoint: Option<&Path>,
+        mut on_step: impl FnMut(&StepRecord),
+    ) -> Result<Vec<StepRecord>, EmbedError> {
+        let start = Instant::now();
+        let mut log = Vec::new();
+        while self.step < self.config.steps {
+            let (loss, [render_ms, forward_ms, backward_ms, optimizer_ms]) = self.train_step()?;
+            let mut rec = StepRecord {
+                step: self.step,
+                loss,
+                val_median_px: None,
+                val_within_5px: None,
+                elapsed_s: start.elapsed().as_secs_f64(),
+                render_ms,
+                forward_ms,
+                backward_ms,
+                optimizer_ms,
+            };
+            let last = self.step == self.config.steps
+                || self.config.time_budget_s.is_some_and(|b| start.elapsed().as_secs_f64() >= b);
+            let ve = self.config.validate_every;
+            if (ve > 0 && self.step.is_multiple_of(ve)) || last {
+                let (m, w) = self.validate()?;
+                rec.val_median_px = Some(m);
+                rec.val_within_5px = Some(w);
+            }
+            let ce = self.config.checkpoint_every;
+            if let Some(path) = checkpoint
+                && ((ce > 0 && self.step.is_multiple_of(ce)) || last)
+            {
+                self.save_checkpoint(path)?;
+            }
+            on_step(&rec);
+            log.push(rec);
+            if last {
+                break;
+            }
+        }
+        Ok(log)
+    }
+
+    /// The trained weights, with a record of the training.
+    ///
+    /// See [`Trainer`] for an example.
+    pub fn weights(&self, data: &str) -> Weights {
+        Weights {
+            encoder: self.encoder.clone(),
+            preprocess: Preprocess::default(),
+            training: serde_json::json!({
+                "data": data,
+                "steps": self.step,
+                "config": self.config,
+            }),
+        }
+    }
+
+    /// Writes a checkpoint: the weights plus the optimiser state and the step, so that
+    /// [`resume`](Self::resume) continues the same run.
+    ///
+    /// See [`Trainer`] for an example.
+    pub fn save_checkpoint(&self, path: &Path) -> Result<(), EmbedError> {
+        let mut w = self.weights("checkpoint");
+        if let serde_json::Value::Object(ref mut t) = w.training {
+            t.insert("optimizer".into(), serde_json::json!({"step": self.step, "adam_t": self.adam.t}));
+        }
+        let mut extra = Vec::with_capacity(2 * self.names.len());
+        for (n, (m, v)) in self.names.iter().zip(self.adam.m.iter().zip(&self.adam.v)) {
+            extra.push((format!("{EXTRA_PREFIX}m.{n}"), m.clone()));
+            extra.push((format!("{EXTRA_PREFIX}v.{n}"), v.clone()));
+        }
+        w.save_with(path, &extra)
+    }
+
+    /// Continues a run from a checkpoint written by [`save_checkpoint`](Self::save_checkpoint).
+    ///
+    /// See [`Trainer`] for an example.
+    pub fn resume(
+        path: &Path,
+        config: TrainConfig,
+        scenes: impl IntoIterator<Item = TrainingScene>,
+    ) -> Result<Self, EmbedError> {
+        let (w, extra) = Weights::load_with_extra(path, &Device::Cpu)?;
+        let bad = |r: String| EmbedError::Weights { path: PathBuf::from(path), reason: r };
+        let opt =
+            w.training.get("optimizer").cloned().ok_or_else(|| bad("not a checkpoint: no optimizer state".into()))?;
+        let mut t = Self::with_encoder(w.encoder, config, scenes)?;
+        t.step = opt.get("step").and_then(|v| v.as_u64()).ok_or_else(|| bad("checkpoint has no step".into()))? as usize;
+        t.adam.t =
+            opt.get("adam_t").and_then(|v| v.as_u64()).ok_or_else(|| bad("checkpoint has no adam_t".into()))? as usize;
+        for (i, name) in t.names.iter().enumerate() {
+            for (which, store) in [("m", &mut t.adam.m), ("v", &mut t.adam.v)] {
+                let key = format!("{EXTRA_PREFIX}{which}.{name}");
+                let m = extra.get(&key).ok_or_else(|| bad(format!("missing {key}")))?;
+                if m.dims() != t.vars[i].as_tensor().dims() {
+                    return Err(bad(format!("{key} has shape {:?}", m.dims())));
+                }
+                store[i] = m.clone();
+            }
+        }
+        Ok(t)
+    }
+}

@@ -1,0 +1,81 @@
+use rayemb_drr::DrrError;
+use rayemb_geom::GeomError;
+use thiserror::Error;
+
+/// Everything that can be wrong with the volumes, images, poses and settings given to the
+/// refiner.
+///
+/// ```
+/// use rayemb_refine::{global_ncc, RefineError};
+/// let err = global_ncc(&[1.0, 2.0], &[1.0], None).unwrap_err();
+/// assert!(matches!(err, RefineError::SizeMismatch { .. }));
+/// ```
+#[derive(Debug, Error)]
+#[non_exhaustive]
+pub enum RefineError {
+    /// An image or volume with no pixels.
+    #[error("{what} is empty")]
+    Empty {
+        /// Which input.
+        what: &'static str,
+    },
+    /// Two inputs whose sizes must agree do not.
+    #[error("{what}: expected {expected} values, got {got}")]
+    SizeMismatch {
+        /// Which input.
+        what: &'static str,
+        /// The size it must have.
+        expected: usize,
+        /// The size given.
+        got: usize,
+    },
+    /// NaN or infinite values where finite ones are required.
+    #[error("{what} contains a non-finite value at index {index}")]
+    NonFinite {
+        /// Which input.
+        what: &'static str,
+        /// The first offending index.
+        index: usize,
+    },
+    /// An image with (numerically) no contrast, whose normalised cross-correlation is undefined.
+    #[error("{what} is constant (standard deviation {std:.3e}); NCC is undefined")]
+    Constant {
+        /// Which input.
+        what: &'static str,
+        /// Its standard deviation.
+        std: f64,
+    },
+    /// An invalid setting.
+    #[error("invalid {what}: {reason}")]
+    InvalidParameter {
+        /// Which setting.
+        what: &'static str,
+        /// What is wrong with it.
+        reason: String,
+    },
+    /// A DRR or volume error.
+    #[error(transparent)]
+    Drr(#[from] DrrError),
+    /// A geometry error (detector, pose).
+    #[error(transparent)]
+    Geom(#[from] GeomError),
+}
+
+/// The index of the first non-finite value, as an error naming `what`.
+pub(crate) fn check_finite(what: &'static str, values: &[f32]) -> Result<(), RefineError> {
+    match values.iter().position(|v| !v.is_finite()) {
+        Some(index) => Err(RefineError::NonFinite { what, index }),
+        None => Ok(()),
+    }
+}
+
+/// Refuses an empty slice or one of the wrong length.
+pub(crate) fn check_len(what: &'static str, values: &[f32], expected: usize) -> Result<(), RefineError> {
+    if values.is_empty() {
+        return Err(RefineError::Empty { what });
+    }
+    if values.len() != expected {
+        return Err(RefineError::SizeMismatch { what, expected, got: values.len() });
+    }
+    Ok(())
+}

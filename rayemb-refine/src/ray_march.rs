@@ -1,0 +1,498 @@
+//! Differentiable trilinear ray marching: DRR pixels and their exact derivatives with respect to
+//! a 6-DoF perturbation of the pose, in one pass over the volume.
+//!
+//! A pixel's value is `I = step * sum_k mu(p_k)`, with `p_k` at the fixed distances
+//! `t_k = (k + 1/2) * step` (mm) from the X-ray source along the unit ray through the pixel's
+//! centre, and `mu` the trilinear interpolant of the voxels padded with one layer of zeros (so
+//! it falls continuously to 0 outside the volume; samples where it is 0 are skipped). Because
+//! the `t_k` do not depend on the pose, `dI/dpose = step * sum_k grad mu(p_k) . dp_k/dpose` is
+//! the exact derivative of this sum wherever the interpolant is differentiable (everywhere but
+//! on voxel-centre planes, a set of measure zero).
+//!
+//! The perturbation is about a pivot `c` (camera frame, mm; the refiner uses the CT's centre at
+//! the starting pose) with camera-frame axes: `delta = (v, w)` in se(3) (translation first, as
+//! [`rayemb_geom::RigidTransform::exp`]) moves a camera-frame point `x` to
+//! `c + exp(delta)(x - c)`, see [`perturb`]. Rotations therefore turn the anatomy about its own
+//! centre rather than about the source, which keeps rotation and translation nearly decoupled.
+
+use nalgebra::{Matrix3, Matrix4, Point3, Vector3, Vector6};
+use rayemb_drr::{Image, Volume};
+use rayemb_geom::{Camera, Pose, RigidTransform};
+use rayon::prelude::*;
+
+use crate::error::RefineError;
+
+/// A volume prepared for [`RayMarcher`]: cropped to the bounding box of its non-zero voxels
+/// (which changes no line integral: the interpolant is zero outside them either way) and padded
+/// with one layer of zeros on every side, so that interpolation needs no bounds checks.
+///
+/// ```
+/// use rayemb_drr::Phantom;
+/// use rayemb_refine::MarchVolume;
+/// let mu = Phantom::builder().dims([32, 32, 32]).build()?.attenuation()?;
+/// let prepared = MarchVolume::new(&mu)?;
+/// assert_eq!(prepared.dims(), [32, 32, 32]);
+/// assert!(prepared.cropped_dims().iter().all(|d| *d <= 32));
+/// # Ok::<(), Box<dyn std::error::Error>>(())
+/// ```
+#[derive(Debug, Clone)]
+pub struct MarchVolume {
+    dims: [usize; 3],
+    cropped: [usize; 3],
+    padded: [usize; 3],
+    data: Vec<f32>,
+    /// CT world -> padded voxel coordinates (the first non-zero voxel's centre at 1).
+    world_to_padded: Matrix4<f64>,
+    /// The original volume's box test needs its own map.
+    world_to_voxel: Matrix4<f64>,
+}
+
+impl MarchVolume {
+    /// Crops and pads `volume` (any values; non-finite ones are refused).
+    ///
+    /// ```
+    /// use rayemb_drr::{Volume, nalgebra::Matrix4};
+    /// let mut v = Volume::filled([2, 2, 2], 1.0f32, Matrix4::identity())?;
+    /// v.data_mut()[3] = f32::NAN;
+    /// assert!(rayemb_refine::MarchVolume::new(&v).is_err());
+    /// # Ok::<(), Box<dyn std::error::Error>>(())
+    /// ```
+    pub fn new(volume: &Volume<f32>) -> Result<Self, RefineError> {
+        volume.check_finite()?;
+        let dims = volume.dims();
+        let src = volume.data();
+        let (mut lo, mut hi) = ([usize::MAX; 3], [0usize; 3]);
+        for k in 0..dims[2] {
+            for j in 0..dims[1] {
+                let row = &src[dims[0] * (j + dims[1] * k)..][..dims[0]];
+                if let (Some(first), Some(last)) =
+                    (row.iter().position(|v| *v != 0.0), row.iter().rposition(|v| *v != 0.0))
+                {
+                    for (a, i) in [(0, first), (1, j), (2, k)] {
+                        lo[a] = lo[a].min(i);
+                    }
+                    for (a, i) in [(0, last), (1, j), (2, k)] {
+                        hi[a] = hi[a].max(i);
+                    }
+                }
+            }
+        }
+        if lo[0] == usize::MAX {
+            // All zero: one zero voxel renders the same (empty) images.
+            (lo, hi) = ([0; 3], [0; 3]);
+        }
+        let cropped = [hi[0] + 1 - lo[0], hi[1] + 1 - lo[1], hi[2] + 1 - lo[2]];
+        let padded = [cropped[0] + 2, cropped[1] + 2, cropped[2] + 2];
+        let mut data = vec![0f32; padded[0] * padded[1] * padded[2]];
+        for k in 0..cropped[2] {
+            for j in 0..cropped[1] {
+                let from = lo[0] + dims[0] * (j + lo[1] + dims[1] * (k + lo[2]));
+                let to = 1 + padded[0] * (j + 1 + padded[1] * (k + 1));
+                data[to..to + cropped[0]].copy_from_slice(&src[from..from + cropped[0]]);
+            }
+        }
+        let shift = Matrix4::new_translation(&Vector3::new(1.0 - lo[0] as f64, 1.0 - lo[1] as f64, 1.0 - lo[2] as f64));
+        Ok(Self {
+            dims,
+            cropped,
+            padded,
+            data,
+            world_to_padded: shift * volume.world_to_voxel(),
+            world_to_voxel: *volume.world_to_voxel(),
+        })
+    }
+
+    /// The dimensions of the volume it was made from.
+    ///
+    /// ```
+    /// # use rayemb_drr::{Volume, nalgebra::Matrix4};
+    /// let v = Volume::filled([3, 4, 5], 1.0f32, Matrix4::identity())?;
+    /// assert_eq!(rayemb_refine::MarchVolume::new(&v)?.dims(), [3, 4, 5]);
+    /// # Ok::<(), Box<dyn std::error::Error>>(())
+    /// ```
+    pub fn dims(&self) -> [usize; 3] {
+        self.dims
+    }
+
+    /// The dimensions after cropping to the non-zero voxels.
+    ///
+    /// ```
+    /// # use rayemb_drr::{Volume, nalgebra::Matrix4};
+    /// let mut v = Volume::filled([6, 4, 5], 0.0f32, Matrix4::identity())?;
+    /// v.data_mut()[1] = 2.0; // voxel (1, 0, 0)
+    /// assert_eq!(rayemb_refine::MarchVolume::new(&v)?.cropped_dims(), [1, 1, 1]);
+    /// # Ok::<(), Box<dyn std::error::Error>>(())
+    /// ```
+    pub fn cropped_dims(&self) -> [usize; 3] {
+        self.cropped
+    }
+
+    /// Whether a CT-world point lies in the original volume's box (voxel faces at -0.5, n - 0.5).
+    fn contains_world(&self, p: &Point3<f64>) -> bool {
+        let v = self.world_to_voxel.transform_point(p);
+        (0..3).all(|a| v[a] >= -0.5 && v[a] <= self.dims[a] as f64 - 0.5)
+    }
+}
+
+/// The pose moved by the perturbation `delta = (v, w)` about `pivot` (camera frame, mm):
+/// a CT-world point `X` lands at `c + exp(delta)(pose(X) - c)`.
+///
+/// ```
+/// use rayemb_geom::{nalgebra::{Point3, Vector6}, Pose};
+/// use rayemb_refine::perturb;
+/// let c = Point3::new(0.0, 0.0, 800.0);
+/// let p = perturb(&Pose::identity(), &c, &Vector6::new(0.0, 0.0, 0.0, 0.0, 0.3, 0.0));
+/// assert!((p.apply(&c) - c).norm() < 1e-12); // rotations keep the pivot fixed
+/// ```
+pub fn perturb(pose: &Pose, pivot: &Point3<f64>, delta: &Vector6<f64>) -> Pose {
+    let to = RigidTransform::new(Default::default(), -pivot.coords);
+    let back = RigidTransform::new(Default::default(), pivot.coords);
+    pose.then(&to).then(&RigidTransform::exp(delta)).then(&back)
+}
+
+/// Trilinear ray marching with a fixed step, with the pose Jacobian of every pixel.
+///
+/// ```
+/// use rayemb_drr::Phantom;
+/// use rayemb_geom::{CArmPose, Camera, Detector};
+/// use rayemb_refine::{MarchVolume, RayMarcher};
+/// let mu = Phantom::builder().dims([32, 32, 32]).build()?.attenuation()?;
+/// let vol = MarchVolume::new(&mu)?;
+/// let cam = Camera::new(Detector::square(16, 300.0, 1020.0)?, CArmPose::ap(850.0, mu.center()).world_to_camera());
+/// let drr = RayMarcher::default().render(&vol, &cam)?;
+/// assert!(drr.get(8, 8) > 0.0 && drr.max() > drr.min());
+/// # Ok::<(), Box<dyn std::error::Error>>(())
+/// ```
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct RayMarcher {
+    step_mm: f64,
+}
+
+impl Default for RayMarcher {
+    /// 1 mm steps.
+    fn default() -> Self {
+        Self { step_mm: 1.0 }
+    }
+}
+
+impl RayMarcher {
+    /// Sets the step along the ray (mm, finite and > 0).
+    ///
+    /// ```
+    /// assert!(rayemb_refine::RayMarcher::default().with_step_mm(-1.0).is_err());
+    /// ```
+    pub fn with_step_mm(mut self, step_mm: f64) -> Result<Self, RefineError> {
+        if !step_mm.is_finite() || step_mm <= 0.0 {
+            return Err(RefineError::InvalidParameter { what: "ray step", reason: format!("{step_mm} mm") });
+        }
+        self.step_mm = step_mm;
+        Ok(self)
+    }
+
+    /// The step (mm).
+    ///
+    /// ```
+    /// assert_eq!(rayemb_refine::RayMarcher::default().step_mm(), 1.0);
+    /// ```
+    pub fn step_mm(&self) -> f64 {
+        self.step_mm
+    }
+
+    /// The whole detector's DRR (no Jacobian).
+    ///
+    /// ```
+    /// # use rayemb_drr::Phantom;
+    /// # use rayemb_geom::{CArmPose, Camera, Detector};
+    /// # use rayemb_refine::{MarchVolume, RayMarcher};
+    /// # let mu = Phantom::builder().dims([32, 32, 32]).build()?.attenuation()?;
+    /// # let vol = MarchVolume::new(&mu)?;
+    /// let cam = Camera::new(Detector::square(8, 300.0, 1020.0)?, CArmPose::ap(850.0, mu.center()).world_to_camera());
+    /// assert_eq!(RayMarcher::default().render(&vol, &cam)?.data().len(), 64);
+    /// # Ok::<(), Box<dyn std::error::Error>>(())
+    /// ```
+    pub fn render(&self, volume: &MarchVolume, camera: &Camera) -> Result<Image, RefineError> {
+        let d = camera.detector();
+        let mut values = vec![0f32; d.num_pixels()];
+        self.render_into(volume, camera, &Point3::origin(), None, &mut values, None)?;
+        Ok(Image::new(d.height(), d.width(), values)?)
+    }
+
+    /// Renders the pixels `pixels` (flat `row * width + col`; `None`: all, row-major) into
+    /// `values`, and with `jacobian` each pixel's derivative with respect to the perturbation
+    /// about `pivot` (camera frame, mm) of [`perturb`]: `[dI/dv_x, dI/dv_y, dI/dv_z, dI/dw_x,
+    /// dI/dw_y, dI/dw_z]` (per mm and per radian). Parallel over chunks of rays; allocates
+    /// nothing.
+    ///
+    /// ```
+    /// # use rayemb_drr::Phantom;
+    /// # use rayemb_geom::{CArmPose, Camera, Detector};
+    /// # use rayemb_refine::{MarchVolume, RayMarcher, RefineError};
+    /// # let mu = Phantom::builder().dims([32, 32, 32]).build()?.attenuation()?;
+    /// # let vol = MarchVolume::new(&mu)?;
+    /// let cam = Camera::new(Detector::square(8, 300.0, 1020.0)?, CArmPose::ap(850.0, mu.center()).world_to_camera());
+    /// let pivot = cam.world_to_camera().apply(&mu.center());
+    /// let (mut v, mut j) = (vec![0f32; 2], vec![[0f32; 6]; 2]);
+    /// RayMarcher::default().render_into(&vol, &cam, &pivot, Some(&[27, 36]), &mut v, Some(&mut j))?;
+    /// // The centre pixels see the phantom; moving it along the beam (z) barely changes them.
+    /// assert!(v[0] > 0.0 && j[0][2].abs() < j[0][0].abs().max(j[0][1].abs()) + 1e-3);
+    /// let err = RayMarcher::default().render_into(&vol, &cam, &pivot, Some(&[64]), &mut v[..1], None);
+    /// assert!(matches!(err, Err(RefineError::InvalidParameter { .. })));
+    /// # Ok::<(), Box<dyn std::error::Error>>(())
+    /// ```
+    pub fn render_into(
+        &self,
+        volume: &MarchVolume,
+        camera: &Camera,
+        pivot: &Point3<f64>,
+        pixels: Option<&[usize]>,
+        values: &mut [f32],
+        jacobian: Option<&mut [[f32; 6]]>,
+    ) -> Result<(), RefineError> {
+        let det = camera.detector();
+        let count = pixels.map_or(det.num_pixels(), <[usize]>::len);
+        if values.len() != count {
+            return Err(RefineError::SizeMismatch { what: "DRR buffer", expected: count, got: values.len() });
+        }
+        if let Some(j) = &jacobian
+            && j.len() != count
+        {
+            return Err(RefineError::SizeMismatch { what: "Jacobian buffer", expected: count, got: j.len() });
+        }
+        if let Some(&p) = pixels.and_then(|p| p.iter().find(|p| **p >= det.num_pixels())) {
+            return Err(RefineError::InvalidParameter {
+                what: "pixel index",
+                reason: format!("{p} is outside the {} x {} detector", det.height(), det.width()),
+            });
+        }
+        if pivot.iter().any(|v| !v.is_finite()) {
+            return Err(RefineError::InvalidParameter { what: "pivot", reason: format!("{pivot:?}") });
+        }
+        let source = camera.source();
+        if volume.contains_world(&source) {
+            return Err(
+                rayemb_drr::DrrError::SourceInsideVolume { source_world: [source.x, source.y, source.z] }.into()
+            );
+        }
+        let kernel = Kernel::new(self.step_mm, volume, camera, pivot);
+        const CHUNK: usize = 64;
+        let width = det.width();
+        let index = |i: usize| pixels.map_or(i, |p| p[i]);
+        match jacobian {
+            Some(jac) => {
+                values.par_chunks_mut(CHUNK).zip(jac.par_chunks_mut(CHUNK)).enumerate().for_each(|(ci, (v, j))| {
+                    for (o, (v, j)) in v.iter_mut().zip(j).enumerate() {
+                        let p = index(ci * CHUNK + o);
+                        (*v, *j) = kernel.ray::<true>(camera, p / width, p % width);
+                    }
+                })
+            }
+            None => values.par_chunks_mut(CHUNK).enumerate().for_each(|(ci, v)| {
+                for (o, v) in v.iter_mut().enumerate() {
+                    let p = index(ci * CHUNK + o);
+                    *v = kernel.ray::<false>(camera, p / width, p % width).0;
+                }
+            }),
+        }
+        Ok(())
+    }
+}
+
+/// Everything a ray needs, computed once per render.
+struct Kernel<'a> {
+    step: f64,
+    data: &'a [f32],
+    padded: [usize; 3],
+    /// Camera-frame vectors to padded-voxel vectors.
+    m: Matrix3<f64>,
+    /// The source (camera origin) in padded voxel coordinates.
+    origin: Vector3<f64>,
+    pivot: Vector3<f64>,
+}
+
+impl<'a> Kernel<'a> {
+    fn new(step: f64, volume: &'a MarchVolume, camera: &Camera, pivot: &Point3<f64>) -> Self {
+        let c2v = volume.world_to_padded * camera.camera_to_world().to_matrix4();
+        let m: Matrix3<f64> = c2v.fixed_view::<3, 3>(0, 0).into_owned();
+        let origin = c2v.fixed_view::<3, 1>(0, 3).into_owned();
+        Self { step, data: &volume.data, padded: volume.padded, m, origin, pivot: pivot.coords }
+    }
+
+    /// The pixel's value and (when `JAC`) its Jacobian.
+    #[inline(always)]
+    fn ray<const JAC: bool>(&self, camera: &Camera, row: usize, col: usize) -> (f32, [f32; 6]) {
+        let q = camera.detector_point_camera(col as f64 + 0.5, row as f64 + 0.5).coords;
+        let dir = q / q.norm();
+        let w = self.m * dir;
+        // Where the interpolant can be non-zero: the padded box (0, n + 1) per axis.
+        let (mut t0, mut t1) = (0.0f64, f64::INFINITY);
+        for a in 0..3 {
+            let hi = (self.padded[a] - 1) as f64;
+            if w[a].abs() > 1e-12 {
+                let (ta, tb) = ((0.0 - self.origin[a]) / w[a], (hi - self.origin[a]) / w[a]);
+                t0 = t0.max(ta.min(tb));
+                t1 = t1.min(ta.max(tb));
+            } else if self.origin[a] <= 0.0 || self.origin[a] >= hi {
+                return (0.0, [0.0; 6]);
+            }
+        }
+        // Also catches NaN bounds.
+        if t0.partial_cmp(&t1) != Some(std::cmp::Ordering::Less) {
+            return (0.0, [0.0; 6]);
+        }
+        let step = self.step;
+        let k0 = (t0 / step - 0.5).ceil().max(0.0);
+        let k1 = (t1 / step - 0.5).floor();
+        if k1 < k0 {
+            return (0.0, [0.0; 6]);
+        }
+        let t_ref = (k0 + 0.5) * step;
+        let mut p = self.origin + w * t_ref;
+        let dp = w * step;
+        let (nx, nxy) = (self.padded[0], self.padded[0] * self.padded[1]);
+        let max = [self.padded[0] - 2, self.padded[1] - 2, self.padded[2] - 2];
+        let data = self.data;
+        let mut sum = 0.0f64;
+        let mut g = [0.0f64; 3];
+        let mut gt = [0.0f64; 3];
+        let mut tau = 0.0f64;
+        for _ in 0..=(k1 - k0) as usize {
+            // p > 0 inside the clip, so truncation is the floor; the clamp only guards rounding.
+            let ix = (p.x as usize).min(max[0]);
+            let iy = (p.y as usize).min(max[1]);
+            let iz = (p.z as usize).min(max[2]);
+            let (fx, fy, fz) = ((p.x - ix as f64) as f32, (p.y - iy as f64) as f32, (p.z - iz as f64) as f32);
+            let b = ix + nx * iy + nxy * iz;
+            let (c000, c100) = (data[b], data[b + 1]);
+            let (c010, c110) = (data[b + nx], data[b + nx + 1]);
+            let (c001, c101) = (data[b + nxy], data[b + nxy + 1]);
+            let (c011, c111) = (data[b + nxy + nx], data[b + nxy + nx + 1]);
+            let lerp = |a: f32, b: f32, t: f32| a + (b - a) * t;
+            let c00 = lerp(c000, c100, fx);
+            let c10 = lerp(c010, c110, fx);
+            let c01 = lerp(c001, c101, fx);
+            let c11 = lerp(c011, c111, fx);
+            let c0 = lerp(c00, c10, fy);
+            let c1 = lerp(c01, c11, fy);
+            sum += lerp(c0, c1, fz) as f64;
+            if JAC {
+                let dx = lerp(lerp(c100 - c000, c110 - c010, fy), lerp(c101 - c001, c111 - c011, fy), fz) as f64;
+                let dy = lerp(c10 - c00, c11 - c01, fz) as f64;
+                let dz = (c1 - c0) as f64;
+                g[0] += dx;
+                g[1] += dy;
+                g[2] += dz;
+                gt[0] += tau * dx;
+                gt[1] += tau * dy;
+                gt[2] += tau * dz;
+                tau += step;
+            }
+            p += dp;
+        }
+        let value = (sum * step) as f32;
+        if !JAC {
+            return (value, [0.0; 6]);
+        }
+        // Camera-frame gradients of mu, summed: H = M^T sum g, Ht = M^T sum (t - t_ref) g.
+        let h = self.m.tr_mul(&Vector3::from(g)) * step;
+        let ht = self.m.tr_mul(&Vector3::from(gt)) * step;
+        // dI/dv = -H; dI/dw = sum h_k x (t_k dir - c) = Ht x dir + H x (t_ref dir - c).
+        let rot = ht.cross(&dir) + h.cross(&(dir * t_ref - self.pivot));
+        (value, [-h.x as f32, -h.y as f32, -h.z as f32, rot.x as f32, rot.y as f32, rot.z as f32])
+    }
+}
+
+/// `sum_i weights_i * jacobian_i`: the gradient of a pixel-wise loss with respect to the pose
+/// perturbation, from its gradient `weights` with respect to the pixels.
+///
+/// ```
+/// let j = [[1.0f32, 0.0, 0.0, 0.0, 0.0, 2.0], [0.0, 1.0, 0.0, 0.0, 0.0, 1.0]];
+/// let g = rayemb_refine::pose_gradient(&[0.5, -1.0], &j)?;
+/// assert_eq!(g.as_slice(), &[0.5, -1.0, 0.0, 0.0, 0.0, 0.0]);
+/// # Ok::<(), rayemb_refine::RefineError>(())
+/// ```
+pub fn pose_gradient(weights: &[f64], jacobian: &[[f32; 6]]) -> Result<Vector6<f64>, RefineError> {
+    if weights.len() != jacobian.len() {
+        return Err(RefineError::SizeMismatch { what: "pixel gradient", expected: jacobian.len(), got: weights.len() });
+    }
+    let g = weights
+        .par_chunks(1024)
+        .zip(jacobian.par_chunks(1024))
+        .map(|(w, j)| {
+            let mut acc = [0.0f64; 6];
+            for (w, j) in w.iter().zip(j) {
+                for a in 0..6 {
+                    acc[a] += w * j[a] as f64;
+                }
+            }
+            acc
+        })
+        .reduce(|| [0.0; 6], |a, b| std::array::from_fn(|i| a[i] + b[i]));
+    Ok(Vector6::from_column_slice(&g))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rayemb_drr::{Phantom, Renderer, Trilinear};
+    use rayemb_geom::{CArmPose, Detector};
+
+    fn setup() -> (MarchVolume, Camera, Point3<f64>, Volume<f32>) {
+        let mu = Phantom::builder().seed(2).dims([40, 40, 40]).build().unwrap().attenuation().unwrap();
+        let vol = MarchVolume::new(&mu).unwrap();
+        let view = CArmPose::new(0.3, -0.2, 0.1, 850.0, mu.center() + Vector3::new(5.0, -3.0, 2.0));
+        let cam = Camera::new(Detector::square(24, 300.0, 1020.0).unwrap(), view.world_to_camera());
+        let pivot = cam.world_to_camera().apply(&mu.center());
+        (vol, cam, pivot, mu)
+    }
+
+    #[test]
+    fn agrees_with_the_drr_crates_trilinear_renderer() {
+        // Same interpolant inside the box; rayemb-drr clamps to the faces where we fall to zero,
+        // and the phantom is air at its border, so the images agree up to the quadrature.
+        let (vol, cam, _, mu) = setup();
+        let ours = RayMarcher::default().with_step_mm(0.25).unwrap().render(&vol, &cam).unwrap();
+        let theirs = Trilinear::default().with_step_mm(0.25).unwrap().render(&mu, &cam).unwrap();
+        let peak = theirs.max();
+        for (a, b) in ours.data().iter().zip(theirs.data()) {
+            assert!((a - b).abs() < 0.01 * peak, "{a} vs {b}");
+        }
+    }
+
+    #[test]
+    fn jacobian_matches_central_differences_per_pixel() {
+        let (vol, cam, pivot, _) = setup();
+        let rm = RayMarcher::default().with_step_mm(0.7).unwrap();
+        let pixels: Vec<usize> = (0..24 * 24).step_by(13).collect();
+        let mut v = vec![0f32; pixels.len()];
+        let mut j = vec![[0f32; 6]; pixels.len()];
+        rm.render_into(&vol, &cam, &pivot, Some(&pixels), &mut v, Some(&mut j)).unwrap();
+        let (hs, hr) = (0.02, 2e-5); // mm, rad
+        let mut checked = 0;
+        for axis in 0..6 {
+            let h = if axis < 3 { hs } else { hr };
+            let mut d = Vector6::zeros();
+            d[axis] = h;
+            let render = |delta: &Vector6<f64>| {
+                let c = cam.with_pose(perturb(cam.world_to_camera(), &pivot, delta));
+                let mut out = vec![0f32; pixels.len()];
+                // f64 accuracy matters here: compare sums of f32 samples at a small step.
+                rm.render_into(&vol, &c, &pivot, Some(&pixels), &mut out, None).unwrap();
+                out
+            };
+            let (plus, minus) = (render(&d), render(&-d));
+            let scale = j.iter().map(|r| r[axis].abs()).fold(0f32, f32::max) as f64;
+            for i in 0..pixels.len() {
+                let fd = (plus[i] as f64 - minus[i] as f64) / (2.0 * h);
+                // Rays crossing voxel-centre planes make the function only piecewise smooth.
+                assert!(
+                    (fd - j[i][axis] as f64).abs() < 0.03 * scale + 1e-3,
+                    "axis {axis} pixel {}: fd {fd} vs {}",
+                    pixels[i],
+                    j[i][axis]
+                );
+                checked += 1;
+            }
+        }
+        assert!(checked > 200);
+    }
+}

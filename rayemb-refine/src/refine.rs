@@ -1,0 +1,683 @@
+//! The refiner: Adam on the se(3) log parameters of a pose perturbation, maximising the image
+//! similarity between DRRs and the X-ray, over a coarse-to-fine schedule of resolutions.
+
+use nalgebra::{Point3, Vector6};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rayemb_drr::{Image, Volume};
+use rayemb_geom::{Camera, Detector, Pose, RigidTransform};
+
+use crate::adam::{Adam, StepLr};
+use crate::error::{RefineError, check_finite};
+use crate::ncc::{Similarity, SimilarityWorkspace, global_ncc, std_of};
+use crate::ray_march::{MarchVolume, RayMarcher, perturb, pose_gradient};
+
+/// One resolution of the coarse-to-fine schedule.
+///
+/// ```
+/// use rayemb_refine::Level;
+/// let l = Level::new(2, [2, 2, 1], 1.5, 40)?;
+/// assert_eq!((l.image_binning, l.iterations), (2, 40));
+/// assert!(Level::new(0, [1, 1, 1], 1.0, 10).is_err());
+/// # Ok::<(), rayemb_refine::RefineError>(())
+/// ```
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct Level {
+    /// The X-ray is averaged over `b x b` pixel blocks and the DRR rendered on the matching
+    /// coarser detector (1: the X-ray's own resolution).
+    pub image_binning: usize,
+    /// The volume is block-averaged by these factors per axis ([`Volume::downsample`]).
+    pub volume_downsample: [usize; 3],
+    /// Ray-marching step (mm).
+    pub step_mm: f64,
+    /// At most this many iterations (early stopping may end the level sooner).
+    pub iterations: usize,
+}
+
+impl Level {
+    /// A level; binning and factors >= 1, a finite step > 0.
+    ///
+    /// ```
+    /// assert!(rayemb_refine::Level::new(1, [1, 0, 1], 1.0, 5).is_err());
+    /// ```
+    pub fn new(
+        image_binning: usize,
+        volume_downsample: [usize; 3],
+        step_mm: f64,
+        iterations: usize,
+    ) -> Result<Self, RefineError> {
+        let l = Self { image_binning, volume_downsample, step_mm, iterations };
+        l.validate()?;
+        Ok(l)
+    }
+
+    fn validate(&self) -> Result<(), RefineError> {
+        if self.image_binning == 0 || self.volume_downsample.contains(&0) {
+            return Err(RefineError::InvalidParameter {
+                what: "level",
+                reason: format!("{self:?}: factors must be >= 1"),
+            });
+        }
+        RayMarcher::default().with_step_mm(self.step_mm)?;
+        Ok(())
+    }
+}
+
+/// When a level stops early: after `patience` iterations without the best score improving by
+/// more than `min_improvement`.
+///
+/// ```
+/// let e = rayemb_refine::EarlyStop::default();
+/// assert_eq!((e.patience, e.min_improvement), (15, 1e-5));
+/// ```
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct EarlyStop {
+    /// Iterations without improvement before the level ends.
+    pub patience: usize,
+    /// The smallest gain in similarity that counts as an improvement.
+    pub min_improvement: f64,
+}
+
+impl Default for EarlyStop {
+    fn default() -> Self {
+        Self { patience: 15, min_improvement: 1e-5 }
+    }
+}
+
+/// Sparse rendering: each iteration renders a fresh seeded random `fraction` of the pixels and
+/// scores them by global NCC (patch terms need whole neighbourhoods, so they are dropped).
+///
+/// ```
+/// let s = rayemb_refine::Sparse { fraction: 0.25, seed: 7 };
+/// assert_eq!(s.fraction, 0.25);
+/// ```
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct Sparse {
+    /// The fraction of pixels rendered per iteration, in (0, 1].
+    pub fraction: f64,
+    /// Seed of the pixel draws.
+    pub seed: u64,
+}
+
+/// Settings of the refiner. The defaults are the paper's optimiser: Adam with AMSGrad at
+/// learning rates 7e-3 (rotation, rad) and 7 (translation, mm), StepLR(25, 0.9), 100 iterations,
+/// multi-scale NCC (0.5 global + 0.5 patch), keeping the best-scoring pose, plus what makes it fast:
+/// a coarse-to-fine schedule (40 iterations at an eighth of the X-ray's resolution on an
+/// 8 x 8 x 4 block-averaged volume with 5 mm steps, then 60 at a quarter on 4 x 4 x 2 with
+/// 2.5 mm steps: 32 and 64 pixels for a 256-pixel X-ray) and early stopping. On the eval-dev
+/// views the quarter-resolution level already reaches sub-millimetre mTRE; finer levels cost
+/// 8 times more per iteration for a few tenths of a millimetre.
+///
+/// ```
+/// use rayemb_refine::RefineConfig;
+/// let c = RefineConfig::default();
+/// assert_eq!(c.total_iterations(), 100);
+/// assert_eq!(c.learning_rates(), (7e-3, 7.0));
+/// assert_eq!(RefineConfig::diffdrr_only().total_iterations(), 150);
+/// ```
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct RefineConfig {
+    levels: Vec<Level>,
+    similarity: Similarity,
+    lr_rotation: f64,
+    lr_translation: f64,
+    schedule: StepLr,
+    amsgrad: bool,
+    early_stop: Option<EarlyStop>,
+    sparse: Option<Sparse>,
+}
+
+impl Default for RefineConfig {
+    fn default() -> Self {
+        Self {
+            levels: vec![
+                Level { image_binning: 8, volume_downsample: [8, 8, 4], step_mm: 5.0, iterations: 40 },
+                Level { image_binning: 4, volume_downsample: [4, 4, 2], step_mm: 2.5, iterations: 60 },
+            ],
+            similarity: Similarity::default(),
+            lr_rotation: 7e-3,
+            lr_translation: 7.0,
+            schedule: StepLr::default(),
+            amsgrad: true,
+            early_stop: Some(EarlyStop::default()),
+            sparse: None,
+        }
+    }
+}
+
+impl RefineConfig {
+    /// The paper's "DiffDRR-only" baseline: the same optimiser run for 150 iterations (the
+    /// default schedule's levels stretched by 1.5), meant to start from a standard AP pose
+    /// rather than from a landmark-based estimate.
+    ///
+    /// ```
+    /// let c = rayemb_refine::RefineConfig::diffdrr_only();
+    /// assert_eq!(c.levels()[0].iterations, 60);
+    /// ```
+    pub fn diffdrr_only() -> Self {
+        let mut c = Self::default();
+        for l in &mut c.levels {
+            l.iterations = l.iterations * 3 / 2;
+        }
+        c
+    }
+
+    /// Sets the coarse-to-fine schedule (at least one level, each valid).
+    ///
+    /// ```
+    /// use rayemb_refine::{Level, RefineConfig};
+    /// assert!(RefineConfig::default().with_levels(vec![]).is_err());
+    /// let one = RefineConfig::default().with_levels(vec![Level::new(1, [1, 1, 1], 1.0, 100)?])?;
+    /// assert_eq!(one.levels().len(), 1);
+    /// # Ok::<(), rayemb_refine::RefineError>(())
+    /// ```
+    pub fn with_levels(mut self, levels: Vec<Level>) -> Result<Self, RefineError> {
+        if levels.is_empty() {
+            return Err(RefineError::InvalidParameter { what: "levels", reason: "no level".into() });
+        }
+        for l in &levels {
+            l.validate()?;
+        }
+        self.levels = levels;
+        Ok(self)
+    }
+
+    /// Sets the similarity.
+    ///
+    /// ```
+    /// use rayemb_refine::{RefineConfig, Similarity};
+    /// let c = RefineConfig::default().with_similarity(Similarity::default().with_weights(1.0, 0.0, 0.0)?);
+    /// assert_eq!(c.similarity().weights()[0], 1.0);
+    /// # Ok::<(), rayemb_refine::RefineError>(())
+    /// ```
+    pub fn with_similarity(mut self, similarity: Similarity) -> Self {
+        self.similarity = similarity;
+        self
+    }
+
+    /// Sets the base learning rates: rotation (rad) and translation (mm), finite and > 0.
+    ///
+    /// ```
+    /// assert!(rayemb_refine::RefineConfig::default().with_learning_rates(0.0, 1.0).is_err());
+    /// ```
+    pub fn with_learning_rates(mut self, rotation: f64, translation: f64) -> Result<Self, RefineError> {
+        if [rotation, translation].iter().any(|v| !v.is_finite() || *v <= 0.0) {
+            return Err(RefineError::InvalidParameter {
+                what: "learning rates",
+                reason: format!("rotation {rotation}, translation {translation}"),
+            });
+        }
+        (self.lr_rotation, self.lr_translation) = (rotation, translation);
+        Ok(self)
+    }
+
+    /// Sets the learning-rate schedule (`gamma` finite and > 0).
+    ///
+    /// ```
+    /// use rayemb_refine::{RefineConfig, StepLr};
+    /// assert!(RefineConfig::default().with_schedule(StepLr { step_size: 10, gamma: -1.0 }).is_err());
+    /// ```
+    pub fn with_schedule(mut self, schedule: StepLr) -> Result<Self, RefineError> {
+        if !schedule.gamma.is_finite() || schedule.gamma <= 0.0 {
+            return Err(RefineError::InvalidParameter { what: "StepLR gamma", reason: format!("{}", schedule.gamma) });
+        }
+        self.schedule = schedule;
+        Ok(self)
+    }
+
+    /// AMSGrad on or off.
+    ///
+    /// ```
+    /// assert!(!rayemb_refine::RefineConfig::default().with_amsgrad(false).amsgrad());
+    /// ```
+    pub fn with_amsgrad(mut self, amsgrad: bool) -> Self {
+        self.amsgrad = amsgrad;
+        self
+    }
+
+    /// Early stopping (`None`: run every level's iterations).
+    ///
+    /// ```
+    /// assert!(rayemb_refine::RefineConfig::default().with_early_stop(None).early_stop().is_none());
+    /// ```
+    pub fn with_early_stop(mut self, early_stop: Option<EarlyStop>) -> Self {
+        self.early_stop = early_stop;
+        self
+    }
+
+    /// Sparse rendering (`None`: dense). The fraction must be in (0, 1].
+    ///
+    /// ```
+    /// use rayemb_refine::{RefineConfig, Sparse};
+    /// assert!(RefineConfig::default().with_sparse(Some(Sparse { fraction: 0.0, seed: 1 })).is_err());
+    /// ```
+    pub fn with_sparse(mut self, sparse: Option<Sparse>) -> Result<Self, RefineError> {
+        if let Some(s) = sparse
+            && !(s.fraction > 0.0 && s.fraction <= 1.0)
+        {
+            return Err(RefineError::InvalidParameter { what: "sparse fraction", reason: format!("{}", s.fraction) });
+        }
+        self.sparse = sparse;
+        Ok(self)
+    }
+
+    /// The schedule.
+    ///
+    /// ```
+    /// assert_eq!(rayemb_refine::RefineConfig::default().levels().len(), 2);
+    /// ```
+    pub fn levels(&self) -> &[Level] {
+        &self.levels
+    }
+
+    /// The similarity.
+    ///
+    /// ```
+    /// assert_eq!(rayemb_refine::RefineConfig::default().similarity().weights(), [0.5, 0.5, 0.0]);
+    /// ```
+    pub fn similarity(&self) -> &Similarity {
+        &self.similarity
+    }
+
+    /// `(rotation, translation)` base learning rates.
+    ///
+    /// ```
+    /// assert_eq!(rayemb_refine::RefineConfig::default().learning_rates().1, 7.0);
+    /// ```
+    pub fn learning_rates(&self) -> (f64, f64) {
+        (self.lr_rotation, self.lr_translation)
+    }
+
+    /// The learning-rate schedule.
+    ///
+    /// ```
+    /// assert_eq!(rayemb_refine::RefineConfig::default().schedule().step_size, 25);
+    /// ```
+    pub fn schedule(&self) -> StepLr {
+        self.schedule
+    }
+
+    /// Whether AMSGrad is on.
+    ///
+    /// ```
+    /// assert!(rayemb_refine::RefineConfig::default().amsgrad());
+    /// ```
+    pub fn amsgrad(&self) -> bool {
+        self.amsgrad
+    }
+
+    /// Early stopping.
+    ///
+    /// ```
+    /// assert!(rayemb_refine::RefineConfig::default().early_stop().is_some());
+    /// ```
+    pub fn early_stop(&self) -> Option<EarlyStop> {
+        self.early_stop
+    }
+
+    /// Sparse rendering.
+    ///
+    /// ```
+    /// assert!(rayemb_refine::RefineConfig::default().sparse().is_none());
+    /// ```
+    pub fn sparse(&self) -> Option<Sparse> {
+        self.sparse
+    }
+
+    /// The sum of the levels' iteration budgets.
+    ///
+    /// ```
+    /// assert_eq!(rayemb_refine::RefineConfig::default().total_iterations(), 100);
+    /// ```
+    pub fn total_iterations(&self) -> usize {
+        self.levels.iter().map(|l| l.iterations).sum()
+    }
+}
+
+/// What a refinement found.
+///
+/// ```
+/// # use rayemb_drr::{Phantom, Renderer, Siddon};
+/// # use rayemb_geom::{CArmPose, Camera, Detector};
+/// # use rayemb_refine::{Level, RefineConfig, Refiner};
+/// # let mu = Phantom::builder().dims([32, 32, 32]).build()?.attenuation()?;
+/// # let cam = Camera::new(Detector::square(32, 300.0, 1020.0)?, CArmPose::ap(850.0, mu.center()).world_to_camera());
+/// # let xray = Siddon::default().render(&mu, &cam)?;
+/// # let config = RefineConfig::default().with_levels(vec![Level::new(1, [1, 1, 1], 2.0, 3)?])?;
+/// let r = Refiner::new(&mu, config)?.refine(&xray, &cam)?;
+/// assert!(r.iterations <= 3 && r.similarity > 0.9 && r.history.len() == r.iterations);
+/// # Ok::<(), Box<dyn std::error::Error>>(())
+/// ```
+#[derive(Debug, Clone, PartialEq)]
+pub struct Refinement {
+    /// The best-scoring pose of the last level (CT world -> camera).
+    pub pose: Pose,
+    /// Its similarity at the last level's resolution.
+    pub similarity: f64,
+    /// Iterations run, all levels together.
+    pub iterations: usize,
+    /// The similarity at every iteration, in order (levels' scores are not comparable).
+    pub history: Vec<f64>,
+}
+
+/// Pose refinement against one CT: holds the ray-marching volumes of every level, prepared once.
+///
+/// ```
+/// use rayemb_drr::{Phantom, Renderer, Siddon};
+/// use rayemb_geom::{CArmPose, Camera, Detector, nalgebra::Vector3};
+/// use rayemb_refine::{Level, RefineConfig, Refiner};
+/// let mu = Phantom::builder().dims([48, 48, 48]).build()?.attenuation()?;
+/// let truth = Camera::new(Detector::square(48, 300.0, 1020.0)?, CArmPose::ap(850.0, mu.center()).world_to_camera());
+/// let xray = Siddon::default().render(&mu, &truth)?;
+/// let start = truth.with_pose(CArmPose::ap(850.0, mu.center() + Vector3::new(4.0, 0.0, -3.0)).world_to_camera());
+/// let config = RefineConfig::default().with_levels(vec![Level::new(1, [1, 1, 1], 2.0, 60)?])?.with_learning_rates(7e-3, 1.0)?;
+/// let r = Refiner::new(&mu, config)?.refine(&xray, &start)?;
+/// let (_, err_mm) = r.pose.distance(truth.world_to_camera());
+/// assert!(err_mm < 2.0, "{err_mm}");
+/// # Ok::<(), Box<dyn std::error::Error>>(())
+/// ```
+#[derive(Debug, Clone)]
+pub struct Refiner {
+    config: RefineConfig,
+    /// One prepared volume per level (levels with equal factors share the index).
+    volumes: Vec<MarchVolume>,
+    level_volume: Vec<usize>,
+    center: Point3<f64>,
+}
+
+impl Refiner {
+    /// Prepares `volume` (what the DRR integrates, e.g. a density from
+    /// [`rayemb_drr::HuConversion`]; CT world affine) for every level of `config`.
+    ///
+    /// ```
+    /// use rayemb_drr::{Volume, nalgebra::Matrix4};
+    /// use rayemb_refine::{RefineConfig, Refiner};
+    /// let tiny = Volume::filled([2, 2, 2], 1.0f32, Matrix4::identity())?;
+    /// assert!(Refiner::new(&tiny, RefineConfig::default()).is_err()); // cannot be downsampled 4x
+    /// # Ok::<(), Box<dyn std::error::Error>>(())
+    /// ```
+    pub fn new(volume: &Volume<f32>, config: RefineConfig) -> Result<Self, RefineError> {
+        let mut factors: Vec<[usize; 3]> = Vec::new();
+        let mut volumes = Vec::new();
+        let mut level_volume = Vec::new();
+        for l in &config.levels {
+            l.validate()?;
+            let idx = match factors.iter().position(|f| *f == l.volume_downsample) {
+                Some(i) => i,
+                None => {
+                    let v = if l.volume_downsample == [1, 1, 1] {
+                        MarchVolume::new(volume)?
+                    } else {
+                        MarchVolume::new(&volume.downsample(l.volume_downsample)?)?
+                    };
+                    factors.push(l.volume_downsample);
+                    volumes.push(v);
+                    volumes.len() - 1
+                }
+            };
+            level_volume.push(idx);
+        }
+        Ok(Self { config, volumes, level_volume, center: volume.center() })
+    }
+
+    /// The settings.
+    ///
+    /// ```
+    /// # use rayemb_drr::Phantom;
+    /// # let mu = Phantom::builder().dims([32, 32, 32]).build()?.attenuation()?;
+    /// let r = rayemb_refine::Refiner::new(&mu, Default::default())?;
+    /// assert_eq!(r.config().total_iterations(), 100);
+    /// # Ok::<(), Box<dyn std::error::Error>>(())
+    /// ```
+    pub fn config(&self) -> &RefineConfig {
+        &self.config
+    }
+
+    /// Refines `initial`'s pose (CT world -> camera) so that DRRs match `xray`, an image of
+    /// `initial`'s detector size (row 0 at the top; any intensity scale: line integrals or
+    /// log-converted X-rays, brighter where more attenuating).
+    ///
+    /// ```
+    /// # use rayemb_drr::{Image, Phantom};
+    /// # use rayemb_geom::{CArmPose, Camera, Detector};
+    /// # use rayemb_refine::{RefineError, Refiner};
+    /// # let mu = Phantom::builder().dims([32, 32, 32]).build()?.attenuation()?;
+    /// let r = Refiner::new(&mu, Default::default())?;
+    /// let cam = Camera::new(Detector::square(64, 300.0, 1020.0)?, CArmPose::ap(850.0, mu.center()).world_to_camera());
+    /// let flat = Image::new(64, 64, vec![0.5; 64 * 64])?;
+    /// assert!(matches!(r.refine(&flat, &cam), Err(RefineError::Constant { .. })));
+    /// let small = Image::new(32, 32, (0..1024).map(|i| i as f32).collect())?;
+    /// assert!(matches!(r.refine(&small, &cam), Err(RefineError::SizeMismatch { .. })));
+    /// # Ok::<(), Box<dyn std::error::Error>>(())
+    /// ```
+    pub fn refine(&self, xray: &Image, initial: &Camera) -> Result<Refinement, RefineError> {
+        let det = *initial.detector();
+        if xray.height() != det.height() || xray.width() != det.width() {
+            return Err(RefineError::SizeMismatch {
+                what: "X-ray (pixels, detector height x width)",
+                expected: det.num_pixels(),
+                got: xray.data().len(),
+            });
+        }
+        if xray.data().is_empty() {
+            return Err(RefineError::Empty { what: "X-ray" });
+        }
+        check_finite("X-ray", xray.data())?;
+        let (std, constant) = std_of(xray.data());
+        if constant {
+            return Err(RefineError::Constant { what: "X-ray", std });
+        }
+        let p0 = *initial.world_to_camera();
+        let pivot = p0.apply(&self.center);
+        let lr = {
+            let (r, t) = (self.config.lr_rotation, self.config.lr_translation);
+            Vector6::new(t, t, t, r, r, r)
+        };
+        let mut adam = Adam::new(self.config.amsgrad);
+        let mut xi = Vector6::zeros();
+        let mut history = Vec::with_capacity(self.config.total_iterations());
+        let mut iteration = 0usize;
+        let mut best = (f64::NEG_INFINITY, xi);
+        let mut rng = self.config.sparse.map(|s| ChaCha8Rng::seed_from_u64(s.seed));
+        for (li, level) in self.config.levels.iter().enumerate() {
+            let (image, detector) = bin(xray, &det, level.image_binning)?;
+            let mut ws = LevelWorkspace::new(&image, self.config.sparse);
+            let marcher = RayMarcher::default().with_step_mm(level.step_mm)?;
+            let volume = &self.volumes[self.level_volume[li]];
+            // Scores of different levels are not comparable: each level restarts the search
+            // for its best pose from the previous level's best.
+            xi = best.1;
+            best = (f64::NEG_INFINITY, xi);
+            let mut since_best = 0usize;
+            for _ in 0..level.iterations {
+                let pose = perturb(&p0, &pivot, &xi);
+                let camera = Camera::new(detector, pose);
+                let (score, grad_delta) = ws.score_and_gradient(
+                    &marcher,
+                    volume,
+                    &camera,
+                    &pivot,
+                    &image,
+                    &self.config.similarity,
+                    rng.as_mut(),
+                )?;
+                history.push(score);
+                if score > best.0 + self.config.early_stop.map_or(0.0, |e| e.min_improvement) {
+                    since_best = 0;
+                } else {
+                    since_best += 1;
+                }
+                if score > best.0 {
+                    best = (score, xi);
+                }
+                if let Some(e) = self.config.early_stop
+                    && since_best >= e.patience
+                {
+                    iteration += 1;
+                    break;
+                }
+                // Minimise -similarity; chain the perturbation gradient to the log parameters.
+                let grad_xi = left_jacobian(&xi).transpose() * grad_delta;
+                let factor = self.config.schedule.factor(iteration);
+                xi -= adam.step(&-grad_xi, &(lr * factor));
+                iteration += 1;
+            }
+        }
+        Ok(Refinement { pose: perturb(&p0, &pivot, &best.1), similarity: best.0, iterations: history.len(), history })
+    }
+}
+
+/// The left Jacobian of SE(3)'s exponential at `xi`: `exp(xi + d) = exp(J d) exp(xi)` to first
+/// order, by central differences of exp and log (exact to ~1e-9, and only 12 exps per call).
+fn left_jacobian(xi: &Vector6<f64>) -> nalgebra::Matrix6<f64> {
+    let inv = RigidTransform::exp(xi).inverse();
+    let h = 1e-6;
+    let mut j = nalgebra::Matrix6::zeros();
+    for a in 0..6 {
+        let mut d = Vector6::zeros();
+        d[a] = h;
+        let plus = inv.then(&RigidTransform::exp(&(xi + d))).log();
+        let minus = inv.then(&RigidTransform::exp(&(xi - d))).log();
+        j.set_column(a, &((plus - minus) / (2.0 * h)));
+    }
+    j
+}
+
+/// `xray` averaged over `b x b` blocks (trailing rows and columns that do not fill a block are
+/// dropped) and the detector whose pixels are those blocks.
+fn bin(xray: &Image, det: &Detector, b: usize) -> Result<(Image, Detector), RefineError> {
+    if b == 1 {
+        return Ok((xray.clone(), *det));
+    }
+    let (h, w) = (xray.height() / b, xray.width() / b);
+    if h == 0 || w == 0 {
+        return Err(RefineError::InvalidParameter {
+            what: "image binning",
+            reason: format!("{b} x {b} blocks do not fit a {} x {} X-ray", xray.height(), xray.width()),
+        });
+    }
+    let src = xray.data();
+    let mut out = vec![0f32; h * w];
+    let norm = 1.0 / (b * b) as f32;
+    for r in 0..h * b {
+        for c in 0..w * b {
+            out[(r / b) * w + c / b] += src[r * xray.width() + c] * norm;
+        }
+    }
+    let [dx, dy] = det.pixel_spacing();
+    let [cx, cy] = det.principal_point();
+    let coarse = Detector::new(h, w, det.sdd(), dx * b as f64, dy * b as f64)?
+        .with_x_flip(det.x_flip())
+        .with_principal_point(cx / b as f64, cy / b as f64)?;
+    Ok((Image::new(h, w, out)?, coarse))
+}
+
+/// Buffers of one level, allocated once per level and reused every iteration.
+struct LevelWorkspace {
+    values: Vec<f32>,
+    jacobian: Vec<[f32; 6]>,
+    grad: Vec<f64>,
+    similarity: SimilarityWorkspace,
+    /// Sparse mode: a permutation of all pixels whose prefix is the current draw, and the
+    /// X-ray's values at those pixels.
+    permutation: Vec<usize>,
+    subset: Vec<usize>,
+    fixed: Vec<f32>,
+}
+
+impl LevelWorkspace {
+    fn new(image: &Image, sparse: Option<Sparse>) -> Self {
+        let n = image.data().len();
+        let k = sparse.map_or(n, |s| ((s.fraction * n as f64).round() as usize).clamp(2.min(n), n));
+        Self {
+            values: vec![0.0; k],
+            jacobian: vec![[0.0; 6]; k],
+            grad: vec![0.0; k],
+            similarity: SimilarityWorkspace::new(image.height(), image.width()),
+            permutation: if sparse.is_some() { (0..n).collect() } else { Vec::new() },
+            subset: vec![0; if sparse.is_some() { k } else { 0 }],
+            fixed: vec![0.0; if sparse.is_some() { k } else { 0 }],
+        }
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    fn score_and_gradient(
+        &mut self,
+        marcher: &RayMarcher,
+        volume: &MarchVolume,
+        camera: &Camera,
+        pivot: &Point3<f64>,
+        image: &Image,
+        similarity: &Similarity,
+        rng: Option<&mut ChaCha8Rng>,
+    ) -> Result<(f64, Vector6<f64>), RefineError> {
+        let score = match rng {
+            Some(rng) => {
+                // A partial Fisher-Yates shuffle draws k distinct pixels without allocating.
+                let (n, k) = (self.permutation.len(), self.subset.len());
+                for i in 0..k {
+                    let j = rng.random_range(i..n);
+                    self.permutation.swap(i, j);
+                }
+                self.subset.copy_from_slice(&self.permutation[..k]);
+                // Sorted, neighbouring rays run one after another through the same voxels.
+                self.subset.sort_unstable();
+                for (f, p) in self.fixed.iter_mut().zip(&self.subset) {
+                    *f = image.data()[*p];
+                }
+                marcher.render_into(
+                    volume,
+                    camera,
+                    pivot,
+                    Some(&self.subset),
+                    &mut self.values,
+                    Some(&mut self.jacobian),
+                )?;
+                global_ncc(&self.values, &self.fixed, Some(&mut self.grad))?
+            }
+            None => {
+                marcher.render_into(volume, camera, pivot, None, &mut self.values, Some(&mut self.jacobian))?;
+                similarity.evaluate_with(
+                    &mut self.similarity,
+                    &self.values,
+                    image.data(),
+                    image.height(),
+                    image.width(),
+                    Some(&mut self.grad),
+                )?
+            }
+        };
+        Ok((score, pose_gradient(&self.grad, &self.jacobian)?))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn left_jacobian_is_first_order_exact() {
+        let xi = Vector6::new(3.0, -8.0, 12.0, 0.05, -0.08, 0.03);
+        let d = Vector6::new(0.01, 0.02, -0.01, 1e-4, 2e-4, -1e-4);
+        let j = left_jacobian(&xi);
+        let lhs = RigidTransform::exp(&(xi + d));
+        let rhs = RigidTransform::exp(&xi).then(&RigidTransform::exp(&(j * d))).inverse();
+        let err = lhs.then(&rhs).log().norm();
+        assert!(err < 1e-6, "{err}");
+        // Not the identity away from 0: the test would pass vacuously otherwise.
+        assert!((j - nalgebra::Matrix6::identity()).norm() > 1.0);
+    }
+
+    #[test]
+    fn binning_keeps_projections() {
+        let det = Detector::new(10, 12, 1000.0, 1.0, 1.5).unwrap().with_principal_point(5.5, 4.0).unwrap();
+        let img = Image::new(10, 12, (0..120).map(|i| i as f32).collect()).unwrap();
+        let (b, d) = bin(&img, &det, 2).unwrap();
+        assert_eq!((b.height(), b.width()), (5, 6));
+        assert_eq!(b.get(0, 0), (0.0 + 1.0 + 12.0 + 13.0) / 4.0);
+        let p = Point3::new(30.0, -20.0, 800.0);
+        let pose = Pose::identity();
+        let (fine, coarse) = (Camera::new(det, pose).project(&p).unwrap(), Camera::new(d, pose).project(&p).unwrap());
+        assert!((fine.x / 2.0 - coarse.x).abs() < 1e-12 && (fine.y / 2.0 - coarse.y).abs() < 1e-12);
+    }
+}

@@ -1,0 +1,233 @@
+//! Landmark detection, the paper's Sec. 3.3: 3D points in the CT, their ray embeddings in
+//! template DRRs, and their 2D locations in an X-ray where the query embedding lies closest to
+//! each point's template subspace, with test-time augmentation over template subsets.
+//!
+//! [`Templates`] renders and embeds the template grid once per CT; [`Templates::bank`] reads
+//! the points' template embeddings; [`detect`] finds them in one X-ray. [`sample_points`] draws
+//! the candidate points from a bone mask.
+
+use nalgebra::{Point2, Point3};
+use rayon::prelude::*;
+
+use crate::drr::{Image, Mask, Renderer, Siddon, Volume};
+use crate::embed::{Encoder, Weights};
+use crate::error::RayembError;
+use crate::geom::{Camera, Detector, TemplateGrid};
+use crate::subspace::{EmbeddingMap, TemplateBank, TtaConfig, run_tta};
+
+/// A point counts as seen by a template when its projection lies at least this far inside the
+/// template's border (pixels at the encoder's input size), as in training: points outside the
+/// field of view are masked, never clamped to the border.
+const VISIBLE_MARGIN_PX: f64 = 2.0;
+
+/// `n` points (CT world, mm) drawn uniformly from the voxels of `mask`, each jittered uniformly
+/// within its voxel; seeded.
+///
+/// ```
+/// use rayemb::drr::Phantom;
+/// let p = Phantom::builder().dims([32, 32, 32]).build()?;
+/// let pts = rayemb::landmarks::sample_points(&p.bone_mask(), 100, 0)?;
+/// assert_eq!(pts, rayemb::landmarks::sample_points(&p.bone_mask(), 100, 0)?);
+/// assert_eq!(pts.len(), 100);
+/// # Ok::<(), Box<dyn std::error::Error>>(())
+/// ```
+pub fn sample_points(mask: &Mask, n: usize, seed: u64) -> Result<Vec<Point3<f64>>, RayembError> {
+    if mask.count() == 0 {
+        return Err(RayembError::Input { reason: "the mask has no voxels to sample points from".into() });
+    }
+    Ok(mask.sample_points(n, seed)?)
+}
+
+/// The template grid of one CT, rendered (Siddon) at the encoder's input size and embedded.
+///
+/// ```
+/// use rayemb::drr::Phantom;
+/// use rayemb::embed::{Encoder, EncoderConfig, Preprocess, Weights};
+/// use rayemb::geom::{Detector, TemplateGrid};
+/// use rayemb::landmarks::Templates;
+/// let p = Phantom::builder().dims([32, 32, 32]).build()?;
+/// let enc = Encoder::new(EncoderConfig::default().with_input_size(32), 0, &candle_core::Device::Cpu)?;
+/// let w = Weights { encoder: enc, preprocess: Preprocess::default(), training: serde_json::Value::Null };
+/// let grid = TemplateGrid::default().with_steps(2, 2);
+/// let t = Templates::render(&w, &p.attenuation()?, &grid, &Detector::square(64, 300.0, 1020.0)?)?;
+/// assert_eq!(t.len(), 4);
+/// # Ok::<(), Box<dyn std::error::Error>>(())
+/// ```
+#[derive(Debug, Clone)]
+pub struct Templates {
+    cameras: Vec<Camera>,
+    raw: Vec<f32>,
+    cells: usize,
+    dim: usize,
+    stride: f64,
+    size: usize,
+}
+
+impl Templates {
+    /// Renders `grid`'s views of `attenuation` around its centre with `detector` (rescaled to
+    /// the encoder's input size, same field of view), normalises them as `weights` prescribes,
+    /// and embeds them.
+    ///
+    /// See [`Templates`] for an example.
+    pub fn render(
+        weights: &Weights,
+        attenuation: &Volume<f32>,
+        grid: &TemplateGrid,
+        detector: &Detector,
+    ) -> Result<Self, RayembError> {
+        let config = weights.encoder.config();
+        let size = config.input_size;
+        let det = detector.rescaled(size, size)?;
+        let views = grid.views(attenuation.center())?;
+        let cameras: Vec<Camera> = views.iter().map(|v| Camera::new(det, v.world_to_camera())).collect();
+        let images = cameras
+            .par_iter()
+            .map(|cam| {
+                let drr = Siddon::default().render(attenuation, cam)?;
+                Ok(weights.preprocess.apply(&drr, &det, size)?.0.into_data())
+            })
+            .collect::<Result<Vec<Vec<f32>>, RayembError>>()?;
+        let refs: Vec<&[f32]> = images.iter().map(Vec::as_slice).collect();
+        let raw = weights.encoder.embed_raw(&refs, 8)?;
+        let stride = config.output_stride();
+        Ok(Self { cameras, raw, cells: size / stride, dim: config.embedding_dim, stride: stride as f64, size })
+    }
+
+    /// The number of templates `K`.
+    ///
+    /// See [`Templates`] for an example.
+    pub fn len(&self) -> usize {
+        self.cameras.len()
+    }
+
+    /// Whether there are no templates.
+    ///
+    /// See [`Templates`] for an example.
+    pub fn is_empty(&self) -> bool {
+        self.cameras.is_empty()
+    }
+
+    /// The templates' cameras (at the encoder's input size).
+    ///
+    /// See [`Templates`] for an example.
+    pub fn cameras(&self) -> &[Camera] {
+        &self.cameras
+    }
+
+    /// The template embeddings of `points` (CT world, mm): for each point and template, the
+    /// embedding read bilinearly at the point's projection, where the template sees it.
+    ///
+    /// ```
+    /// # use rayemb::drr::Phantom;
+    /// # use rayemb::embed::{Encoder, EncoderConfig, Preprocess, Weights};
+    /// # use rayemb::geom::{Detector, TemplateGrid};
+    /// # use rayemb::landmarks::{Templates, sample_points};
+    /// # let p = Phantom::builder().dims([32, 32, 32]).build()?;
+    /// # let enc = Encoder::new(EncoderConfig::default().with_input_size(32), 0, &candle_core::Device::Cpu)?;
+    /// # let w = Weights { encoder: enc, preprocess: Preprocess::default(), training: serde_json::Value::Null };
+    /// let t = Templates::render(&w, &p.attenuation()?, &TemplateGrid::default().with_steps(2, 2),
+    ///                           &Detector::square(64, 300.0, 1020.0)?)?;
+    /// let bank = t.bank(&sample_points(&p.bone_mask(), 10, 0)?)?;
+    /// assert_eq!((bank.points(), bank.templates(), bank.dim()), (10, 4, 32));
+    /// # Ok::<(), Box<dyn std::error::Error>>(())
+    /// ```
+    pub fn bank(&self, points: &[Point3<f64>]) -> Result<TemplateBank, RayembError> {
+        let (k, d, n) = (self.cameras.len(), self.dim, self.cells);
+        let hi = self.size as f64 - VISIBLE_MARGIN_PX;
+        let per_point: Vec<(Vec<f32>, Vec<bool>)> = points
+            .par_iter()
+            .map(|p| {
+                let mut data = vec![0f32; k * d];
+                let mut visible = vec![false; k];
+                for (t, cam) in self.cameras.iter().enumerate() {
+                    let seen = cam
+                        .project(p)
+                        .filter(|uv| uv.x >= VISIBLE_MARGIN_PX && uv.y >= VISIBLE_MARGIN_PX && uv.x < hi && uv.y < hi);
+                    if let Some(uv) = seen {
+                        let raw = &self.raw[t * n * n * d..(t + 1) * n * n * d];
+                        data[t * d..(t + 1) * d].copy_from_slice(&Encoder::sample_raw(
+                            raw,
+                            n,
+                            n,
+                            d,
+                            self.stride,
+                            uv.x,
+                            uv.y,
+                        ));
+                        visible[t] = true;
+                    }
+                }
+                (data, visible)
+            })
+            .collect();
+        let (data, visible): (Vec<Vec<f32>>, Vec<Vec<bool>>) = per_point.into_iter().unzip();
+        Ok(TemplateBank::new(d, k, points.len(), data.concat(), visible.concat())?)
+    }
+}
+
+/// A detected landmark: the index of the 3D point, its pixel in the query X-ray (the query's
+/// own pixel frame, sub-pixel) and the subspace similarity of the peak.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Landmark {
+    /// Index into the points the bank was built from.
+    pub point: usize,
+    /// The detected location (pixel frame of the query image as given).
+    pub pixel: Point2<f64>,
+    /// Peak similarity `|U^T e| / |e|`.
+    pub similarity: f32,
+    /// The test-time-augmentation round that found it (0: the first subsets).
+    pub round: usize,
+}
+
+/// Finds the points of `bank` in `image` (taken by `detector`): preprocessing to the encoder's
+/// input size, pixel embeddings, the similarity search of every point with `tta` (the paper's:
+/// top 600 by peak similarity, 10 rounds of other template subsets, keep the best), and the
+/// peaks mapped back to `image`'s pixels. Best first.
+///
+/// ```
+/// # use rayemb::drr::{Phantom, Renderer, Siddon};
+/// # use rayemb::embed::{Encoder, EncoderConfig, Preprocess, Weights};
+/// # use rayemb::geom::{CArmPose, Camera, Detector, TemplateGrid};
+/// # use rayemb::landmarks::{Templates, detect, sample_points};
+/// # use rayemb::subspace::TtaConfig;
+/// # let p = Phantom::builder().dims([32, 32, 32]).build()?;
+/// # let enc = Encoder::new(EncoderConfig::default().with_input_size(32), 0, &candle_core::Device::Cpu)?;
+/// # let w = Weights { encoder: enc, preprocess: Preprocess::default(), training: serde_json::Value::Null };
+/// let det = Detector::square(64, 300.0, 1020.0)?;
+/// let vol = p.attenuation()?;
+/// let t = Templates::render(&w, &vol, &TemplateGrid::default().with_steps(3, 3), &det)?;
+/// let bank = t.bank(&sample_points(&p.bone_mask(), 20, 0)?)?;
+/// let xray = Siddon::default().render(&vol, &Camera::new(det, CArmPose::ap(850.0, vol.center()).world_to_camera()))?;
+/// let found = detect(&w, &bank, &xray, &det, &TtaConfig::default().with_top_k(5).with_rounds(2))?;
+/// assert_eq!(found.len(), 5);
+/// assert!(found.iter().all(|l| l.pixel.x >= 0.0 && l.pixel.x <= 64.0));
+/// # Ok::<(), Box<dyn std::error::Error>>(())
+/// ```
+pub fn detect(
+    weights: &Weights,
+    bank: &TemplateBank,
+    image: &Image,
+    detector: &Detector,
+    tta: &TtaConfig,
+) -> Result<Vec<Landmark>, RayembError> {
+    let config = weights.encoder.config();
+    if bank.dim() != config.embedding_dim {
+        return Err(RayembError::Input {
+            reason: format!("template bank has D = {}, the encoder D = {}", bank.dim(), config.embedding_dim),
+        });
+    }
+    let size = config.input_size;
+    let (small, _) = weights.preprocess.apply(image, detector, size)?;
+    let pixels = weights.encoder.embed_pixels(small.data())?;
+    let map = EmbeddingMap::from_interleaved(size, size, config.embedding_dim, &pixels)?;
+    let (sx, sy) = (image.width() as f64 / size as f64, image.height() as f64 / size as f64);
+    Ok(run_tta(&map, bank, tta)?
+        .into_iter()
+        .map(|c| Landmark {
+            point: c.point,
+            pixel: Point2::new(c.peak.u * sx, c.peak.v * sy),
+            similarity: c.peak.value,
+            round: c.round,
+        })
+        .collect())
+}
