@@ -287,16 +287,19 @@ impl Encoder {
         Ok(Self::upsample_to_pixels(&raw, s, s)?.flatten_all()?.to_vec1::<f32>()?)
     }
 
-    /// The embedding at pixel position `(u, v)` (pixel frame of the `input_size` image) read
-    /// bilinearly from one image's raw cells (`h x w x D`, as [`embed_raw`](Self::embed_raw)
-    /// returns), with the cell centres and clamping of [`crate::bilinear_sampling_matrix`].
+    /// Writes into `out` (`D` values) the embedding at pixel position `(u, v)` (pixel frame of
+    /// the `input_size` image), read bilinearly from one image's raw cells (`h x w x D`, as
+    /// [`embed_raw`](Self::embed_raw) returns) with the cell centres and clamping of
+    /// [`crate::bilinear_sampling_matrix`]. No allocation: banks read millions of these.
     ///
     /// ```
     /// # use rayemb_embed::Encoder;
     /// let raw = vec![1.0f32, 3.0]; // 1 x 2 cells, D = 1, stride 4
-    /// assert_eq!(Encoder::sample_raw(&raw, 1, 2, 1, 4.0, 4.0, 2.0), vec![2.0]);
+    /// let mut e = [0f32];
+    /// Encoder::sample_raw(&raw, (1, 2, 1), 4.0, (4.0, 2.0), &mut e);
+    /// assert_eq!(e, [2.0]);
     /// ```
-    pub fn sample_raw(raw: &[f32], h: usize, w: usize, d: usize, stride: f64, u: f64, v: f64) -> Vec<f32> {
+    pub fn sample_raw(raw: &[f32], (h, w, d): (usize, usize, usize), stride: f64, (u, v): (f64, f64), out: &mut [f32]) {
         let x = (u / stride - 0.5).clamp(0.0, (w - 1) as f64);
         let y = (v / stride - 0.5).clamp(0.0, (h - 1) as f64);
         let (x0, y0) = (x.floor() as usize, y.floor() as usize);
@@ -304,7 +307,9 @@ impl Encoder {
         let (fx, fy) = ((x - x0 as f64) as f32, (y - y0 as f64) as f32);
         let cell = |r: usize, c: usize| &raw[(r * w + c) * d..(r * w + c + 1) * d];
         let (a, b, c, e) = (cell(y0, x0), cell(y0, x1), cell(y1, x0), cell(y1, x1));
-        (0..d).map(|k| (a[k] * (1.0 - fx) + b[k] * fx) * (1.0 - fy) + (c[k] * (1.0 - fx) + e[k] * fx) * fy).collect()
+        for (k, o) in out.iter_mut().enumerate().take(d) {
+            *o = (a[k] * (1.0 - fx) + b[k] * fx) * (1.0 - fy) + (c[k] * (1.0 - fx) + e[k] * fx) * fy;
+        }
     }
 
     /// The device the weights live on.

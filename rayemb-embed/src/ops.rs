@@ -568,7 +568,6 @@ mod tests {
 
     #[test]
     fn convolutions_match_candle_ops_and_their_gradients() {
-        let dev = Device::Cpu;
         for (window, taps) in [(Window::Same3x3, 9), (Window::Patch(2), 4)] {
             let x = uniform(-1f32, 1f32, (2, 6, 4, 3), 1);
             let w = uniform(-1f32, 1f32, (taps * 3, 5), 2);
@@ -587,7 +586,6 @@ mod tests {
 
     #[test]
     fn group_norm_normalises_and_its_gradients_match_finite_differences() {
-        let dev = Device::Cpu;
         let x = uniform(-2f32, 3f32, (2, 3, 3, 8), 4);
         let gamma = uniform(0.5f32, 1.5f32, 8, 5);
         let beta = uniform(-1f32, 1f32, 8, 6);

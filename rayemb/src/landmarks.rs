@@ -145,15 +145,7 @@ impl Templates {
                         .filter(|uv| uv.x >= VISIBLE_MARGIN_PX && uv.y >= VISIBLE_MARGIN_PX && uv.x < hi && uv.y < hi);
                     if let Some(uv) = seen {
                         let raw = &self.raw[t * n * n * d..(t + 1) * n * n * d];
-                        data[t * d..(t + 1) * d].copy_from_slice(&Encoder::sample_raw(
-                            raw,
-                            n,
-                            n,
-                            d,
-                            self.stride,
-                            uv.x,
-                            uv.y,
-                        ));
+                        Encoder::sample_raw(raw, (n, n, d), self.stride, (uv.x, uv.y), &mut data[t * d..(t + 1) * d]);
                         visible[t] = true;
                     }
                 }
