@@ -297,6 +297,24 @@ where
     usize::from(best.is_finite())
 }
 
+/// `(beta1, beta2)` from a least-squares fit whose first three unknowns are
+/// `[b11, b12, b22]` (`b_ij = beta_i beta_j`): magnitudes from the squares (sign-consistent with
+/// `b11`), the sign of `beta1` from `b12`.
+fn first_two_betas(bb: &[f64]) -> [f64; 4] {
+    let mut beta = [0.0; 4];
+    if bb[0] < 0.0 {
+        beta[0] = (-bb[0]).sqrt();
+        beta[1] = if bb[2] < 0.0 { (-bb[2]).sqrt() } else { 0.0 };
+    } else {
+        beta[0] = bb[0].sqrt();
+        beta[1] = if bb[2] > 0.0 { bb[2].sqrt() } else { 0.0 };
+    }
+    if bb[1] < 0.0 {
+        beta[0] = -beta[0];
+    }
+    beta
+}
+
 /// Lepetit's starting betas for N = 1..4 eigenvectors (N = 1..3 when planar), from the linearised
 /// distance equations; returns how many were written to `candidates`.
 fn linearised_betas(
@@ -316,17 +334,7 @@ fn linearised_betas(
     }
     // N = 2: [b11, b12, b22].
     if let Some(bb) = least_squares::<3>(l, rho, rows, [0, 1, 2]) {
-        let mut beta = [0.0; 4];
-        if bb[0] < 0.0 {
-            beta[0] = (-bb[0]).sqrt();
-            beta[1] = if bb[2] < 0.0 { (-bb[2]).sqrt() } else { 0.0 };
-        } else {
-            beta[0] = bb[0].sqrt();
-            beta[1] = if bb[2] > 0.0 { bb[2].sqrt() } else { 0.0 };
-        }
-        if bb[1] < 0.0 {
-            beta[0] = -beta[0];
-        }
+        let beta = first_two_betas(&bb);
         candidates[ncand] = beta;
         ncand += 1;
     }
@@ -334,17 +342,7 @@ fn linearised_betas(
         Mode::NonPlanar => {
             // N = 3: [b11, b12, b22, b13, b23].
             if let Some(bb) = least_squares::<5>(l, rho, rows, [0, 1, 2, 3, 4]) {
-                let mut beta = [0.0; 4];
-                if bb[0] < 0.0 {
-                    beta[0] = (-bb[0]).sqrt();
-                    beta[1] = if bb[2] < 0.0 { (-bb[2]).sqrt() } else { 0.0 };
-                } else {
-                    beta[0] = bb[0].sqrt();
-                    beta[1] = if bb[2] > 0.0 { bb[2].sqrt() } else { 0.0 };
-                }
-                if bb[1] < 0.0 {
-                    beta[0] = -beta[0];
-                }
+                let mut beta = first_two_betas(&bb);
                 if beta[0] != 0.0 {
                     beta[2] = bb[3] / beta[0];
                     candidates[ncand] = beta;

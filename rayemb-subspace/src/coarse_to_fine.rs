@@ -19,7 +19,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::embedding::EmbeddingMap;
 use crate::error::{SubspaceError, check_dim, check_len, config};
-use crate::peak::{Peak, neighbourhood, subpixel_offset};
+use crate::peak::{Peak, peak_at};
 use crate::similarity::{SearchConfig, SearchScratch, cell_maxima, n_cells, score_run};
 use crate::subspace::SubspaceSet;
 
@@ -313,15 +313,7 @@ fn refine(
         })
         .map(|h| h.0)
         .fold(0.0f32, f32::max);
-    let (du, dv) = subpixel_offset(&neighbourhood(map, basis, r, row, col));
-    Some(Peak {
-        row,
-        col,
-        value: score.max(0.0).sqrt(),
-        second: second.max(0.0).sqrt(),
-        u: col as f64 + 0.5 + du,
-        v: row as f64 + 0.5 + dv,
-    })
+    Some(peak_at(map, basis, r, (row, col), score, second))
 }
 
 /// Whether `a` beats `b`: higher score, then the lower flat pixel.

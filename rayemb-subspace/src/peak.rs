@@ -127,6 +127,20 @@ pub(crate) fn complete_peak(
     let (row, col) = (flat / map.width(), flat % map.width());
     let second =
         second_peak(map, basis, r, row, col, config.exclusion_radius, config.cell_pixels, |c| cells[c * n + i]);
+    peak_at(map, basis, r, (row, col), score, second)
+}
+
+/// The [`Peak`] at `(row, col)` from squared scores (`|U^T e|^2 / |e|^2`) of the peak and of
+/// the best pixel outside the exclusion radius, with the sub-pixel offset of its 3 x 3
+/// neighbourhood.
+pub(crate) fn peak_at(
+    map: &EmbeddingMap,
+    basis: &[f32],
+    r: usize,
+    (row, col): (usize, usize),
+    score: f32,
+    second: f32,
+) -> Peak {
     let (du, dv) = subpixel_offset(&neighbourhood(map, basis, r, row, col));
     Peak {
         row,
