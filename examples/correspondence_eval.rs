@@ -21,7 +21,7 @@ use rayemb::drr::{HuConversion, LabelMap, Mask, Phantom, TOTALSEGMENTATOR_BONES,
 use rayemb::embed::{Augmentation, TrainingScene, Weights};
 use rayemb::geom::{Camera, Detector, TemplateGrid, median, percentile};
 use rayemb::landmarks::{Templates, detect, sample_points};
-use rayemb::subspace::TtaConfig;
+use rayemb::subspace::{Ranking, TtaConfig};
 use rayemb_dev::eval_dev::EvalDev;
 
 /// Measure 2D landmark detection against the true projections.
@@ -45,9 +45,10 @@ struct Args {
     /// Side of the simulated views (px, 300 mm detector at 1020 mm).
     #[arg(long, default_value_t = 256)]
     size: usize,
-    /// Block-average the CT by these factors before rendering templates (as in training).
-    #[arg(long, value_delimiter = ',', default_value = "4,4,2")]
-    downsample: Vec<usize>,
+    /// Block-average the CT by these factors before rendering templates (default: as the
+    /// weights' training record says, else 4,4,2).
+    #[arg(long, value_delimiter = ',')]
+    downsample: Option<Vec<usize>>,
     /// Points sampled in the bone mask per view.
     #[arg(long, default_value_t = 3000)]
     points: usize,
@@ -57,9 +58,19 @@ struct Args {
     /// Test-time-augmentation rounds.
     #[arg(long, default_value_t = 10)]
     rounds: usize,
+    /// How the kept points are chosen: by peak similarity (the paper) or by peak ratio.
+    #[arg(long, value_enum, default_value = "similarity")]
+    ranking: RankBy,
     /// Seed of the points and the template subsets.
     #[arg(long, default_value_t = 0)]
     seed: u64,
+}
+
+/// [`Ranking`] on the command line.
+#[derive(Clone, Copy, clap::ValueEnum)]
+enum RankBy {
+    Similarity,
+    PeakRatio,
 }
 
 /// One view to evaluate: its image, its true camera.
@@ -70,10 +81,18 @@ struct View {
 }
 
 /// The CT's attenuation for rendering templates and its bone mask (full resolution, for points).
-fn ct_scene(args: &Args, ct: &PathBuf, mask: &PathBuf) -> Result<(Volume<f32>, Mask), rayemb_dev::DevError> {
+fn ct_scene(
+    args: &Args,
+    weights: &Weights,
+    ct: &PathBuf,
+    mask: &PathBuf,
+) -> Result<(Volume<f32>, Mask), rayemb_dev::DevError> {
     let hu = Volume::from_nifti(ct)?;
     let bone = Mask::from_labels(&LabelMap::from_nifti_labels(mask)?, TOTALSEGMENTATOR_BONES);
-    let f: [usize; 3] = args.downsample.as_slice().try_into().map_err(|_| "--downsample takes three factors")?;
+    let recorded: Option<Vec<usize>> =
+        weights.training.get("downsample").and_then(|v| serde_json::from_value(v.clone()).ok());
+    let f = args.downsample.clone().or(recorded).unwrap_or_else(|| vec![4, 4, 2]);
+    let f: [usize; 3] = f.as_slice().try_into().map_err(|_| "--downsample takes three factors")?;
     let coarse = if f == [1, 1, 1] { hu } else { hu.downsample(f)? };
     Ok((HuConversion::physical().apply(&coarse)?, bone))
 }
@@ -98,7 +117,7 @@ fn main() -> Result<(), rayemb_dev::DevError> {
             (mu, bone, views)
         }
         (None, Some(dir), Some(ct), Some(mask)) => {
-            let (mu, bone) = ct_scene(&args, ct, mask)?;
+            let (mu, bone) = ct_scene(&args, &weights, ct, mask)?;
             let data = EvalDev::open(dir)?;
             let views = data
                 .cases()
@@ -112,7 +131,12 @@ fn main() -> Result<(), rayemb_dev::DevError> {
     let t0 = Instant::now();
     let templates = Templates::render(&weights, &attenuation, &TemplateGrid::default(), first.camera.detector())?;
     let template_ms = t0.elapsed().as_secs_f64() * 1e3;
-    let tta = TtaConfig::default().with_top_k(args.top_k).with_rounds(args.rounds).with_seed(args.seed);
+    let ranking = match args.ranking {
+        RankBy::Similarity => Ranking::Similarity,
+        RankBy::PeakRatio => Ranking::PeakRatio,
+    };
+    let tta =
+        TtaConfig::default().with_top_k(args.top_k).with_rounds(args.rounds).with_seed(args.seed).with_ranking(ranking);
     let mut all = Vec::new();
     let mut times = Vec::new();
     for (i, view) in views.iter().enumerate() {
@@ -158,6 +182,7 @@ fn main() -> Result<(), rayemb_dev::DevError> {
             "points": args.points,
             "top_k": args.top_k,
             "rounds": args.rounds,
+            "ranking": format!("{ranking:?}"),
             "weights": weights_path.display().to_string(),
         })
     );

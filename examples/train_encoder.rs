@@ -3,13 +3,17 @@
 //! ```text
 //! # the phantom (seed 0), 128 x 128 DRRs:
 //! cargo run --release --example train_encoder -- --out weights/phantom.safetensors --steps 3000
-//! # the example CT, 4 x 4 x 2 downsampled for rendering speed, bones from its label map:
+//! # the example CT, 2 x 2 x 1 block-averaged (1.4 mm voxels, finer than the 128 px query's
+//! # 1.95 mm pixels at the isocentre), bones from its label map, cosine decay of the rate:
 //! cargo run --release --example train_encoder -- --ct data/cxr.nii.gz --mask data/mask.nii.gz \
-//!     --downsample 4,4,2 --out weights/cxr.safetensors --steps 3000
+//!     --downsample 2,2,1 --lr 1e-3 --final-lr-fraction 0.05 --out weights/cxr.safetensors --steps 3400
 //! ```
-//! Writes the weights (safetensors with the hyper-parameters as metadata), a checkpoint next to
-//! them every `--checkpoint-every` steps (`--resume` continues from it) and a JSON-lines metrics
-//! log (`<out>.metrics.jsonl`: step, loss, validation error in px, times).
+//! Writes the weights (safetensors with the hyper-parameters as metadata, the training record
+//! including `--downsample`, which `correspondence_eval` reads to render templates the same way), a
+//! checkpoint next to them every `--checkpoint-every` steps (`--resume` continues from it) and a
+//! JSON-lines metrics log (`<out>.metrics.jsonl`: step, loss, validation error in px, times).
+//! With `RAYEMB_PROFILE=1` it also prints, per step, the milliseconds spent in each hand-written
+//! kernel (convolution, group norm and fused loss, forward and backward).
 
 use std::io::Write;
 use std::path::PathBuf;
@@ -46,6 +50,9 @@ struct Args {
     /// Learning rate (the paper: 1e-4).
     #[arg(long, default_value_t = 1e-4)]
     lr: f64,
+    /// Cosine-decay the learning rate to this fraction of --lr at the last step (1: constant).
+    #[arg(long, default_value_t = 1.0)]
+    final_lr_fraction: f64,
     /// InfoNCE temperature (the paper: 1e-4).
     #[arg(long, default_value_t = 1e-4)]
     temperature: f64,
@@ -108,6 +115,7 @@ fn main() -> Result<(), rayemb_dev::DevError> {
     let (scenes, data) = scenes(&args)?;
     let mut config =
         TrainConfig::default().with_steps(args.steps).with_seed(args.seed).with_optimiser(args.lr, args.temperature);
+    config.final_lr_fraction = args.final_lr_fraction;
     config.queries_per_step = args.queries;
     config.validate_every = args.validate_every;
     config.checkpoint_every = args.checkpoint_every;
@@ -134,6 +142,13 @@ fn main() -> Result<(), rayemb_dev::DevError> {
     let mut io_error = None;
     trainer.run(Some(&checkpoint), |rec| {
         bar.set_position(rec.step as u64);
+        if std::env::var_os("RAYEMB_PROFILE").is_some() {
+            let ms: Vec<String> = rayemb::embed::OP_NANOS
+                .iter()
+                .map(|a| format!("{:.0}", a.swap(0, std::sync::atomic::Ordering::Relaxed) as f64 / 1e6))
+                .collect();
+            eprintln!("step {} ops ms (conv f/b, norm f/b, loss f/b): {}", rec.step, ms.join(" "));
+        }
         let val = rec.val_median_px.map(|v| format!(" val {v:.2} px")).unwrap_or_default();
         bar.set_message(format!("loss {:.3}{val}", rec.loss));
         let line = serde_json::to_string(rec).unwrap_or_default();
@@ -145,7 +160,12 @@ fn main() -> Result<(), rayemb_dev::DevError> {
     if let Some(e) = io_error {
         return Err(format!("{}: {e}", log_path.display()).into());
     }
-    trainer.weights(&data).save(&args.out)?;
+    let mut weights = trainer.weights(&data);
+    // Templates must be rendered from the CT as the encoder saw it (correspondence_eval reads it).
+    if let (Some(f), Some(record)) = (&args.downsample, weights.training.as_object_mut()) {
+        record.insert("downsample".into(), serde_json::json!(f));
+    }
+    weights.save(&args.out)?;
     println!(
         "{}",
         serde_json::json!({"weights": args.out.display().to_string(), "steps": trainer.steps_done(), "data": data})

@@ -199,15 +199,9 @@ pub(crate) fn upsample2(x: &Tensor) -> Result<Tensor> {
 /// `i` of a grid of `n` covering `[i, i + 1)` in units of its own pitch (centres at `i + 0.5`).
 pub(crate) fn interpolation_matrix(out: usize, inp: usize, device: &Device) -> Result<Tensor> {
     let mut m = vec![0f32; out * inp];
-    let scale = inp as f64 / out as f64;
-    for o in 0..out {
-        // Centre of output sample o in input sample units, minus 0.5 to index centres.
-        let x = ((o as f64 + 0.5) * scale - 0.5).clamp(0.0, (inp - 1) as f64);
-        let i0 = x.floor() as usize;
-        let i1 = (i0 + 1).min(inp - 1);
-        let f = (x - i0 as f64) as f32;
-        m[o * inp + i0] += 1.0 - f;
-        m[o * inp + i1] += f;
+    for (o, t) in crate::ops::linear_taps(out, inp).iter().enumerate() {
+        m[o * inp + t.i0] += t.w0;
+        m[o * inp + t.i1] += t.w1;
     }
     Tensor::from_vec(m, (out, inp), device)
 }

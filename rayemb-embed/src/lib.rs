@@ -19,9 +19,13 @@
 //! mismatch; [`Preprocess`] prepares real X-rays (resize keeping the intrinsics, min-max or
 //! percentile normalisation, optional log transform).
 //!
-//! A training step (6 queries + 4 templates at 128 x 128, 0.85 M parameters) took about
-//! 3.5 s on this project's 2-core machine while another job shared it: rendering 0.15-0.3 s,
-//! forward 0.9 s, backward 2.1 s, optimiser 0.02 s (`StepRecord` logs the split per step).
+//! A training step (6 queries + 4 templates at 128 x 128, 0.85 M parameters) takes about 0.75 s
+//! on this project's 2-core machine when it is otherwise idle (4 x 4 x 2 CT: rendering 0.07 s,
+//! forward 0.16 s, backward 0.5 s; a 2 x 2 x 1 CT renders in 0.15 s). The loss is evaluated at the
+//! encoder's cell resolution with the bilinear upsampling folded in ([`subspace_info_nce_cells`])
+//! and a vectorised exponential: with the per-pixel loss and glibc's `expf` the same step took
+//! 1.5 s. `StepRecord` logs the split per step; `RAYEMB_PROFILE=1` makes `train_encoder` print
+//! the time of each kernel.
 #![deny(missing_docs)]
 
 mod encoder;
@@ -35,7 +39,9 @@ mod weights;
 
 pub use encoder::{Encoder, EncoderConfig};
 pub use error::EmbedError;
-pub use loss::{bilinear_sampling_matrix, gram_schmidt, info_nce, subspace_info_nce, subspace_similarity};
+pub use loss::{
+    bilinear_sampling_matrix, gram_schmidt, info_nce, subspace_info_nce, subspace_info_nce_cells, subspace_similarity,
+};
 #[doc(hidden)]
 pub use ops::OP_NANOS;
 pub use preprocess::{Normalization, Preprocess};

@@ -109,6 +109,34 @@ pub fn subspace_info_nce(basis: &Tensor, pixels: &Tensor, targets: &[u32], tempe
     basis.contiguous()?.apply_op2(&pixels.contiguous()?, op)
 }
 
+/// [`subspace_info_nce`] on pixel embeddings interpolated bilinearly from the encoder's raw
+/// cells, without forming them: `raw` is one image's `h x w x D` cells (as
+/// [`crate::Encoder::forward`] gives per image) and `pixels` the `(H, W)` grid that
+/// [`crate::Encoder::upsample_to_pixels`] would produce. The same values and gradients as
+/// `subspace_info_nce(basis, upsample_to_pixels(raw, H, W), ..)` at a fraction of the cost: the
+/// product with the bases is taken per cell, not per pixel.
+///
+/// ```
+/// use candle_core::{Device, Tensor};
+/// let u = Tensor::new(&[[[1f32, 0.0]]], &Device::Cpu)?;
+/// let raw = Tensor::new(&[[[2f32, 0.0], [0.0, 1.0]]], &Device::Cpu)?; // 1 x 2 cells
+/// // Pixel 0 of a 1 x 8 grid reads the first cell only: the true projection scores 1.
+/// let right = rayemb_embed::subspace_info_nce_cells(&u, &raw, (1, 8), &[0], 0.1)?.to_vec1::<f32>()?[0];
+/// let wrong = rayemb_embed::subspace_info_nce_cells(&u, &raw, (1, 8), &[7], 0.1)?.to_vec1::<f32>()?[0];
+/// assert!(right < wrong);
+/// # Ok::<(), Box<dyn std::error::Error>>(())
+/// ```
+pub fn subspace_info_nce_cells(
+    basis: &Tensor,
+    raw: &Tensor,
+    pixels: (usize, usize),
+    targets: &[u32],
+    temperature: f64,
+) -> Result<Tensor> {
+    let op = crate::ops::RawSubspaceInfoNce { targets: targets.to_vec(), temperature: temperature as f32, pixels };
+    basis.contiguous()?.apply_op2(&raw.contiguous()?, op)
+}
+
 /// The `n x (h·w)` matrix that samples an `h x w` grid of cells bilinearly at pixel positions
 /// `(u, v)` of an image `stride` times larger (cell `(i, j)` centred at pixel
 /// `((j + 0.5) stride, (i + 0.5) stride)`), clamping at the outer cell centres. Multiplying it

@@ -440,8 +440,7 @@ impl SubspaceInfoNce {
                     *sx = (proj + 1e-12).sqrt() * inv[x];
                     max = max.max(*sx * inv_tau);
                 }
-                let sum: f64 = si.iter().map(|sx| ((*sx * inv_tau - max) as f64).exp()).sum();
-                max + sum.ln() as f32
+                max + exp_sum(si, inv_tau, max).ln() as f32
             })
             .collect();
         (g, s, inv, lse)
@@ -482,7 +481,7 @@ impl CustomOp2 for SubspaceInfoNce {
         g.par_chunks_mut(t * p).zip(s.par_chunks_mut(p)).enumerate().for_each(|(i, (gi, si))| {
             let target = self.targets[i] as usize;
             for x in 0..p {
-                let soft = (si[x] * inv_tau - lse[i]).exp();
+                let soft = fast_exp(si[x] * inv_tau - lse[i]);
                 let a = go[i] * (soft - f32::from(u8::from(x == target))) * inv_tau;
                 // r = s |e|, so a / (r |e|) = a / (s |e|²).
                 let r = si[x] / inv[x];
@@ -505,6 +504,245 @@ impl CustomOp2 for SubspaceInfoNce {
         });
         let dev = basis.device();
         Ok((Some(Tensor::from_vec(du, (n, t, d), dev)?), Some(Tensor::from_vec(de, (p, d), dev)?)))
+    }
+}
+
+/// The two taps of 1D linear interpolation from `inp` samples to `out`: output sample `o` reads
+/// `w0 · in[i0] + w1 · in[i1]`, sample `i` of a grid of `n` covering `[i, i + 1)` in units of its
+/// own pitch (centres at `i + 0.5`), clamped at the outer centres.
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct Taps {
+    pub(crate) i0: usize,
+    pub(crate) w0: f32,
+    pub(crate) i1: usize,
+    pub(crate) w1: f32,
+}
+
+/// [`Taps`] of every output sample.
+pub(crate) fn linear_taps(out: usize, inp: usize) -> Vec<Taps> {
+    let scale = inp as f64 / out as f64;
+    (0..out)
+        .map(|o| {
+            let x = ((o as f64 + 0.5) * scale - 0.5).clamp(0.0, (inp - 1) as f64);
+            let i0 = x.floor() as usize;
+            let f = (x - i0 as f64) as f32;
+            Taps { i0, w0: 1.0 - f, i1: (i0 + 1).min(inp - 1), w1: f }
+        })
+        .collect()
+}
+
+/// [`SubspaceInfoNce`] on the encoder's raw `h x w x D` cells instead of `H x W x D` pixel
+/// embeddings, with the bilinear upsampling to pixels folded in: because interpolation is linear,
+/// `Uᵀ e(x)` is the interpolation of `Uᵀ r(c)` over the four cells `c` around `x`, so the
+/// expensive product is taken at cell resolution (16x fewer columns at stride 4) and only the
+/// per-pixel scores at pixel resolution. The values are those of
+/// `subspace_info_nce(basis, upsample_to_pixels(raw))`; the backward skips the pixels whose
+/// softmax weight underflowed to zero (nearly all of them at τ = 1e-4).
+pub(crate) struct RawSubspaceInfoNce {
+    pub(crate) targets: Vec<u32>,
+    pub(crate) temperature: f32,
+    /// `(H, W)`, the pixel grid.
+    pub(crate) pixels: (usize, usize),
+}
+
+/// A pixel's four cells (flat indices) and their bilinear weights.
+type PixelTaps = ([usize; 4], [f32; 4]);
+
+/// The [`PixelTaps`] of each pixel, row-major pixels.
+fn pixel_taps((hp, wp): (usize, usize), (h, w): (usize, usize)) -> Vec<PixelTaps> {
+    let (ty, tx) = (linear_taps(hp, h), linear_taps(wp, w));
+    let mut out = Vec::with_capacity(hp * wp);
+    for a in &ty {
+        for b in &tx {
+            out.push((
+                [a.i0 * w + b.i0, a.i0 * w + b.i1, a.i1 * w + b.i0, a.i1 * w + b.i1],
+                [a.w0 * b.w0, a.w0 * b.w1, a.w1 * b.w0, a.w1 * b.w1],
+            ));
+        }
+    }
+    out
+}
+
+impl RawSubspaceInfoNce {
+    fn dims(&self, l1: &Layout, l2: &Layout) -> Result<(usize, usize, usize, usize, usize)> {
+        let (n, t, d) = l1.shape().dims3()?;
+        let (h, w, d2) = l2.shape().dims3()?;
+        let p = self.pixels.0 * self.pixels.1;
+        if d != d2 || self.targets.len() != n || self.targets.iter().any(|x| *x as usize >= p) || h * w == 0 {
+            return Err(candle_core::Error::Msg("raw_subspace_info_nce: mismatched shapes or targets".into()));
+        }
+        Ok((n, t, d, h, w))
+    }
+
+    /// The cell products `Uᵀ r` (`N·T x h·w`), the pixel taps and `1 / |e(x)|` per pixel.
+    fn prepare(
+        &self,
+        u: &[f32],
+        raw: &[f32],
+        (n, t, d, h, w): (usize, usize, usize, usize, usize),
+    ) -> (Vec<f32>, Vec<PixelTaps>, Vec<f32>) {
+        let hw = h * w;
+        let mut g = vec![0f32; n * t * hw];
+        gemm(&mut g, u, false, raw, true, n * t, d, hw);
+        let taps = pixel_taps(self.pixels, (h, w));
+        let inv: Vec<f32> = taps
+            .par_iter()
+            .map(|(c, wt)| {
+                let mut e2 = 0f32;
+                for k in 0..d {
+                    let v: f32 = (0..4).map(|j| wt[j] * raw[c[j] * d + k]).sum();
+                    e2 += v * v;
+                }
+                1.0 / (e2 + 1e-12).sqrt()
+            })
+            .collect();
+        (g, taps, inv)
+    }
+
+    /// One point's scores over all pixels into `s` and their log-sum-exp at `1 / τ`.
+    fn point_scores(gi: &[f32], hw: usize, taps: &[PixelTaps], inv: &[f32], inv_tau: f32, s: &mut [f32]) -> f32 {
+        let t = gi.len() / hw;
+        let mut max = f32::NEG_INFINITY;
+        for (x, sx) in s.iter_mut().enumerate() {
+            let (c, wt) = &taps[x];
+            let mut proj = 0f32;
+            for k in 0..t {
+                let gk = &gi[k * hw..(k + 1) * hw];
+                let v = wt[0] * gk[c[0]] + wt[1] * gk[c[1]] + wt[2] * gk[c[2]] + wt[3] * gk[c[3]];
+                proj += v * v;
+            }
+            *sx = (proj + 1e-12).sqrt() * inv[x];
+            max = max.max(*sx * inv_tau);
+        }
+        max + exp_sum(s, inv_tau, max).ln() as f32
+    }
+}
+
+/// `Σ exp(scale · s - shift)` in lanes of 16 that the compiler vectorises.
+fn exp_sum(s: &[f32], scale: f32, shift: f32) -> f64 {
+    let mut acc = [0f32; 16];
+    let mut chunks = s.chunks_exact(16);
+    for c in &mut chunks {
+        for (a, v) in acc.iter_mut().zip(c) {
+            *a += fast_exp(v * scale - shift);
+        }
+    }
+    let tail: f64 = chunks.remainder().iter().map(|v| f64::from(fast_exp(v * scale - shift))).sum();
+    acc.iter().map(|a| f64::from(*a)).sum::<f64>() + tail
+}
+
+/// `exp(x)` to about 2e-7 relative error, branch-free so that loops over it vectorise: the
+/// softmax over all pixels takes hundreds of thousands per point and glibc's scalar `expf` took
+/// most of the loss's time. Exactly 0 below -87 (where f32 would go subnormal).
+#[inline(always)]
+fn fast_exp(x: f32) -> f32 {
+    const LOG2E: f32 = std::f32::consts::LOG2_E;
+    const LN2_HI: f32 = 0.693_359_4;
+    const LN2_LO: f32 = -2.121_944_4e-4;
+    let xc = x.clamp(-87.0, 88.0);
+    let n = (xc * LOG2E + 0.5).floor();
+    let r = xc - n * LN2_HI - n * LN2_LO;
+    let p = 1.0 + r * (1.0 + r * (0.5 + r * (1.0 / 6.0 + r * (1.0 / 24.0 + r * (1.0 / 120.0 + r * (1.0 / 720.0))))));
+    let scale = f32::from_bits(((n as i32 + 127) as u32) << 23);
+    if x < -87.0 { 0.0 } else { p * scale }
+}
+
+impl CustomOp2 for RawSubspaceInfoNce {
+    fn name(&self) -> &'static str {
+        "raw_subspace_info_nce"
+    }
+
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
+        let t0 = std::time::Instant::now();
+        let dims = self.dims(l1, l2)?;
+        let (n, t, _, h, w) = dims;
+        let hw = h * w;
+        let p = self.pixels.0 * self.pixels.1;
+        let (g, taps, inv) = self.prepare(slice(s1, l1)?, slice(s2, l2)?, dims);
+        let inv_tau = 1.0 / self.temperature;
+        let out: Vec<f32> = (0..n)
+            .into_par_iter()
+            .map_init(
+                || vec![0f32; p],
+                |s, i| {
+                    let lse = Self::point_scores(&g[i * t * hw..(i + 1) * t * hw], hw, &taps, &inv, inv_tau, s);
+                    lse - s[self.targets[i] as usize] * inv_tau
+                },
+            )
+            .collect();
+        tally(4, t0);
+        Ok((CpuStorage::F32(out), Shape::from(n)))
+    }
+
+    fn bwd(
+        &self,
+        basis: &Tensor,
+        raw: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let t0 = std::time::Instant::now();
+        let (n, t, d) = basis.dims3()?;
+        let (h, w, _) = raw.dims3()?;
+        let (hw, p) = (h * w, self.pixels.0 * self.pixels.1);
+        let (u, r, go) = (values(basis)?, values(raw)?, values(grad)?);
+        let (g, taps, inv) = self.prepare(&u, &r, (n, t, d, h, w));
+        let inv_tau = 1.0 / self.temperature;
+        // Per point: dloss/dG at cell resolution (the adjoint of the interpolation) and, per
+        // pixel, the coefficient c_x of e(x) in the gradient through 1 / |e(x)|.
+        let mut dg = vec![0f32; n * t * hw];
+        let mut coef = vec![0f32; n * p];
+        dg.par_chunks_mut(t * hw).zip(coef.par_chunks_mut(p)).enumerate().for_each_init(
+            || (vec![0f32; p], vec![0f32; t]),
+            |(s, v), (i, (dgi, ci))| {
+                let gi = &g[i * t * hw..(i + 1) * t * hw];
+                let lse = Self::point_scores(gi, hw, &taps, &inv, inv_tau, s);
+                let target = self.targets[i] as usize;
+                for x in 0..p {
+                    let soft = fast_exp(s[x] * inv_tau - lse);
+                    let a = go[i] * (soft - f32::from(u8::from(x == target))) * inv_tau;
+                    if a == 0.0 {
+                        continue;
+                    }
+                    let (c, wt) = &taps[x];
+                    let mut proj = 0f32;
+                    for (k, vk) in v.iter_mut().enumerate() {
+                        let gk = &gi[k * hw..(k + 1) * hw];
+                        *vk = wt[0] * gk[c[0]] + wt[1] * gk[c[1]] + wt[2] * gk[c[2]] + wt[3] * gk[c[3]];
+                        proj += *vk * *vk;
+                    }
+                    let scale = a * inv[x] / (proj + 1e-12).sqrt();
+                    for (k, vk) in v.iter().enumerate() {
+                        let b = vk * scale;
+                        let dk = &mut dgi[k * hw..(k + 1) * hw];
+                        for j in 0..4 {
+                            dk[c[j]] += wt[j] * b;
+                        }
+                    }
+                    ci[x] = a * s[x] * inv[x] * inv[x];
+                }
+            },
+        );
+        let mut du = vec![0f32; n * t * d];
+        gemm(&mut du, &dg, false, &r, false, n * t, hw, d);
+        let mut dr = vec![0f32; hw * d];
+        gemm(&mut dr, &dg, true, &u, false, hw, n * t, d);
+        // Through the norms: de(x) = -(Σ_i c_ix) e(x), spread back over the pixel's cells.
+        for (x, (c, wt)) in taps.iter().enumerate() {
+            let cx: f32 = (0..n).map(|i| coef[i * p + x]).sum();
+            if cx == 0.0 {
+                continue;
+            }
+            for k in 0..d {
+                let e: f32 = (0..4).map(|j| wt[j] * r[c[j] * d + k]).sum();
+                for j in 0..4 {
+                    dr[c[j] * d + k] -= cx * wt[j] * e;
+                }
+            }
+        }
+        let dev = basis.device();
+        tally(5, t0);
+        Ok((Some(Tensor::from_vec(du, (n, t, d), dev)?), Some(Tensor::from_vec(dr, (h, w, d), dev)?)))
     }
 }
 
@@ -639,20 +877,72 @@ mod tests {
         let fused = |b: &Tensor, e: &Tensor| -> Result<Tensor> {
             b.apply_op2(e, SubspaceInfoNce { targets: targets.clone(), temperature: tau as f32 })?.mean_all()
         };
-        let a = composed(&basis, &e).unwrap().to_scalar::<f32>().unwrap();
-        let b = fused(&basis, &e).unwrap().to_scalar::<f32>().unwrap();
+        let ve = same_loss_and_gradients(composed, fused, &basis, &e);
+        check_grad(|x| fused(&basis, x), &ve, &[0, 40, 133, 299]);
+    }
+
+    /// Checks that two losses of `(basis, embeddings)` agree in value and in both gradients;
+    /// returns the embeddings as a variable for further checks.
+    fn same_loss_and_gradients(
+        reference: impl Fn(&Tensor, &Tensor) -> Result<Tensor>,
+        ours: impl Fn(&Tensor, &Tensor) -> Result<Tensor>,
+        basis: &Tensor,
+        e: &Tensor,
+    ) -> Var {
+        let a = reference(basis, e).unwrap().to_scalar::<f32>().unwrap();
+        let b = ours(basis, e).unwrap().to_scalar::<f32>().unwrap();
         assert!((a - b).abs() < 1e-4 * (1.0 + a.abs()), "{a} vs {b}");
-        let vb = Var::from_tensor(&basis).unwrap();
-        let ve = Var::from_tensor(&e).unwrap();
-        let ga = composed(vb.as_tensor(), ve.as_tensor()).unwrap().backward().unwrap();
-        let gb = fused(vb.as_tensor(), ve.as_tensor()).unwrap().backward().unwrap();
+        let vb = Var::from_tensor(basis).unwrap();
+        let ve = Var::from_tensor(e).unwrap();
+        let ga = reference(vb.as_tensor(), ve.as_tensor()).unwrap().backward().unwrap();
+        let gb = ours(vb.as_tensor(), ve.as_tensor()).unwrap().backward().unwrap();
         for v in [&vb, &ve] {
             let x = values(ga.get(v.as_tensor()).unwrap()).unwrap();
             let y = values(gb.get(v.as_tensor()).unwrap()).unwrap();
             let scale = x.iter().fold(0f32, |m, v| m.max(v.abs()));
             let err = x.iter().zip(&y).fold(0f32, |m, (a, b)| m.max((a - b).abs()));
-            assert!(err < 1e-3 * scale.max(1e-6), "gradient error {err} of scale {scale}");
+            assert!(scale > 1e-3 && err < 1e-3 * scale, "gradient error {err} of scale {scale}");
         }
-        check_grad(|x| fused(&basis, x), &ve, &[0, 40, 133, 299]);
+        ve
+    }
+
+    #[test]
+    fn fast_exp_matches_exp() {
+        let mut worst = 0f64;
+        for i in 0..=20_000 {
+            let x = -87.0 + 175.0 * i as f32 / 20_000.0;
+            let (a, b) = (f64::from(fast_exp(x)), f64::from(x).exp());
+            worst = worst.max((a - b).abs() / b);
+        }
+        assert!(worst < 5e-7, "relative error {worst}");
+        assert_eq!(fast_exp(-1e4), 0.0);
+        let s = [0.1f32, 0.5, 0.9];
+        let direct: f64 = s.iter().map(|v| (f64::from(*v) * 10.0 - 2.0).exp()).sum();
+        assert!((exp_sum(&s, 10.0, 2.0) - direct).abs() < 1e-5 * direct);
+    }
+
+    #[test]
+    fn raw_subspace_info_nce_matches_the_loss_on_upsampled_pixels() {
+        let dev = Device::Cpu;
+        let (n, t, d, h, w, hp, wp) = (3, 4, 6, 3, 4, 12, 16);
+        let f = uniform(-1f32, 1f32, (n, t, d), 10);
+        let mask = Tensor::ones((n, t), candle_core::DType::F32, &dev).unwrap();
+        let basis = crate::loss::gram_schmidt(&f, &mask).unwrap();
+        let raw = uniform(-1f32, 1f32, (h, w, d), 11);
+        let targets = vec![5u32, 100, 191];
+        let tau = 0.05;
+        let upsampled = |b: &Tensor, r: &Tensor| -> Result<Tensor> {
+            let px = crate::Encoder::upsample_to_pixels(&r.unsqueeze(0)?, hp, wp)?.reshape((hp * wp, d))?;
+            b.apply_op2(&px, SubspaceInfoNce { targets: targets.clone(), temperature: tau })?.mean_all()
+        };
+        let folded = |b: &Tensor, r: &Tensor| -> Result<Tensor> {
+            b.apply_op2(r, RawSubspaceInfoNce { targets: targets.clone(), temperature: tau, pixels: (hp, wp) })?
+                .mean_all()
+        };
+        let vr = same_loss_and_gradients(upsampled, folded, &basis, &raw);
+        check_grad(|x| folded(&basis, x), &vr, &[0, 17, 40, 71]);
+        // Mismatched inputs are an error, not a panic.
+        let bad = RawSubspaceInfoNce { targets: vec![999], temperature: tau, pixels: (hp, wp) };
+        assert!(basis.narrow(0, 0, 1).unwrap().apply_op2(&raw, bad).is_err());
     }
 }

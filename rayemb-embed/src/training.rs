@@ -15,7 +15,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::encoder::{Encoder, EncoderConfig};
 use crate::error::EmbedError;
-use crate::loss::{bilinear_sampling_matrix, gram_schmidt, subspace_info_nce, subspace_similarity};
+use crate::loss::{bilinear_sampling_matrix, gram_schmidt, subspace_info_nce_cells, subspace_similarity};
 use crate::preprocess::Preprocess;
 use crate::weights::{EXTRA_PREFIX, Weights};
 
@@ -101,6 +101,11 @@ pub struct TrainConfig {
     pub temperature: f64,
     /// Adam learning rate.
     pub learning_rate: f64,
+    /// The learning rate at the last step as a fraction of `learning_rate`, reached by cosine
+    /// decay over `steps` (1: constant, the paper's setting). Records written before the field
+    /// existed read as 1.
+    #[serde(default = "constant_rate")]
+    pub final_lr_fraction: f64,
     /// Gradient-norm clipping.
     pub grad_clip: f64,
     /// Seed of every random choice.
@@ -129,6 +134,10 @@ pub struct TrainConfig {
     pub time_budget_s: Option<f64>,
 }
 
+fn constant_rate() -> f64 {
+    1.0
+}
+
 impl Default for TrainConfig {
     fn default() -> Self {
         Self {
@@ -138,6 +147,7 @@ impl Default for TrainConfig {
             templates: 4,
             temperature: 1e-4,
             learning_rate: 1e-4,
+            final_lr_fraction: 1.0,
             grad_clip: 10.0,
             seed: 0,
             image_size: 128,
@@ -185,6 +195,30 @@ impl TrainConfig {
         self.learning_rate = learning_rate;
         self.temperature = temperature;
         self
+    }
+
+    /// Sets the cosine decay's final fraction of the learning rate.
+    ///
+    /// ```
+    /// let c = rayemb_embed::TrainConfig::default().with_steps(100).with_final_lr_fraction(0.1);
+    /// assert!((c.learning_rate_at(0) - 1e-4).abs() < 1e-12 && (c.learning_rate_at(100) - 1e-5).abs() < 1e-12);
+    /// ```
+    pub fn with_final_lr_fraction(mut self, fraction: f64) -> Self {
+        self.final_lr_fraction = fraction;
+        self
+    }
+
+    /// The learning rate of step `step` (0-based): cosine from `learning_rate` at 0 to
+    /// `learning_rate · final_lr_fraction` at `steps`.
+    ///
+    /// ```
+    /// let c = rayemb_embed::TrainConfig::default();
+    /// assert_eq!(c.learning_rate_at(500), c.learning_rate); // constant by default
+    /// ```
+    pub fn learning_rate_at(&self, step: usize) -> f64 {
+        let progress = (step as f64 / self.steps.max(1) as f64).min(1.0);
+        let f = self.final_lr_fraction;
+        self.learning_rate * (f + (1.0 - f) * 0.5 * (1.0 + (std::f64::consts::PI * progress).cos()))
     }
 
     fn detector(&self) -> Result<Detector, EmbedError> {
@@ -483,6 +517,15 @@ impl Trainer {
         scenes: impl IntoIterator<Item = TrainingScene>,
     ) -> Result<Self, EmbedError> {
         let scenes: Vec<TrainingScene> = scenes.into_iter().collect();
+        let rates = [config.learning_rate, config.final_lr_fraction];
+        if rates.iter().any(|r| !r.is_finite() || *r < 0.0) {
+            return Err(EmbedError::Config {
+                reason: format!(
+                    "learning_rate {} and final_lr_fraction {} must be finite and >= 0",
+                    config.learning_rate, config.final_lr_fraction
+                ),
+            });
+        }
         if scenes.is_empty() {
             return Err(EmbedError::Config { reason: "training needs at least one scene".into() });
         }
@@ -627,7 +670,7 @@ impl Trainer {
         let mut losses = Vec::with_capacity(nq);
         let mut sims = Vec::with_capacity(nq);
         for (q, x) in samples.iter().enumerate() {
-            let query = Encoder::upsample_to_pixels(&raw.narrow(0, q, 1)?, s, s)?.reshape((s * s, d))?;
+            let cells = raw.narrow(0, q, 1)?.squeeze(0)?; // h x w x D
             let n = x.targets.len();
             let mut per_template = Vec::with_capacity(tpl);
             let mut mask = vec![0f32; n * tpl];
@@ -654,11 +697,12 @@ impl Trainer {
                 .collect();
             let weights: Vec<f32> =
                 (0..n).map(|i| f32::from(u8::from(mask[i * tpl..(i + 1) * tpl].iter().any(|m| *m > 0.0)))).collect();
-            let per_point = subspace_info_nce(&basis, &query, &targets, self.config.temperature)?;
+            let per_point = subspace_info_nce_cells(&basis, &cells, (s, s), &targets, self.config.temperature)?;
             let total: f32 = weights.iter().sum();
             let w = Tensor::from_vec(weights, n, &self.device)?;
             losses.push((per_point * w)?.sum_all()?.affine(1.0 / f64::from(total.max(1.0)), 0.0)?);
             if with_similarity {
+                let query = Encoder::upsample_to_pixels(&cells.unsqueeze(0)?, s, s)?.reshape((s * s, d))?;
                 sims.push(subspace_similarity(&basis, &query)?);
             }
         }
@@ -742,6 +786,7 @@ impl Trainer {
             let scale = self.config.grad_clip / norm;
             g = g.into_iter().map(|t| t * scale).collect::<candle_core::Result<_>>()?;
         }
+        self.adam.lr = self.config.learning_rate_at(self.step);
         self.adam.step(&self.vars, &g)?;
         self.step += 1;
         let t4 = Instant::now();

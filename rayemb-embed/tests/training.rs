@@ -93,3 +93,16 @@ fn weights_round_trip_and_refuse_mismatches() {
     assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 1);
     let _ = DType::F32;
 }
+
+#[test]
+fn the_learning_rate_decays_by_cosine_and_bad_rates_are_refused() {
+    let c = tiny_config(10).with_final_lr_fraction(0.1);
+    let rates: Vec<f64> = (0..=10).map(|s| c.learning_rate_at(s)).collect();
+    assert!(rates.windows(2).all(|w| w[1] < w[0]), "{rates:?}");
+    assert!((rates[5] - 0.55 * c.learning_rate).abs() < 1e-12); // halfway: the mean of the ends
+    assert!((rates[10] - 0.1 * c.learning_rate).abs() < 1e-12);
+    for bad in [-0.5, f64::NAN] {
+        let r = Trainer::new(tiny_encoder(), tiny_config(2).with_final_lr_fraction(bad), [scene()]);
+        assert!(matches!(r, Err(EmbedError::Config { .. })), "{bad}");
+    }
+}

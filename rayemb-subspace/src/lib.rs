@@ -78,5 +78,5 @@ pub use subspace::{Subspace, SubspaceSet, rank_tolerance};
 pub use synthetic::{SyntheticConfig, SyntheticWorkload};
 pub use template::{TemplateBank, TemplateSubsets};
 pub use tta::{
-    Correspondence, SearchMode, TemplateSelection, TtaConfig, augment, choose_subsets, first_round, run_tta,
+    Correspondence, Ranking, SearchMode, TemplateSelection, TtaConfig, augment, choose_subsets, first_round, run_tta,
 };

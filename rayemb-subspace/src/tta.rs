@@ -25,7 +25,7 @@ use crate::embedding::EmbeddingMap;
 use crate::error::{SubspaceError, check_len, config};
 use crate::peak::Peak;
 use crate::peak::{best_pixel, complete_peak};
-use crate::selection::top_k;
+use crate::selection::top_k_by;
 use crate::similarity::{SearchConfig, SearchScratch, cell_maxima, search};
 use crate::subspace::SubspaceSet;
 use crate::template::{TemplateBank, TemplateSubsets};
@@ -51,6 +51,40 @@ pub enum TemplateSelection {
         /// How many of the nearest visible templates later rounds draw from (at least `T`).
         pool: usize,
     },
+}
+
+/// Which points count as the most confident: the `top_k` kept after round 0, and the order of
+/// the result.
+///
+/// ```
+/// use rayemb_subspace::Ranking;
+/// assert_eq!(Ranking::default(), Ranking::Similarity);
+/// ```
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+pub enum Ranking {
+    /// By peak similarity (the paper's choice).
+    #[default]
+    Similarity,
+    /// By distinctiveness, `1 - second / peak` ([`Peak::peak_ratio`]): a point whose best rival
+    /// peak elsewhere in the image is nearly as high is ambiguous however high its own peak.
+    PeakRatio,
+}
+
+impl Ranking {
+    /// The score of a peak under this ranking (higher is more confident).
+    ///
+    /// ```
+    /// use rayemb_subspace::{Peak, Ranking};
+    /// let p = Peak { row: 0, col: 0, value: 0.8, second: 0.6, u: 0.5, v: 0.5 };
+    /// assert_eq!(Ranking::Similarity.score(&p), 0.8);
+    /// assert!((Ranking::PeakRatio.score(&p) - 0.25).abs() < 1e-6);
+    /// ```
+    pub fn score(&self, peak: &Peak) -> f32 {
+        match self {
+            Ranking::Similarity => peak.value,
+            Ranking::PeakRatio => 1.0 - peak.peak_ratio(),
+        }
+    }
 }
 
 /// How each round searches.
@@ -92,6 +126,9 @@ pub struct TtaConfig {
     pub mode: SearchMode,
     /// Tiling and exclusion radius of exhaustive rounds.
     pub search: SearchConfig,
+    /// How the kept points are chosen and ordered.
+    #[serde(default)]
+    pub ranking: Ranking,
 }
 
 impl Default for TtaConfig {
@@ -104,6 +141,7 @@ impl Default for TtaConfig {
             selection: TemplateSelection::Random,
             mode: SearchMode::Exhaustive,
             search: SearchConfig::default(),
+            ranking: Ranking::Similarity,
         }
     }
 }
@@ -181,6 +219,17 @@ impl TtaConfig {
     /// ```
     pub fn with_search(mut self, search: SearchConfig) -> Self {
         self.search = search;
+        self
+    }
+
+    /// Sets [`TtaConfig::ranking`].
+    ///
+    /// ```
+    /// use rayemb_subspace::{Ranking, TtaConfig};
+    /// assert_eq!(TtaConfig::default().with_ranking(Ranking::PeakRatio).ranking, Ranking::PeakRatio);
+    /// ```
+    pub fn with_ranking(mut self, ranking: Ranking) -> Self {
+        self.ranking = ranking;
         self
     }
 
@@ -403,7 +452,7 @@ pub fn augment(
 }
 
 /// The paper's pipeline: [`first_round`] over all points, the `top_k` best peaks, [`augment`];
-/// returns the kept points' best rounds, best peak first.
+/// returns the kept points' best rounds, most confident first ([`TtaConfig::ranking`]).
 ///
 /// ```
 /// use rayemb_subspace::{SyntheticConfig, SyntheticWorkload, TtaConfig, run_tta};
@@ -419,12 +468,13 @@ pub fn run_tta(
     config: &TtaConfig,
 ) -> Result<Vec<Correspondence>, SubspaceError> {
     let peaks = first_round(map, bank, config)?;
-    let seeds: Vec<Correspondence> = top_k(&peaks, config.top_k)
+    let ranking = config.ranking;
+    let seeds: Vec<Correspondence> = top_k_by(&peaks, config.top_k, |p| ranking.score(p))
         .into_iter()
         .filter_map(|point| peaks[point].map(|peak| Correspondence { point, round: 0, peak }))
         .collect();
     let mut out = augment(map, bank, &seeds, config)?;
-    out.sort_by(|a, b| b.peak.value.total_cmp(&a.peak.value).then(a.point.cmp(&b.point)));
+    out.sort_by(|a, b| ranking.score(&b.peak).total_cmp(&ranking.score(&a.peak)).then(a.point.cmp(&b.point)));
     Ok(out)
 }
 
