@@ -4,7 +4,7 @@
 use std::collections::BTreeSet;
 
 use rayemb_subspace::{
-    CoarseToFineConfig, Correspondence, SearchConfig, SearchMode, SubspaceError, SubspaceSet, SyntheticConfig,
+    CoarseToFineConfig, Correspondence, Ranking, SearchConfig, SearchMode, SubspaceError, SubspaceSet, SyntheticConfig,
     SyntheticWorkload, TemplateSelection, TemplateSubsets, TtaConfig, augment, choose_subsets, first_round, run_tta,
     search, top_k,
 };
@@ -162,4 +162,24 @@ fn invisible_points_never_reach_the_top_k() {
     let out = run_tta(&w.map, &w.bank, &config).unwrap();
     assert_eq!(out.len(), 40 - hidden.len());
     assert!(out.iter().all(|c| !hidden.contains(&c.point)));
+}
+
+#[test]
+fn peak_ratio_ranking_keeps_and_orders_the_most_distinctive_points() {
+    let w = workload(30, 4);
+    let config = TtaConfig::default().with_top_k(10).with_rounds(0).with_ranking(Ranking::PeakRatio);
+    let out = run_tta(&w.map, &w.bank, &config).unwrap();
+    assert_eq!(out.len(), 10);
+    let score = |c: &Correspondence| Ranking::PeakRatio.score(&c.peak);
+    assert!(out.windows(2).all(|p| score(&p[0]) >= score(&p[1])));
+    // With no augmentation rounds the kept points are the first round's 10 most distinctive.
+    let first = first_round(&w.map, &w.bank, &config).unwrap();
+    let mut all: Vec<f32> = first.iter().flatten().map(|p| Ranking::PeakRatio.score(p)).collect();
+    all.sort_by(|a, b| b.total_cmp(a));
+    assert!(out.iter().all(|c| score(c) >= all[9]));
+    // And they differ from the similarity ranking's choice on this workload.
+    let by_value = run_tta(&w.map, &w.bank, &config.clone().with_ranking(Ranking::Similarity)).unwrap();
+    let a: BTreeSet<usize> = out.iter().map(|c| c.point).collect();
+    let b: BTreeSet<usize> = by_value.iter().map(|c| c.point).collect();
+    assert_ne!(a, b);
 }
