@@ -548,6 +548,15 @@ pub(crate) struct RawSubspaceInfoNce {
 /// A pixel's four cells (flat indices) and their bilinear weights.
 type PixelTaps = ([usize; 4], [f32; 4]);
 
+/// Channel `k` of interleaved `values` (`stride` channels per cell) interpolated at a pixel.
+#[inline(always)]
+fn at_pixel(values: &[f32], (c, wt): &PixelTaps, stride: usize, k: usize) -> f32 {
+    wt[0] * values[c[0] * stride + k]
+        + wt[1] * values[c[1] * stride + k]
+        + wt[2] * values[c[2] * stride + k]
+        + wt[3] * values[c[3] * stride + k]
+}
+
 /// The [`PixelTaps`] of each pixel, row-major pixels.
 fn pixel_taps((hp, wp): (usize, usize), (h, w): (usize, usize)) -> Vec<PixelTaps> {
     let (ty, tx) = (linear_taps(hp, h), linear_taps(wp, w));
@@ -587,12 +596,8 @@ impl RawSubspaceInfoNce {
         let taps = pixel_taps(self.pixels, (h, w));
         let inv: Vec<f32> = taps
             .par_iter()
-            .map(|(c, wt)| {
-                let mut e2 = 0f32;
-                for k in 0..d {
-                    let v: f32 = (0..4).map(|j| wt[j] * raw[c[j] * d + k]).sum();
-                    e2 += v * v;
-                }
+            .map(|tap| {
+                let e2: f32 = (0..d).map(|k| at_pixel(raw, tap, d, k).powi(2)).sum();
                 1.0 / (e2 + 1e-12).sqrt()
             })
             .collect();
@@ -604,13 +609,7 @@ impl RawSubspaceInfoNce {
         let t = gi.len() / hw;
         let mut max = f32::NEG_INFINITY;
         for (x, sx) in s.iter_mut().enumerate() {
-            let (c, wt) = &taps[x];
-            let mut proj = 0f32;
-            for k in 0..t {
-                let gk = &gi[k * hw..(k + 1) * hw];
-                let v = wt[0] * gk[c[0]] + wt[1] * gk[c[1]] + wt[2] * gk[c[2]] + wt[3] * gk[c[3]];
-                proj += v * v;
-            }
+            let proj: f32 = (0..t).map(|k| at_pixel(&gi[k * hw..(k + 1) * hw], &taps[x], 1, 0).powi(2)).sum();
             *sx = (proj + 1e-12).sqrt() * inv[x];
             max = max.max(*sx * inv_tau);
         }
@@ -631,7 +630,7 @@ fn exp_sum(s: &[f32], scale: f32, shift: f32) -> f64 {
     acc.iter().map(|a| f64::from(*a)).sum::<f64>() + tail
 }
 
-/// `exp(x)` to about 2e-7 relative error, branch-free so that loops over it vectorise: the
+/// `exp(x)` to below 5e-7 relative error (tested), branch-free so that loops over it vectorise: the
 /// softmax over all pixels takes hundreds of thousands per point and glibc's scalar `expf` took
 /// most of the loss's time. Exactly 0 below -87 (where f32 would go subnormal).
 #[inline(always)]
@@ -707,8 +706,7 @@ impl CustomOp2 for RawSubspaceInfoNce {
                     let (c, wt) = &taps[x];
                     let mut proj = 0f32;
                     for (k, vk) in v.iter_mut().enumerate() {
-                        let gk = &gi[k * hw..(k + 1) * hw];
-                        *vk = wt[0] * gk[c[0]] + wt[1] * gk[c[1]] + wt[2] * gk[c[2]] + wt[3] * gk[c[3]];
+                        *vk = at_pixel(&gi[k * hw..(k + 1) * hw], &taps[x], 1, 0);
                         proj += *vk * *vk;
                     }
                     let scale = a * inv[x] / (proj + 1e-12).sqrt();
@@ -728,13 +726,14 @@ impl CustomOp2 for RawSubspaceInfoNce {
         let mut dr = vec![0f32; hw * d];
         gemm(&mut dr, &dg, true, &u, false, hw, n * t, d);
         // Through the norms: de(x) = -(Σ_i c_ix) e(x), spread back over the pixel's cells.
-        for (x, (c, wt)) in taps.iter().enumerate() {
+        for (x, tap) in taps.iter().enumerate() {
             let cx: f32 = (0..n).map(|i| coef[i * p + x]).sum();
             if cx == 0.0 {
                 continue;
             }
+            let (c, wt) = tap;
             for k in 0..d {
-                let e: f32 = (0..4).map(|j| wt[j] * r[c[j] * d + k]).sum();
+                let e = at_pixel(&r, tap, d, k);
                 for j in 0..4 {
                     dr[c[j] * d + k] -= cx * wt[j] * e;
                 }
