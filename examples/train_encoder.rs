@@ -4,10 +4,13 @@
 //! # the phantom (seed 0), 128 x 128 DRRs:
 //! cargo run --release --example train_encoder -- --out weights/phantom.safetensors --steps 3000
 //! # the example CT, 2 x 2 x 1 block-averaged (1.4 mm voxels, finer than the 128 px query's
-//! # 1.95 mm pixels at the isocentre), bones from its label map, cosine decay of the rate:
+//! # 1.95 mm pixels at the isocentre), landmarks from its label map's bones, bone contrast varied
+//! # as DiffDRR does (HU above 350 scaled), cosine decay of the rate:
 //! cargo run --release --example train_encoder -- --ct data/cxr.nii.gz --mask data/mask.nii.gz \
-//!     --downsample 2,2,1 --lr 1e-3 --final-lr-fraction 0.05 --out weights/cxr.safetensors --steps 3400
+//!     --downsample 2,2,1 --contrast hu --lr 1e-3 --final-lr-fraction 0.05 --out weights/cxr.safetensors --steps 3400
 //! ```
+//! `--init W` fine-tunes existing weights instead of starting fresh; `--output-stride 2` adds a
+//! stride-2 pyramid level (finer cells, about 20 % more time per step).
 //! Writes the weights (safetensors with the hyper-parameters as metadata, the training record
 //! including `--downsample`, which `correspondence_eval` reads to render templates the same way), a
 //! checkpoint next to them every `--checkpoint-every` steps (`--resume` continues from it) and a
@@ -21,7 +24,7 @@ use std::path::PathBuf;
 use clap::Parser;
 use indicatif::{ProgressBar, ProgressStyle};
 use rayemb::drr::{BONE_HU, HuConversion, LabelMap, Mask, Phantom, TOTALSEGMENTATOR_BONES, Volume};
-use rayemb::embed::{EncoderConfig, TrainConfig, Trainer, TrainingScene};
+use rayemb::embed::{EncoderConfig, TrainConfig, Trainer, TrainingScene, Weights};
 
 /// Train a ray-embedding encoder.
 #[derive(Parser)]
@@ -38,6 +41,13 @@ struct Args {
     /// Block-average the CT by these factors first (for example 4,4,2).
     #[arg(long, value_delimiter = ',')]
     downsample: Option<Vec<usize>>,
+    /// What the bone-contrast augmentation scales: `labels` (the attenuation of the bone mask's
+    /// voxels) or `hu` (DiffDRR's convention: the HU of voxels above 350 HU). CT only.
+    #[arg(long, default_value = "labels")]
+    contrast: String,
+    /// Start from these weights (fine-tuning) instead of a fresh encoder.
+    #[arg(long)]
+    init: Option<PathBuf>,
     /// Phantom seeds to train on (one scene each, alternating by step).
     #[arg(long, value_delimiter = ',', default_value = "0")]
     phantom_seeds: Vec<u64>,
@@ -56,6 +66,9 @@ struct Args {
     /// InfoNCE temperature (the paper: 1e-4).
     #[arg(long, default_value_t = 1e-4)]
     temperature: f64,
+    /// Pixels per embedding cell of the encoder's raw output: 4 or 2 (one more pyramid level).
+    #[arg(long, default_value_t = 4)]
+    output_stride: usize,
     /// Queries per step.
     #[arg(long, default_value_t = 6)]
     queries: usize,
@@ -89,10 +102,19 @@ fn scenes(args: &Args) -> Result<(Vec<TrainingScene>, String), rayemb_dev::DevEr
                 bone = frac.map(|v| v >= 0.5);
             }
             let mu = HuConversion::physical().apply(&hu)?;
-            Ok((
-                vec![TrainingScene::new(&mu, &bone, 50_000, args.seed)?],
-                format!("{} ({:?} voxels)", path.display(), mu.dims()),
-            ))
+            let mut scene = TrainingScene::new(&mu, &bone, 50_000, args.seed)?;
+            match args.contrast.as_str() {
+                "labels" => {}
+                "hu" => {
+                    let HuConversion::Physical { mu_water, bone_threshold_hu, .. } = HuConversion::physical() else {
+                        return Err("the physical conversion has a water attenuation".into());
+                    };
+                    let contrast = hu.map(|v| if v > bone_threshold_hu { mu_water * v / 1000.0 } else { 0.0 });
+                    scene = scene.with_contrast(&contrast)?;
+                }
+                other => return Err(format!("--contrast {other}: expected labels or hu").into()),
+            }
+            Ok((vec![scene], format!("{} ({:?} voxels)", path.display(), mu.dims())))
         }
         None => {
             let mut scenes = Vec::with_capacity(args.phantom_seeds.len());
@@ -124,7 +146,12 @@ fn main() -> Result<(), rayemb_dev::DevError> {
     let mut trainer = if args.resume {
         Trainer::resume(&checkpoint, config, scenes)?
     } else {
-        Trainer::new(EncoderConfig::default(), config, scenes)?
+        match &args.init {
+            Some(path) => {
+                Trainer::with_encoder(Weights::load(path, &candle_core::Device::Cpu)?.encoder, config, scenes)?
+            }
+            None => Trainer::new(EncoderConfig::default().with_output_stride(args.output_stride), config, scenes)?,
+        }
     };
     if let Some(dir) = args.out.parent() {
         std::fs::create_dir_all(dir)?;
@@ -164,6 +191,17 @@ fn main() -> Result<(), rayemb_dev::DevError> {
     // Templates must be rendered from the CT as the encoder saw it (correspondence_eval reads it).
     if let (Some(f), Some(record)) = (&args.downsample, weights.training.as_object_mut()) {
         record.insert("downsample".into(), serde_json::json!(f));
+    }
+    if let Some(record) = weights.training.as_object_mut() {
+        record.insert("contrast".into(), serde_json::json!(args.contrast));
+        if let Some(init) = &args.init {
+            // A fine-tuned encoder's training includes its starting weights' (their record).
+            let start = Weights::load(init, &candle_core::Device::Cpu)?;
+            record.insert(
+                "init".into(),
+                serde_json::json!({"path": init.display().to_string(), "training": start.training}),
+            );
+        }
     }
     weights.save(&args.out)?;
     println!(

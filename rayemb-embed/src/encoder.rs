@@ -1,5 +1,5 @@
 //! The ray-embedding encoder: a small feature-pyramid CNN that maps a grayscale X-ray or DRR to
-//! a D-dimensional embedding per pixel (at stride 4, interpolated to pixels).
+//! a D-dimensional embedding per pixel (at stride 4, or 2, interpolated to pixels).
 
 use candle_core::{Device, Result, Tensor};
 use serde::{Deserialize, Serialize};
@@ -28,11 +28,27 @@ pub struct EncoderConfig {
     pub fpn_width: usize,
     /// Groups of every group norm (must divide every width).
     pub groups: usize,
+    /// Pixels per raw embedding cell: 4 (the pyramid ends at stride 4) or 2 (one more pyramid
+    /// level, fed by the stride-2 stage, for finer landmarks). Weights saved before this field
+    /// existed read as 4.
+    #[serde(default = "default_stride")]
+    pub output_stride: usize,
+}
+
+fn default_stride() -> usize {
+    4
 }
 
 impl Default for EncoderConfig {
     fn default() -> Self {
-        Self { embedding_dim: 32, input_size: 128, widths: [16, 32, 64, 128], fpn_width: 64, groups: 4 }
+        Self {
+            embedding_dim: 32,
+            input_size: 128,
+            widths: [16, 32, 64, 128],
+            fpn_width: 64,
+            groups: 4,
+            output_stride: default_stride(),
+        }
     }
 }
 
@@ -69,13 +85,24 @@ impl EncoderConfig {
         self
     }
 
+    /// Sets the output stride (2 or 4 pixels per embedding cell).
+    ///
+    /// ```
+    /// let c = rayemb_embed::EncoderConfig::default().with_output_stride(2);
+    /// assert_eq!(c.output_stride(), 2);
+    /// ```
+    pub fn with_output_stride(mut self, stride: usize) -> Self {
+        self.output_stride = stride;
+        self
+    }
+
     /// The stride of the encoder's raw output (pixels per embedding cell).
     ///
     /// ```
     /// assert_eq!(rayemb_embed::EncoderConfig::default().output_stride(), 4);
     /// ```
     pub fn output_stride(&self) -> usize {
-        4
+        self.output_stride
     }
 
     /// Checks that the sizes fit together.
@@ -90,6 +117,9 @@ impl EncoderConfig {
         }
         if self.input_size == 0 || !self.input_size.is_multiple_of(16) {
             return bad(format!("input_size {} is not a positive multiple of 16", self.input_size));
+        }
+        if self.output_stride != 2 && self.output_stride != 4 {
+            return bad(format!("output_stride {} is not 2 or 4", self.output_stride));
         }
         if self.groups == 0 || self.widths.iter().chain([&self.fpn_width]).any(|w| *w == 0 || w % self.groups != 0) {
             return bad(format!(
@@ -121,7 +151,17 @@ pub struct Encoder {
     blocks: Vec<Residual>,
     lateral: [Dense; 3],
     head: ConvBlock,
+    fine: Option<FineLevel>,
     out: Dense,
+}
+
+/// The stride-2 pyramid level of an `output_stride = 2` encoder: the stride-2 stage's lateral
+/// projection plus the upsampled stride-4 head, then a narrower 3x3 block (the widest layer at
+/// this resolution, so it is kept at half the pyramid's width).
+#[derive(Debug, Clone)]
+struct FineLevel {
+    lateral: Dense,
+    block: ConvBlock,
 }
 
 impl Encoder {
@@ -155,8 +195,18 @@ impl Encoder {
             Dense::new(&mut p, "fpn.lateral16", w3, f)?,
         ];
         let head = ConvBlock::new(&mut p, "head", f, f, g)?;
-        let out = Dense::new(&mut p, "head.out", f, config.embedding_dim)?;
-        Ok(Self { config, params: p, stem, down, down_norm, blocks, lateral, head, out })
+        let (fine, out_width) = if config.output_stride == 2 {
+            let half = (f / 2).max(g);
+            let fine = FineLevel {
+                lateral: Dense::new(&mut p, "fpn.lateral2", w1, f)?,
+                block: ConvBlock::new(&mut p, "head.fine", f, half, g)?,
+            };
+            (Some(fine), half)
+        } else {
+            (None, f)
+        };
+        let out = Dense::new(&mut p, "head.out", out_width, config.embedding_dim)?;
+        Ok(Self { config, params: p, stem, down, down_norm, blocks, lateral, head, fine, out })
     }
 
     /// Its hyper-parameters.
@@ -184,13 +234,16 @@ impl Encoder {
     }
 
     /// The raw embeddings: `images` (`B x H x W`, f32, normalised to about `[0, 1]`) to
-    /// `B x H/4 x W/4 x D`. Cell `(i, j)` covers pixels `[4j, 4j + 4) x [4i, 4i + 4)`.
+    /// `B x H/s x W/s x D` for the output stride `s`. Cell `(i, j)` covers pixels
+    /// `[s j, s j + s) x [s i, s i + s)`.
     ///
     /// ```
     /// # use candle_core::{Device, Tensor}; use rayemb_embed::{Encoder, EncoderConfig};
     /// let e = Encoder::new(EncoderConfig::default().with_input_size(16), 0, &Device::Cpu)?;
     /// let x = Tensor::ones((1, 16, 16), candle_core::DType::F32, &Device::Cpu)?;
     /// assert_eq!(e.forward(&x)?.dims(), &[1, 4, 4, 32]);
+    /// let fine = Encoder::new(EncoderConfig::default().with_input_size(16).with_output_stride(2), 0, &Device::Cpu)?;
+    /// assert_eq!(fine.forward(&x)?.dims(), &[1, 8, 8, 32]);
     /// # Ok::<(), Box<dyn std::error::Error>>(())
     /// ```
     pub fn forward(&self, images: &Tensor) -> Result<Tensor> {
@@ -207,7 +260,14 @@ impl Encoder {
         let p16 = self.lateral[2].forward(&levels[3])?;
         let p8 = (self.lateral[1].forward(&levels[2])? + upsample2(&p16)?)?;
         let p4 = (self.lateral[0].forward(&levels[1])? + upsample2(&p8)?)?;
-        self.out.forward(&self.head.forward(&p4)?)
+        let h4 = self.head.forward(&p4)?;
+        match &self.fine {
+            Some(fine) => {
+                let p2 = (fine.lateral.forward(&levels[0])? + upsample2(&h4)?)?;
+                self.out.forward(&fine.block.forward(&p2)?)
+            }
+            None => self.out.forward(&h4),
+        }
     }
 
     /// Interpolates raw embeddings (`B x h x w x D`) bilinearly to `B x H x W x D` pixel
@@ -234,7 +294,7 @@ impl Encoder {
         x.permute((0, 1, 3, 2))?.contiguous()
     }
 
-    /// Inference: the raw embeddings (`h x w x D` per image, `h = w = input_size / 4`,
+    /// Inference: the raw embeddings (`h x w x D` per image, `h = w = input_size / output_stride`,
     /// interleaved, row-major cells) of preprocessed `input_size x input_size` images, in
     /// batches of `batch` (memory), without recording gradients.
     ///

@@ -47,7 +47,8 @@ pub struct Augmentation {
     pub large_shift_fraction: f64,
     /// The large shift (mm).
     pub large_shift: f64,
-    /// Factor on bone attenuation.
+    /// Bone-contrast multiplier `m`: a view is `soft + m bone` (see
+    /// [`TrainingScene::with_contrast`] for what counts as bone).
     pub bone_multiplier: Range,
     /// Gamma on the normalised image.
     pub gamma: Range,
@@ -265,6 +266,41 @@ impl TrainingScene {
             }
         }
         Ok(Self { soft, bone: hard, points, isocenter: attenuation.center() })
+    }
+
+    /// The same scene with another part of the attenuation under the bone-contrast multiplier
+    /// `m`: views become `attenuation + (m - 1) contrast` instead of `soft + m bone`. DiffDRR (the
+    /// paper's renderer) multiplies the HU of voxels above 350 HU, not the attenuation of the
+    /// labelled bones: its convention is `contrast = mu_water HU / 1000` on those voxels (see
+    /// `train_encoder --contrast hu`). `contrast` must lie on the scene's grid, within
+    /// `[0, attenuation]`. The landmark points stay the bone mask's.
+    ///
+    /// ```
+    /// use rayemb_drr::Phantom;
+    /// let p = Phantom::builder().dims([32, 32, 32]).build()?;
+    /// let mu = p.attenuation()?;
+    /// let scene = rayemb_embed::TrainingScene::new(&mu, &p.bone_mask(), 50, 0)?;
+    /// let scene = scene.with_contrast(&mu.map(|v| 0.5 * v))?;
+    /// assert_eq!(scene.bone_points().len(), 50);
+    /// assert!(scene.with_contrast(&mu.map(|v| 2.0 * v + 1.0)).is_err());
+    /// # Ok::<(), Box<dyn std::error::Error>>(())
+    /// ```
+    pub fn with_contrast(mut self, contrast: &Volume<f32>) -> Result<Self, EmbedError> {
+        self.soft.check_same_grid(contrast)?;
+        let mut soft = self.soft.clone();
+        for ((s, b), c) in soft.data_mut().iter_mut().zip(self.bone.data()).zip(contrast.data()) {
+            let total = *s + *b;
+            // The tolerance absorbs rounding in a contrast computed from the same HU.
+            if !c.is_finite() || *c < 0.0 || *c > total * (1.0 + 1e-5) + 1e-12 {
+                return Err(EmbedError::Training {
+                    reason: format!("contrast voxel {c} is outside [0, attenuation {total}]"),
+                });
+            }
+            *s = total - c.min(total);
+        }
+        self.soft = soft;
+        self.bone = contrast.map(|c| c.max(0.0));
+        Ok(self)
     }
 
     /// The landmark candidates (CT world, mm).
@@ -494,11 +530,6 @@ impl Trainer {
         config: TrainConfig,
         scenes: impl IntoIterator<Item = TrainingScene>,
     ) -> Result<Self, EmbedError> {
-        if encoder.input_size != config.image_size {
-            return Err(EmbedError::Config {
-                reason: format!("encoder input {} != training image size {}", encoder.input_size, config.image_size),
-            });
-        }
         if config.templates == 0 || config.points_per_query == 0 || config.queries_per_step == 0 {
             return Err(EmbedError::Config { reason: "templates, points and queries per step must be > 0".into() });
         }
@@ -516,6 +547,12 @@ impl Trainer {
         config: TrainConfig,
         scenes: impl IntoIterator<Item = TrainingScene>,
     ) -> Result<Self, EmbedError> {
+        let input = encoder.config().input_size;
+        if input != config.image_size {
+            return Err(EmbedError::Config {
+                reason: format!("encoder input {input} != training image size {}", config.image_size),
+            });
+        }
         let scenes: Vec<TrainingScene> = scenes.into_iter().collect();
         let rates = [config.learning_rate, config.final_lr_fraction];
         if rates.iter().any(|r| !r.is_finite() || *r < 0.0) {

@@ -39,6 +39,16 @@ fn a_few_steps_reduce_the_validation_loss() {
     assert!(after < 0.9 * before, "validation InfoNCE {before} -> {after}");
 }
 
+/// The weights file `bytes` with the last byte of the header's JSON `key` (escaped, as it sits in
+/// the metadata string) replaced by `value`: byte for byte, because the tensor data is not UTF-8
+/// and the header length must not change.
+fn patch_header(bytes: &[u8], key: &[u8], value: u8) -> Vec<u8> {
+    let at = bytes.windows(key.len()).position(|w| w == key).expect("the key is in the header");
+    let mut patched = bytes.to_vec();
+    patched[at + key.len() - 1] = value;
+    patched
+}
+
 fn outputs(enc: &Encoder) -> Vec<f32> {
     let x = Tensor::arange(0f32, (2 * 32 * 32) as f32, &Device::Cpu).unwrap().reshape((2, 32, 32)).unwrap();
     let x = (x / 2048.0).unwrap();
@@ -78,11 +88,7 @@ fn weights_round_trip_and_refuse_mismatches() {
 
     // A configuration that does not match the tensors (D = 16 but 8-wide output weights).
     let bytes = std::fs::read(&path).unwrap();
-    // Patched byte for byte: the tensor data is not UTF-8, and the header length must not change.
-    let key = b"\\\"embedding_dim\\\":8";
-    let at = bytes.windows(key.len()).position(|w| w == key).expect("the config is in the header");
-    let mut patched = bytes.clone();
-    patched[at + key.len() - 1] = b'9';
+    let patched = patch_header(&bytes, b"\\\"embedding_dim\\\":8", b'9');
     let err = Weights::from_bytes(&patched, "patched".as_ref(), &Device::Cpu).unwrap_err();
     assert!(matches!(err, EmbedError::Weights { .. }) && err.to_string().contains("head.out"), "{err}");
     // Truncated and foreign files.
@@ -92,6 +98,67 @@ fn weights_round_trip_and_refuse_mismatches() {
     assert!(w.save(dir.path().join("missing/w.safetensors")).is_err());
     assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 1);
     let _ = DType::F32;
+}
+
+#[test]
+fn a_stride_two_encoder_trains_and_its_weights_say_so() {
+    let config = tiny_encoder().with_output_stride(2);
+    let mut t = Trainer::new(config.clone(), tiny_config(40), [scene()]).unwrap();
+    let before = t.validation_loss().unwrap();
+    t.run(None, |_| {}).unwrap();
+    let after = t.validation_loss().unwrap();
+    assert!(after < 0.9 * before, "validation InfoNCE {before} -> {after}");
+    let x = Tensor::zeros((1, 32, 32), DType::F32, &Device::Cpu).unwrap();
+    assert_eq!(t.encoder().forward(&x).unwrap().dims(), &[1, 16, 16, 8]);
+
+    let w = Weights { encoder: t.encoder().clone(), preprocess: Default::default(), training: serde_json::Value::Null };
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("w.safetensors");
+    w.save(&path).unwrap();
+    let back = Weights::load(&path, &Device::Cpu).unwrap();
+    assert_eq!(back.encoder.config(), &config);
+    assert_eq!(outputs(&back.encoder), outputs(t.encoder()));
+    // The same tensors under a stride-4 configuration: the extra level is named as unexpected.
+    let patched = patch_header(&std::fs::read(&path).unwrap(), b"\\\"output_stride\\\":2", b'4');
+    let err = Weights::from_bytes(&patched, "patched".as_ref(), &Device::Cpu).unwrap_err();
+    assert!(err.to_string().contains("fpn.lateral2"), "{err}");
+    // A configuration written before the field existed reads as stride 4; other strides are refused.
+    let old = r#"{"embedding_dim":32,"input_size":128,"widths":[16,32,64,128],"fpn_width":64,"groups":4}"#;
+    assert_eq!(serde_json::from_str::<EncoderConfig>(old).unwrap().output_stride(), 4);
+    assert!(Encoder::new(tiny_encoder().with_output_stride(8), 0, &Device::Cpu).is_err());
+}
+
+#[test]
+fn the_contrast_volume_decides_what_the_bone_multiplier_scales() {
+    let p = Phantom::builder().seed(2).dims([40, 40, 40]).build().unwrap();
+    let (mu, bone) = (p.attenuation().unwrap(), p.bone_mask());
+    let labels = TrainingScene::new(&mu, &bone, 200, 1).unwrap();
+    let mut bone_part = mu.clone();
+    for (v, b) in bone_part.data_mut().iter_mut().zip(bone.data()) {
+        if !*b {
+            *v = 0.0;
+        }
+    }
+    // Naming the labelled bones' attenuation as the contrast is the default scene.
+    let same = labels.clone().with_contrast(&bone_part).unwrap();
+    // Half of it: the multiplier acts half as strongly.
+    let half = labels.clone().with_contrast(&bone_part.map(|v| 0.5 * v)).unwrap();
+    let det = rayemb_geom::Detector::square(32, 300.0, 1020.0).unwrap();
+    let aug = rayemb_embed::Augmentation {
+        noise: [0.0, 0.0],
+        blur: [0.0, 0.0],
+        gamma: [1.0, 1.0],
+        bone_multiplier: [3.0, 3.0],
+        ..Default::default()
+    };
+    let view = |s: &TrainingScene| s.synthetic_view(&aug, &det, 4).unwrap().1.into_data();
+    let (a, b, c) = (view(&labels), view(&same), view(&half));
+    let gap = |x: &[f32], y: &[f32]| x.iter().zip(y).map(|(p, q)| (p - q).abs()).fold(0f32, f32::max);
+    assert!(gap(&a, &b) < 1e-4, "same contrast differs by {}", gap(&a, &b));
+    assert!(gap(&a, &c) > 1e-2, "half the contrast changed nothing ({})", gap(&a, &c));
+    // Contrast beyond the attenuation or negative is refused.
+    assert!(labels.clone().with_contrast(&mu.map(|v| v + 1.0)).is_err());
+    assert!(labels.with_contrast(&mu.map(|v| -v - 1.0)).is_err());
 }
 
 #[test]
