@@ -117,6 +117,9 @@ fn scenes(args: &Args) -> Result<(Vec<TrainingScene>, String), rayemb_dev::DevEr
             Ok((vec![scene], format!("{} ({:?} voxels)", path.display(), mu.dims())))
         }
         None => {
+            if args.contrast != "labels" {
+                return Err(format!("--contrast {} needs --ct: the phantom has no HU", args.contrast).into());
+            }
             let mut scenes = Vec::with_capacity(args.phantom_seeds.len());
             for (i, seed) in args.phantom_seeds.iter().enumerate() {
                 let p = Phantom::builder().seed(*seed).build()?;
