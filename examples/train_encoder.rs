@@ -45,7 +45,8 @@ struct Args {
     /// voxels) or `hu` (DiffDRR's convention: the HU of voxels above 350 HU). CT only.
     #[arg(long, default_value = "labels")]
     contrast: String,
-    /// Start from these weights (fine-tuning) instead of a fresh encoder.
+    /// Start from these weights (fine-tuning) instead of a fresh encoder; their architecture
+    /// (output stride included) is kept.
     #[arg(long)]
     init: Option<PathBuf>,
     /// Phantom seeds to train on (one scene each, alternating by step).
@@ -146,13 +147,12 @@ fn main() -> Result<(), rayemb_dev::DevError> {
     config.checkpoint_every = args.checkpoint_every;
     config.time_budget_s = args.minutes.map(|m| m * 60.0);
     let checkpoint = args.out.with_extension("checkpoint.safetensors");
+    let init = args.init.as_ref().map(|p| Weights::load(p, &candle_core::Device::Cpu)).transpose()?;
     let mut trainer = if args.resume {
         Trainer::resume(&checkpoint, config, scenes)?
     } else {
-        match &args.init {
-            Some(path) => {
-                Trainer::with_encoder(Weights::load(path, &candle_core::Device::Cpu)?.encoder, config, scenes)?
-            }
+        match &init {
+            Some(start) => Trainer::with_encoder(start.encoder.clone(), config, scenes)?,
             None => Trainer::new(EncoderConfig::default().with_output_stride(args.output_stride), config, scenes)?,
         }
     };
@@ -197,12 +197,11 @@ fn main() -> Result<(), rayemb_dev::DevError> {
     }
     if let Some(record) = weights.training.as_object_mut() {
         record.insert("contrast".into(), serde_json::json!(args.contrast));
-        if let Some(init) = &args.init {
+        if let (Some(path), Some(start)) = (&args.init, &init) {
             // A fine-tuned encoder's training includes its starting weights' (their record).
-            let start = Weights::load(init, &candle_core::Device::Cpu)?;
             record.insert(
                 "init".into(),
-                serde_json::json!({"path": init.display().to_string(), "training": start.training}),
+                serde_json::json!({"path": path.display().to_string(), "training": start.training}),
             );
         }
     }
