@@ -23,7 +23,7 @@ use std::path::PathBuf;
 
 use clap::Parser;
 use indicatif::{ProgressBar, ProgressStyle};
-use rayemb::drr::{BONE_HU, HuConversion, LabelMap, Mask, Phantom, TOTALSEGMENTATOR_BONES, Volume};
+use rayemb::drr::{BONE_HU, HuConversion, LabelMap, MU_WATER, Mask, Phantom, TOTALSEGMENTATOR_BONES, Volume};
 use rayemb::embed::{EncoderConfig, TrainConfig, Trainer, TrainingScene, Weights};
 
 /// Train a ray-embedding encoder.
@@ -107,10 +107,8 @@ fn scenes(args: &Args) -> Result<(Vec<TrainingScene>, String), rayemb_dev::DevEr
             match args.contrast.as_str() {
                 "labels" => {}
                 "hu" => {
-                    let HuConversion::Physical { mu_water, bone_threshold_hu, .. } = HuConversion::physical() else {
-                        return Err("the physical conversion has a water attenuation".into());
-                    };
-                    let contrast = hu.map(|v| if v > bone_threshold_hu { mu_water * v / 1000.0 } else { 0.0 });
+                    // DiffDRR scales HU strictly above its threshold; one HU is MU_WATER / 1000 of `mu`.
+                    let contrast = hu.map(|v| if v > BONE_HU { MU_WATER * v / 1000.0 } else { 0.0 });
                     scene = scene.with_contrast(&contrast)?;
                 }
                 other => return Err(format!("--contrast {other}: expected labels or hu").into()),

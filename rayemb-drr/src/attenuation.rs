@@ -9,6 +9,15 @@ use crate::volume::Volume;
 /// The paper's bone threshold (HU): voxels above it are bone.
 pub const BONE_HU: f32 = 350.0;
 
+/// Linear attenuation of water near 60 keV (mm⁻¹), [`HuConversion::physical`]'s `mu_water`: one
+/// HU is `MU_WATER / 1000` of attenuation.
+///
+/// ```
+/// let mu = rayemb_drr::HuConversion::physical();
+/// assert!(matches!(mu, rayemb_drr::HuConversion::Physical { mu_water, .. } if mu_water == rayemb_drr::MU_WATER));
+/// ```
+pub const MU_WATER: f32 = 0.02;
+
 /// How a CT in Hounsfield units becomes the volume a DRR integrates.
 ///
 /// ```
@@ -65,7 +74,7 @@ impl HuConversion {
     /// assert!(matches!(rayemb_drr::HuConversion::physical(), rayemb_drr::HuConversion::Physical { .. }));
     /// ```
     pub fn physical() -> Self {
-        Self::Physical { mu_water: 0.02, bone_threshold_hu: BONE_HU, bone_multiplier: 1.0 }
+        Self::Physical { mu_water: MU_WATER, bone_threshold_hu: BONE_HU, bone_multiplier: 1.0 }
     }
 
     /// The same conversion with another bone multiplier.

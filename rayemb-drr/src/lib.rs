@@ -40,7 +40,7 @@ mod siddon;
 mod trilinear;
 mod volume;
 
-pub use attenuation::{BONE_HU, HuConversion};
+pub use attenuation::{BONE_HU, HuConversion, MU_WATER};
 pub use error::DrrError;
 pub use image::{Image, PngOptions, Window};
 pub use mask::{Mask, TOTALSEGMENTATOR_BONES};
