@@ -94,7 +94,13 @@ fn ct_scene(
     let f = args.downsample.clone().or(recorded).unwrap_or_else(|| vec![4, 4, 2]);
     let f: [usize; 3] = f.as_slice().try_into().map_err(|_| "--downsample takes three factors")?;
     let coarse = if f == [1, 1, 1] { hu } else { hu.downsample(f)? };
-    Ok((HuConversion::physical().apply(&coarse)?, bone))
+    // Templates integrate what the encoder was trained on: physical attenuation unless the
+    // weights say DiffDRR's density.
+    let conversion = match weights.training.get("hu_conversion").and_then(|v| v.as_str()) {
+        Some("diffdrr") => HuConversion::diffdrr(),
+        _ => HuConversion::physical(),
+    };
+    Ok((conversion.apply(&coarse)?, bone))
 }
 
 fn main() -> Result<(), rayemb_dev::DevError> {
@@ -183,6 +189,7 @@ fn main() -> Result<(), rayemb_dev::DevError> {
             "top_k": args.top_k,
             "rounds": args.rounds,
             "ranking": format!("{ranking:?}"),
+            "zoom": weights.preprocess.zoom,
             "weights": weights_path.display().to_string(),
         })
     );

@@ -7,10 +7,20 @@
 //! # 1.95 mm pixels at the isocentre), landmarks from its label map's bones, bone contrast varied
 //! # as DiffDRR does (HU above 350 scaled), cosine decay of the rate:
 //! cargo run --release --example train_encoder -- --ct data/cxr.nii.gz --mask data/mask.nii.gz \
-//!     --downsample 2,2,1 --contrast hu --lr 1e-3 --final-lr-fraction 0.05 --out weights/cxr.safetensors --steps 3400
+//!     --downsample 2,2,1 --contrast hu --lr 1e-3 --final-lr-fraction 0.05 --out weights/cxr-stage1.safetensors --steps 3400
+//! # ... then the shipped weights: 500 more steps with 80 bone points per query
+//! cargo run --release --example train_encoder -- --ct data/cxr.nii.gz --mask data/mask.nii.gz \
+//!     --downsample 2,2,1 --contrast hu --init weights/cxr-stage1.safetensors --points 80 --lr 3e-4 \
+//!     --final-lr-fraction 0.05 --steps 500 --out weights/cxr.safetensors
 //! ```
 //! `--init W` fine-tunes existing weights instead of starting fresh; `--output-stride 2` adds a
-//! stride-2 pyramid level (finer cells, about 20 % more time per step).
+//! stride-2 pyramid level (finer cells, about 20 % more time per step); `--zoom 2` renders views
+//! at 256 px over the same 300 mm field and trains on 128 px windows of them (1.17 mm pixels, each
+//! window half the field, placed around a bone point the step's queries and templates share),
+//! for an encoder that sees 256 px images in 128 px windows (its weights' preprocessing says so).
+//! `--hu diffdrr` trains on DiffDRR's density instead of physical attenuation (air and lungs at
+//! or below -800 HU take soft tissue's minimum; `correspondence_eval` then renders its templates
+//! the same way); `--points N` sets the bone points per query (the paper's 40).
 //! Writes the weights (safetensors with the hyper-parameters as metadata, the training record
 //! including `--downsample`, which `correspondence_eval` reads to render templates the same way), a
 //! checkpoint next to them every `--checkpoint-every` steps (`--resume` continues from it) and a
@@ -45,6 +55,11 @@ struct Args {
     /// voxels) or `hu` (DiffDRR's convention: the HU of voxels above 350 HU). CT only.
     #[arg(long, default_value = "labels")]
     contrast: String,
+    /// How the CT's HU become what the views integrate: `physical` (attenuation, mm^-1) or
+    /// `diffdrr` (DiffDRR's density: air and lungs at HU <= -800 take soft tissue's minimum).
+    /// `correspondence_eval` renders templates the same way (the weights record it).
+    #[arg(long, default_value = "physical")]
+    hu: String,
     /// Start from these weights (fine-tuning) instead of a fresh encoder; their architecture
     /// (output stride included) is kept.
     #[arg(long)]
@@ -73,6 +88,13 @@ struct Args {
     /// Queries per step.
     #[arg(long, default_value_t = 6)]
     queries: usize,
+    /// Pixel scale: render views at `zoom` x 128 px over the 300 mm field and train on 128 px
+    /// windows of them (finer pixels, smaller field per window).
+    #[arg(long, default_value_t = 1)]
+    zoom: usize,
+    /// Bone points per query (the paper: 40).
+    #[arg(long, default_value_t = 40)]
+    points: usize,
     /// Validate every this many steps.
     #[arg(long, default_value_t = 100)]
     validate_every: usize,
@@ -102,13 +124,26 @@ fn scenes(args: &Args) -> Result<(Vec<TrainingScene>, String), rayemb_dev::DevEr
                 let frac = bone.map(|b| f32::from(u8::from(b))).downsample(f)?;
                 bone = frac.map(|v| v >= 0.5);
             }
-            let mu = HuConversion::physical().apply(&hu)?;
+            let (mu, per_hu) = match args.hu.as_str() {
+                "physical" => (HuConversion::physical().apply(&hu)?, MU_WATER / 1000.0),
+                "diffdrr" => {
+                    // DiffDRR's density is (HU - soft minimum) / (HU max - soft minimum) above the
+                    // air cut, so one HU is 1 / (HU max - soft minimum) of it.
+                    let soft_min = hu
+                        .data()
+                        .iter()
+                        .filter(|v| **v > -800.0 && **v <= BONE_HU)
+                        .fold(f32::INFINITY, |a, v| a.min(*v));
+                    (HuConversion::diffdrr().apply(&hu)?, 1.0 / (hu.min_max().1 - soft_min))
+                }
+                other => return Err(format!("--hu {other}: expected physical or diffdrr").into()),
+            };
             let mut scene = TrainingScene::new(&mu, &bone, 50_000, args.seed)?;
             match args.contrast.as_str() {
                 "labels" => {}
                 "hu" => {
-                    // DiffDRR scales HU strictly above its threshold; one HU is MU_WATER / 1000 of `mu`.
-                    let contrast = hu.map(|v| if v > BONE_HU { MU_WATER * v / 1000.0 } else { 0.0 });
+                    // DiffDRR scales HU strictly above its threshold.
+                    let contrast = hu.map(|v| if v > BONE_HU { per_hu * v } else { 0.0 });
                     scene = scene.with_contrast(&contrast)?;
                 }
                 other => return Err(format!("--contrast {other}: expected labels or hu").into()),
@@ -116,8 +151,12 @@ fn scenes(args: &Args) -> Result<(Vec<TrainingScene>, String), rayemb_dev::DevEr
             Ok((vec![scene], format!("{} ({:?} voxels)", path.display(), mu.dims())))
         }
         None => {
-            if args.contrast != "labels" {
-                return Err(format!("--contrast {} needs --ct: the phantom has no HU", args.contrast).into());
+            if args.contrast != "labels" || args.hu != "physical" {
+                return Err(format!(
+                    "--contrast {} / --hu {} need --ct: the phantom has no HU",
+                    args.contrast, args.hu
+                )
+                .into());
             }
             let mut scenes = Vec::with_capacity(args.phantom_seeds.len());
             for (i, seed) in args.phantom_seeds.iter().enumerate() {
@@ -141,6 +180,8 @@ fn main() -> Result<(), rayemb_dev::DevError> {
         TrainConfig::default().with_steps(args.steps).with_seed(args.seed).with_optimiser(args.lr, args.temperature);
     config.final_lr_fraction = args.final_lr_fraction;
     config.queries_per_step = args.queries;
+    config.points_per_query = args.points;
+    config.zoom = args.zoom;
     config.validate_every = args.validate_every;
     config.checkpoint_every = args.checkpoint_every;
     config.time_budget_s = args.minutes.map(|m| m * 60.0);
@@ -195,6 +236,7 @@ fn main() -> Result<(), rayemb_dev::DevError> {
     }
     if let Some(record) = weights.training.as_object_mut() {
         record.insert("contrast".into(), serde_json::json!(args.contrast));
+        record.insert("hu_conversion".into(), serde_json::json!(args.hu));
         if let (Some(path), Some(start)) = (&args.init, &init) {
             // A fine-tuned encoder's training includes its starting weights' (their record).
             record.insert(

@@ -142,3 +142,23 @@ fn rendering_is_deterministic() {
     let rb = Siddon::default().render(&b, &cam).unwrap_or_else(|e| panic!("{e}"));
     assert_eq!(ra, rb);
 }
+
+#[test]
+fn a_window_of_the_detector_renders_that_window_of_the_view() {
+    let mu = phantom().attenuation().unwrap_or_else(|e| panic!("{e}"));
+    let whole = camera(&mu, 48, 0.3);
+    let (row, col) = (20, 7);
+    let window = Camera::new(
+        whole.detector().cropped(row, col, 16, 24).unwrap_or_else(|e| panic!("{e}")),
+        *whole.world_to_camera(),
+    );
+    let full = Siddon::default().render(&mu, &whole).unwrap_or_else(|e| panic!("{e}"));
+    let part = Siddon::default().render(&mu, &window).unwrap_or_else(|e| panic!("{e}"));
+    assert_eq!((part.height(), part.width()), (16, 24));
+    for r in 0..16 {
+        for c in 0..24 {
+            let (a, b) = (part.data()[r * 24 + c], full.data()[(r + row as usize) * 48 + c + col as usize]);
+            assert!((a - b).abs() <= 1e-5 * b.abs().max(1.0), "pixel ({r}, {c}): {a} vs {b}");
+        }
+    }
+}

@@ -48,3 +48,34 @@ fn shipped_phantom_weights_find_bone_points() {
     assert!(t < 0.5 * u, "trained median {t:.1} px vs untrained {u:.1} px (256 px views)");
     assert!(t < 20.0, "trained median {t:.1} px");
 }
+
+#[test]
+fn zoomed_weights_render_and_search_at_their_pixel_scale() {
+    use rayemb::drr::{Renderer, Siddon};
+    use rayemb::embed::{EncoderConfig, Preprocess};
+    use rayemb::geom::CArmPose;
+    let enc = Encoder::new(EncoderConfig::default().with_input_size(32), 0, &candle_core::Device::Cpu).unwrap();
+    let weights =
+        Weights { encoder: enc, preprocess: Preprocess::default().with_zoom(2), training: serde_json::Value::Null };
+    let phantom = Phantom::builder().dims([32, 32, 32]).build().unwrap();
+    let mu = phantom.attenuation().unwrap();
+    let det = Detector::square(128, 300.0, 1020.0).unwrap();
+    let templates = Templates::render(&weights, &mu, &TemplateGrid::default().with_steps(2, 2), &det).unwrap();
+    // Templates at 64 px (input 32 x zoom 2), the same 300 mm field.
+    let cam = &templates.cameras()[0];
+    assert_eq!(
+        (cam.detector().width(), cam.detector().pixel_spacing()),
+        (64, det.rescaled(64, 64).unwrap().pixel_spacing())
+    );
+    let points = sample_points(&phantom.bone_mask(), 50, 0).unwrap();
+    let bank = templates.bank(&points).unwrap();
+    // Points beyond the 32 px input size are seen: visibility is judged on the 64 px views.
+    let far = (0..points.len()).find(|&i| cam.project(&points[i]).is_some_and(|uv| uv.x > 34.0 || uv.y > 34.0));
+    assert!(far.is_some_and(|i| bank.is_visible(i, 0)));
+    let xray =
+        Siddon::default().render(&mu, &Camera::new(det, CArmPose::ap(850.0, mu.center()).world_to_camera())).unwrap();
+    let found = detect(&weights, &bank, &xray, &det, &TtaConfig::default().with_top_k(10).with_rounds(1)).unwrap();
+    assert_eq!(found.len(), 10);
+    assert!(found.iter().all(|l| (0.0..=128.0).contains(&l.pixel.x) && (0.0..=128.0).contains(&l.pixel.y)));
+    assert!(found.iter().any(|l| l.pixel.x > 66.0 || l.pixel.y > 66.0), "peaks beyond the first window's half");
+}

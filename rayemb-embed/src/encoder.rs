@@ -329,6 +329,86 @@ impl Encoder {
         Ok(out)
     }
 
+    /// Inference on images larger than the input size, as an encoder trained with zoom
+    /// ([`crate::TrainConfig::zoom`]) sees them: each `side x side` image (`side` a multiple of
+    /// the input size `s`) is cut into windows of `s x s` overlapping by half (`2 side / s - 1`
+    /// per axis), each min-max normalised as training windows are, and every cell of the
+    /// `side / output_stride` grid is read from the window whose centre is nearest, away from
+    /// window borders. Returns raw cells as [`embed_raw`](Self::embed_raw) does; `side == s` is
+    /// `embed_raw` itself.
+    ///
+    /// ```
+    /// # use candle_core::Device; use rayemb_embed::{Encoder, EncoderConfig};
+    /// let e = Encoder::new(EncoderConfig::default().with_input_size(16), 0, &Device::Cpu)?;
+    /// let img: Vec<f32> = (0..32 * 32).map(|i| (i % 7) as f32).collect();
+    /// let raw = e.embed_raw_windows(&[&img], 32, 8)?;
+    /// assert_eq!(raw.len(), 8 * 8 * 32);
+    /// assert!(e.embed_raw_windows(&[&img], 24, 8).is_err()); // not a multiple of 16
+    /// # Ok::<(), Box<dyn std::error::Error>>(())
+    /// ```
+    pub fn embed_raw_windows(
+        &self,
+        images: &[&[f32]],
+        side: usize,
+        batch: usize,
+    ) -> std::result::Result<Vec<f32>, EmbedError> {
+        let s = self.config.input_size;
+        if side == s {
+            return self.embed_raw(images, batch);
+        }
+        if side < s || !side.is_multiple_of(s) {
+            return Err(EmbedError::Image { reason: format!("side {side} is not a multiple of the input size {s}") });
+        }
+        let (step, per_axis) = (s / 2, 2 * side / s - 1);
+        let (h, d) = (s / self.config.output_stride(), self.config.embedding_dim);
+        let (big, half) = (side / self.config.output_stride(), h / 2);
+        // The window that holds cell `c` (of the big grid) nearest its centre.
+        let owner = |c: usize| -> usize {
+            let k = ((c as f64 + 0.5 - h as f64 / 2.0) / half as f64).round();
+            k.clamp(0.0, (per_axis - 1) as f64) as usize
+        };
+        let mut out = vec![0f32; images.len() * big * big * d];
+        for (i, img) in images.iter().enumerate() {
+            if img.len() != side * side {
+                return Err(EmbedError::Image {
+                    reason: format!("image {i} has {} values, expected {side} x {side}", img.len()),
+                });
+            }
+            let windows = (0..per_axis * per_axis)
+                .map(|k| crate::preprocess::window(img, side, ((k / per_axis) * step, (k % per_axis) * step), s))
+                .collect::<std::result::Result<Vec<_>, _>>()?;
+            let refs: Vec<&[f32]> = windows.iter().map(Vec::as_slice).collect();
+            let raw = self.embed_raw(&refs, batch)?;
+            let dst = &mut out[i * big * big * d..(i + 1) * big * big * d];
+            for r in 0..big {
+                let kr = owner(r);
+                for c in 0..big {
+                    let kc = owner(c);
+                    let (wr, wc) = (r - kr * half, c - kc * half);
+                    let src = ((kr * per_axis + kc) * h * h + wr * h + wc) * d;
+                    dst[(r * big + c) * d..(r * big + c + 1) * d].copy_from_slice(&raw[src..src + d]);
+                }
+            }
+        }
+        Ok(out)
+    }
+
+    /// Pixel embeddings (`side x side x D`) of one preprocessed `side x side` image embedded in
+    /// windows ([`embed_raw_windows`](Self::embed_raw_windows)), upsampled to pixels.
+    ///
+    /// ```
+    /// # use candle_core::Device; use rayemb_embed::{Encoder, EncoderConfig};
+    /// let e = Encoder::new(EncoderConfig::default().with_input_size(16), 0, &Device::Cpu)?;
+    /// assert_eq!(e.embed_pixels_windows(&vec![0.5f32; 32 * 32], 32)?.len(), 32 * 32 * 32);
+    /// # Ok::<(), Box<dyn std::error::Error>>(())
+    /// ```
+    pub fn embed_pixels_windows(&self, image: &[f32], side: usize) -> std::result::Result<Vec<f32>, EmbedError> {
+        let (h, d) = (side / self.config.output_stride(), self.config.embedding_dim);
+        let raw = self.embed_raw_windows(&[image], side, 1)?;
+        let raw = Tensor::from_vec(raw, (1, h, h, d), &self.device())?;
+        Ok(Self::upsample_to_pixels(&raw, side, side)?.flatten_all()?.to_vec1::<f32>()?)
+    }
+
     /// Inference: pixel embeddings (`input_size x input_size x D`, interleaved, row-major
     /// pixels) of one preprocessed image: [`forward`](Self::forward), then
     /// [`upsample_to_pixels`](Self::upsample_to_pixels).

@@ -19,6 +19,12 @@
 //! mismatch; [`Preprocess`] prepares real X-rays (resize keeping the intrinsics, min-max or
 //! percentile normalisation, optional log transform).
 //!
+//! With [`TrainConfig::zoom`] = 2 the encoder trains on 128 px windows of 256 px views (finer
+//! pixels, half the field per window) and sees larger images in overlapping windows
+//! ([`Encoder::embed_raw_windows`]; [`Preprocess::zoom`] records the scale). On the example CT it
+//! learned far more slowly than on whole views (see `README.md`), so the shipped weights use
+//! whole views.
+//!
 //! A training step (6 queries + 4 templates at 128 x 128, 0.85 M parameters) takes about 0.75 s
 //! on this project's 2-core machine when it is otherwise idle (4 x 4 x 2 CT: rendering 0.07 s,
 //! forward 0.16 s, backward 0.5 s; a 2 x 2 x 1 CT renders in 0.15 s). The loss is evaluated at the

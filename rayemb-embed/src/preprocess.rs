@@ -41,15 +41,52 @@ pub enum Normalization {
 /// assert_eq!((small.min(), small.max()), (0.0, 1.0));
 /// # Ok::<(), Box<dyn std::error::Error>>(())
 /// ```
-#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct Preprocess {
     /// Apply `-ln(I / max I)` first (for raw transmitted-intensity images).
     pub log_transform: bool,
     /// Intensity normalisation.
     pub normalization: Normalization,
+    /// The pixel scale the encoder was trained at ([`TrainConfig::zoom`](crate::TrainConfig)):
+    /// images are resized to `zoom` times the encoder's input size and embedded in windows of
+    /// the input size ([`Encoder::embed_raw_windows`](crate::Encoder::embed_raw_windows)).
+    /// Weights saved before the field existed read as 1 (whole images).
+    #[serde(default = "whole_images")]
+    pub zoom: usize,
+}
+
+fn whole_images() -> usize {
+    1
+}
+
+impl Default for Preprocess {
+    fn default() -> Self {
+        Self { log_transform: false, normalization: Normalization::MinMax, zoom: 1 }
+    }
 }
 
 impl Preprocess {
+    /// Sets [`Preprocess::zoom`].
+    ///
+    /// ```
+    /// let p = rayemb_embed::Preprocess::default().with_zoom(2);
+    /// assert_eq!((p.zoom, p.image_size(128)), (2, 256));
+    /// ```
+    pub fn with_zoom(mut self, zoom: usize) -> Self {
+        self.zoom = zoom;
+        self
+    }
+
+    /// The side images are resized to for an encoder of input size `input_size`:
+    /// `input_size · zoom`.
+    ///
+    /// ```
+    /// assert_eq!(rayemb_embed::Preprocess::default().image_size(128), 128);
+    /// ```
+    pub fn image_size(&self, input_size: usize) -> usize {
+        input_size * self.zoom.max(1)
+    }
+
     /// Sets the log transform.
     ///
     /// ```
@@ -155,4 +192,17 @@ fn normalize(mut v: Vec<f32>, n: Normalization) -> Vec<f32> {
         *x = if range > 0.0 { ((*x - lo) / range).clamp(0.0, 1.0) } else { 0.0 };
     }
     v
+}
+
+/// The `size x size` window at `(row, col)` of a row-major square image of side `side`, min-max
+/// normalised on its own as [`Image::normalized`] does a whole view: training windows and
+/// inference windows alike. The window must lie inside the image (callers place it so).
+pub(crate) fn window(
+    image: &[f32],
+    side: usize,
+    (row, col): (usize, usize),
+    size: usize,
+) -> Result<Vec<f32>, EmbedError> {
+    let data = (0..size).flat_map(|r| image[(row + r) * side + col..(row + r) * side + col + size].iter().copied());
+    Ok(Image::new(size, size, data.collect())?.normalized().into_data())
 }

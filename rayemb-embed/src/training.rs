@@ -133,10 +133,20 @@ pub struct TrainConfig {
     /// Stop after this much wall time of this run (s), validating and checkpointing as at the
     /// last step; `None`: run all `steps`.
     pub time_budget_s: Option<f64>,
+    /// Pixel scale: views are rendered on a detector of `image_size · zoom` pixels over
+    /// `field_mm`, and the encoder sees `image_size` windows of them (1: whole views; 2: pixels
+    /// half the size, windows of half the field, placed around a random bone point that the
+    /// step's queries and templates share). Records written before the field existed read as 1.
+    #[serde(default = "whole_views")]
+    pub zoom: usize,
 }
 
 fn constant_rate() -> f64 {
     1.0
+}
+
+fn whole_views() -> usize {
+    1
 }
 
 impl Default for TrainConfig {
@@ -161,6 +171,7 @@ impl Default for TrainConfig {
             checkpoint_every: 500,
             margin_px: 2.0,
             time_budget_s: None,
+            zoom: 1,
         }
     }
 }
@@ -209,6 +220,16 @@ impl TrainConfig {
         self
     }
 
+    /// Sets [`TrainConfig::zoom`].
+    ///
+    /// ```
+    /// assert_eq!(rayemb_embed::TrainConfig::default().with_zoom(2).zoom, 2);
+    /// ```
+    pub fn with_zoom(mut self, zoom: usize) -> Self {
+        self.zoom = zoom;
+        self
+    }
+
     /// The learning rate of step `step` (0-based): cosine from `learning_rate` at 0 to
     /// `learning_rate · final_lr_fraction` at `steps`.
     ///
@@ -222,8 +243,9 @@ impl TrainConfig {
         self.learning_rate * (f + (1.0 - f) * 0.5 * (1.0 + (std::f64::consts::PI * progress).cos()))
     }
 
+    /// The whole detector (`image_size · zoom` pixels over `field_mm`).
     fn detector(&self) -> Result<Detector, EmbedError> {
-        Ok(Detector::square(self.image_size, self.field_mm, self.sdd)?)
+        Ok(Detector::square(self.image_size * self.zoom, self.field_mm, self.sdd)?)
     }
 }
 
@@ -422,8 +444,18 @@ struct Sample {
     image: Vec<f32>,
     scene: usize,
     targets: Vec<(f64, f64)>,
-    templates: Vec<usize>,
+    templates: Vec<TemplateWindow>,
     template_uv: Vec<Vec<Option<(f64, f64)>>>,
+}
+
+/// A template that supervises queries: view `index` of the scene's grid and the window of it
+/// the encoder sees, `origin` (row, col) being the window's top-left pixel in the whole view
+/// ((0, 0) and the whole view without zoom), with the window's camera.
+#[derive(Debug, Clone)]
+struct TemplateWindow {
+    index: usize,
+    origin: (isize, isize),
+    camera: Camera,
 }
 
 /// Adam (no weight decay; the paper's optimiser) with its moments, so that training resumes
@@ -566,6 +598,9 @@ impl Trainer {
         if scenes.is_empty() {
             return Err(EmbedError::Config { reason: "training needs at least one scene".into() });
         }
+        if config.zoom == 0 {
+            return Err(EmbedError::Config { reason: "zoom must be >= 1".into() });
+        }
         let device = encoder.device();
         let detector = config.detector()?;
         let mut templates = Vec::with_capacity(scenes.len());
@@ -600,7 +635,8 @@ impl Trainer {
             .map(|i| {
                 let scene = i % t.scenes.len();
                 let templates = t.pick_templates(&mut rng, scene);
-                t.sample(&mut rng, scene, &templates)
+                let (focus, windows) = t.windows(&mut rng, scene, &templates)?;
+                t.sample(&mut rng, scene, focus, &windows)
             })
             .collect::<Result<_, _>>()?;
         Ok(t)
@@ -638,13 +674,86 @@ impl Trainer {
         templates
     }
 
-    /// Draws one query: pose, image, visible points; `templates` are its template views.
-    fn sample(&self, rng: &mut ChaCha8Rng, scene: usize, templates: &[usize]) -> Result<Sample, EmbedError> {
+    /// The windows of `templates` that a step's queries see; with zoom, also the bone point
+    /// (CT world) they are placed around, which the queries' windows share.
+    fn windows(
+        &self,
+        rng: &mut ChaCha8Rng,
+        scene: usize,
+        templates: &[usize],
+    ) -> Result<(Option<Point3<f64>>, Vec<TemplateWindow>), EmbedError> {
+        let grid = &self.templates[scene];
+        if self.config.zoom == 1 {
+            let whole = |&index: &usize| TemplateWindow { index, origin: (0, 0), camera: grid[index].0 };
+            return Ok((None, templates.iter().map(whole).collect()));
+        }
+        let points = &self.scenes[scene].points;
+        let focus = points[rng.random_range(0..points.len())];
+        let windows = templates
+            .iter()
+            .map(|&index| {
+                let (camera, origin) = self.window_around(rng, &grid[index].0, &focus)?;
+                Ok(TemplateWindow { index, origin, camera })
+            })
+            .collect::<Result<_, EmbedError>>()?;
+        Ok((Some(focus), windows))
+    }
+
+    /// A window of `whole` (a camera of the whole detector) placed around `focus`'s projection,
+    /// jittered by up to a quarter of the window and kept inside the detector; its camera and
+    /// origin (row, col).
+    fn window_around(
+        &self,
+        rng: &mut ChaCha8Rng,
+        whole: &Camera,
+        focus: &Point3<f64>,
+    ) -> Result<(Camera, (isize, isize)), EmbedError> {
+        let s = self.config.image_size as f64;
+        let last = (self.config.image_size * (self.config.zoom - 1)) as f64;
+        let centre = whole.project(focus).map_or((last / 2.0 + s / 2.0, last / 2.0 + s / 2.0), |uv| (uv.x, uv.y));
+        let mut corner =
+            |c: f64| (c - s / 2.0 + rng.random_range(-s / 4.0..=s / 4.0)).round().clamp(0.0, last) as isize;
+        let col = corner(centre.0);
+        let row = corner(centre.1);
+        let size = self.config.image_size;
+        let det = whole.detector().cropped(row, col, size, size)?;
+        Ok((Camera::new(det, *whole.world_to_camera()), (row, col)))
+    }
+
+    /// The normalised pixels of one template window.
+    fn template_pixels(
+        &self,
+        scene: usize,
+        index: usize,
+        (row, col): (isize, isize),
+    ) -> Result<std::borrow::Cow<'_, [f32]>, EmbedError> {
+        let whole = &self.templates[scene][index].1;
+        if self.config.zoom == 1 {
+            return Ok(std::borrow::Cow::Borrowed(whole));
+        }
+        let w = self.config.image_size * self.config.zoom;
+        let window = crate::preprocess::window(whole, w, (row as usize, col as usize), self.config.image_size)?;
+        Ok(std::borrow::Cow::Owned(window))
+    }
+
+    /// Draws one query: pose, image, visible points; `templates` are its template windows and
+    /// `focus` (with zoom) the bone point its window is placed around.
+    fn sample(
+        &self,
+        rng: &mut ChaCha8Rng,
+        scene: usize,
+        focus: Option<Point3<f64>>,
+        templates: &[TemplateWindow],
+    ) -> Result<Sample, EmbedError> {
         let a = &self.config.augmentation;
-        let (data, grid) = (&self.scenes[scene], &self.templates[scene]);
+        let data = &self.scenes[scene];
         for _attempt in 0..20 {
             let view = random_view(rng, a, data.isocenter);
-            let cam = Camera::new(self.detector, view.world_to_camera());
+            let whole = Camera::new(self.detector, view.world_to_camera());
+            let cam = match &focus {
+                None => whole,
+                Some(f) => self.window_around(rng, &whole, f)?.0,
+            };
             let mut targets = Vec::new();
             let mut points = Vec::new();
             let pts = &data.points;
@@ -669,7 +778,7 @@ impl Trainer {
                 .map(|p| {
                     templates
                         .iter()
-                        .map(|t| grid[*t].0.project(p).filter(|uv| self.visible(uv)).map(|uv| (uv.x, uv.y)))
+                        .map(|t| t.camera.project(p).filter(|uv| self.visible(uv)).map(|uv| (uv.x, uv.y)))
                         .collect()
                 })
                 .collect();
@@ -692,13 +801,15 @@ impl Trainer {
         let s = self.config.image_size;
         let mut images: Vec<&[f32]> = samples.iter().map(|x| x.image.as_slice()).collect();
         // Each distinct template is embedded once, however many queries use it.
-        let mut distinct: Vec<(usize, usize)> =
-            samples.iter().flat_map(|x| x.templates.iter().map(|t| (x.scene, *t))).collect();
+        let mut distinct: Vec<(usize, usize, (isize, isize))> =
+            samples.iter().flat_map(|x| x.templates.iter().map(|t| (x.scene, t.index, t.origin))).collect();
         distinct.sort_unstable();
         distinct.dedup();
-        for (scene, t) in &distinct {
-            images.push(&self.templates[*scene][*t].1);
-        }
+        let windows = distinct
+            .iter()
+            .map(|&(scene, t, origin)| self.template_pixels(scene, t, origin))
+            .collect::<Result<Vec<_>, _>>()?;
+        images.extend(windows.iter().map(|w| w.as_ref()));
         let raw = self.embed_batch(&images)?;
         let (_, h, w, d) = raw.dims4()?;
         let stride = (s / h) as f64;
@@ -719,7 +830,7 @@ impl Trainer {
                 let sm = bilinear_sampling_matrix(&uv, h, w, stride, &self.device)?;
                 let slot = nq
                     + distinct
-                        .binary_search(&(x.scene, *t))
+                        .binary_search(&(x.scene, t.index, t.origin))
                         .map_err(|_| EmbedError::Training { reason: "template index".into() })?;
                 let map = raw.narrow(0, slot, 1)?.reshape((h * w, d))?;
                 per_template.push(sm.matmul(&map)?); // N x D
@@ -796,8 +907,9 @@ impl Trainer {
         // and the encoder runs on T images instead of T per query.
         let scene = rng.random_range(0..self.scenes.len());
         let templates = self.pick_templates(&mut rng, scene);
+        let (focus, windows) = self.windows(&mut rng, scene, &templates)?;
         let samples = (0..self.config.queries_per_step)
-            .map(|_| self.sample(&mut rng, scene, &templates))
+            .map(|_| self.sample(&mut rng, scene, focus, &windows))
             .collect::<Result<Vec<_>, _>>()?;
         let t1 = Instant::now();
         let (loss, _) = self.loss(&samples, false)?;
@@ -884,7 +996,7 @@ impl Trainer {
     pub fn weights(&self, data: &str) -> Weights {
         Weights {
             encoder: self.encoder.clone(),
-            preprocess: Preprocess::default(),
+            preprocess: Preprocess::default().with_zoom(self.config.zoom),
             training: serde_json::json!({
                 "data": data,
                 "steps": self.step,

@@ -173,3 +173,48 @@ fn the_learning_rate_decays_by_cosine_and_bad_rates_are_refused() {
         assert!(matches!(r, Err(EmbedError::Config { .. })), "{bad}");
     }
 }
+
+#[test]
+fn a_zoomed_trainer_learns_on_windows_and_its_weights_embed_in_windows() {
+    let config = tiny_config(40).with_zoom(2);
+    let mut t = Trainer::new(tiny_encoder(), config.clone(), [scene()]).unwrap();
+    let before = t.validation_loss().unwrap();
+    t.run(None, |_| {}).unwrap();
+    let after = t.validation_loss().unwrap();
+    assert!(after < 0.9 * before, "validation InfoNCE {before} -> {after}");
+    let w = t.weights("phantom");
+    assert_eq!((w.preprocess.zoom, w.preprocess.image_size(32)), (2, 64));
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("w.safetensors");
+    w.save(&path).unwrap();
+    assert_eq!(Weights::load(&path, &Device::Cpu).unwrap().preprocess.zoom, 2);
+    // Preprocessing written before the field existed reads as whole images.
+    let old: rayemb_embed::Preprocess =
+        serde_json::from_str(r#"{"log_transform":false,"normalization":"MinMax"}"#).unwrap();
+    assert_eq!(old.zoom, 1);
+    assert!(Trainer::new(tiny_encoder(), tiny_config(1).with_zoom(0), [scene()]).is_err());
+
+    // A 64 px image in 32 px windows (3 x 3, overlapping by half): each cell comes from the
+    // window it lies most centrally in, as that window alone (min-max normalised) embeds it.
+    let enc = t.encoder();
+    let img: Vec<f32> = (0..64 * 64).map(|i| (((i % 64) * 7 + (i / 64) * 3) % 23) as f32).collect();
+    let raw = enc.embed_raw_windows(&[&img], 64, 4).unwrap();
+    let (d, big, h) = (8, 16, 8);
+    assert_eq!(raw.len(), big * big * d);
+    let window = |r0: usize, c0: usize| {
+        let mut v: Vec<f32> = (0..32).flat_map(|r| img[(r0 + r) * 64 + c0..(r0 + r) * 64 + c0 + 32].to_vec()).collect();
+        let (lo, hi) = v.iter().fold((f32::MAX, f32::MIN), |(a, b), x| (a.min(*x), b.max(*x)));
+        v.iter_mut().for_each(|x| *x = (*x - lo) / (hi - lo));
+        enc.embed_raw(&[&v], 1).unwrap()
+    };
+    let cell = |raw: &[f32], n: usize, r: usize, c: usize| raw[(r * n + c) * d..(r * n + c + 1) * d].to_vec();
+    let (top_left, centre, bottom_right) = (window(0, 0), window(16, 16), window(32, 32));
+    assert_eq!(cell(&raw, big, 0, 0), cell(&top_left, h, 0, 0));
+    assert_eq!(cell(&raw, big, 5, 2), cell(&top_left, h, 5, 2));
+    assert_eq!(cell(&raw, big, 7, 8), cell(&centre, h, 3, 4));
+    assert_eq!(cell(&raw, big, 15, 15), cell(&bottom_right, h, 7, 7));
+    assert_ne!(cell(&raw, big, 7, 8), cell(&top_left, h, 7, 7)); // not the window's border cell
+    // The input size itself is plain embedding; other sides are refused.
+    assert_eq!(enc.embed_raw_windows(&[&img[..1024]], 32, 1).unwrap(), enc.embed_raw(&[&img[..1024]], 1).unwrap());
+    assert!(enc.embed_raw_windows(&[&img], 48, 1).is_err());
+}

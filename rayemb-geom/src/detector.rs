@@ -258,11 +258,47 @@ impl Detector {
             x_flip: self.x_flip,
         })
     }
+
+    /// The window of `height x width` pixels whose top-left pixel is `(row, col)` of this
+    /// detector: the same pixels (spacing, source distance, flip), with the principal point
+    /// moved into the window's pixel frame. A point projects into the window at its pixel in
+    /// this detector minus `(col, row)`. The window may reach past this detector's border.
+    ///
+    /// ```
+    /// use rayemb_geom::Detector;
+    /// let d = Detector::square(256, 300.0, 1020.0)?;
+    /// let w = d.cropped(64, 32, 128, 128)?;
+    /// assert_eq!((w.height(), w.width(), w.pixel_spacing()), (128, 128, d.pixel_spacing()));
+    /// assert_eq!(w.principal_point(), [128.0 - 32.0, 128.0 - 64.0]);
+    /// # Ok::<(), rayemb_geom::GeomError>(())
+    /// ```
+    pub fn cropped(&self, row: isize, col: isize, height: usize, width: usize) -> Result<Self, GeomError> {
+        if height == 0 || width == 0 {
+            return Err(GeomError::EmptyDetector { height, width });
+        }
+        Ok(Self { height, width, cx: self.cx - col as f64, cy: self.cy - row as f64, ..*self })
+    }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_window_sees_its_points_shifted_by_its_corner() {
+        use crate::{CArmPose, Camera};
+        let pose = CArmPose::new(0.3, -0.2, 0.1, 850.0, nalgebra::Point3::new(5.0, -3.0, 2.0)).world_to_camera();
+        for flip in [false, true] {
+            let full = Detector::square(256, 300.0, 1020.0).unwrap().with_x_flip(flip);
+            let window = full.cropped(-20, 70, 128, 96).unwrap();
+            let (a, b) = (Camera::new(full, pose), Camera::new(window, pose));
+            for p in [nalgebra::Point3::new(0.0, 0.0, 0.0), nalgebra::Point3::new(40.0, -25.0, 60.0)] {
+                let (u, w) = (a.project(&p).unwrap(), b.project(&p).unwrap());
+                assert!((u.x - 70.0 - w.x).abs() < 1e-9 && (u.y + 20.0 - w.y).abs() < 1e-9, "{u} {w}");
+            }
+        }
+        assert!(Detector::square(8, 10.0, 100.0).unwrap().cropped(0, 0, 0, 4).is_err());
+    }
 
     #[test]
     fn bad_detectors_are_refused() {

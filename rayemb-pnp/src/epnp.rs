@@ -841,6 +841,15 @@ mod tests {
             depth in 300.0..2000.0f64,
         ) {
             let (pts, _, intr) = scene(planar, n, seed);
+            // The non-planar solver's claim holds for point sets that are not nearly coplanar:
+            // four random points with a scatter eigenvalue ratio of 3e-5 (seed 544844, in
+            // proptest-regressions/) lose about 1e-4 rad to the conditioning of the system.
+            let centroid = pts.iter().map(|p| p.coords).sum::<Vector3<f64>>() / n as f64;
+            let scatter = nalgebra::Matrix3::from_fn(|i, j| {
+                pts.iter().map(|p| (p.coords - centroid)[i] * (p.coords - centroid)[j]).sum::<f64>()
+            });
+            let eig = scatter.symmetric_eigen().eigenvalues;
+            proptest::prop_assume!(planar || eig.min() > 1e-3 * eig.max());
             let truth = Pose::from_axis_angle(Vector3::new(rx, ry, rz), Vector3::new(10.0, -20.0, depth));
             let c = Correspondences::new(&pts, &project(&pts, &truth, &intr))?;
             let pose = epnp(&c, &intr)?;

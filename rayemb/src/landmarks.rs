@@ -16,7 +16,7 @@ use crate::geom::{Camera, Detector, TemplateGrid};
 use crate::subspace::{EmbeddingMap, TemplateBank, TtaConfig, run_tta};
 
 /// A point counts as seen by a template when its projection lies at least this far inside the
-/// template's border (pixels at the encoder's input size), as in training: points outside the
+/// template's border (pixels of the encoder's image size, input size x zoom), as in training: points outside the
 /// field of view are masked, never clamped to the border.
 const VISIBLE_MARGIN_PX: f64 = 2.0;
 
@@ -65,8 +65,8 @@ pub struct Templates {
 
 impl Templates {
     /// Renders `grid`'s views of `attenuation` around its centre with `detector` (rescaled to
-    /// the encoder's input size, same field of view), normalises them as `weights` prescribes,
-    /// and embeds them.
+    /// the encoder's input size times the weights' zoom, same field of view), normalises them as
+    /// `weights` prescribes, and embeds them (in windows, with zoom).
     ///
     /// See [`Templates`] for an example.
     pub fn render(
@@ -76,7 +76,7 @@ impl Templates {
         detector: &Detector,
     ) -> Result<Self, RayembError> {
         let config = weights.encoder.config();
-        let size = config.input_size;
+        let size = weights.preprocess.image_size(config.input_size);
         let det = detector.rescaled(size, size)?;
         let views = grid.views(attenuation.center())?;
         let cameras: Vec<Camera> = views.iter().map(|v| Camera::new(det, v.world_to_camera())).collect();
@@ -88,7 +88,7 @@ impl Templates {
             })
             .collect::<Result<Vec<Vec<f32>>, RayembError>>()?;
         let refs: Vec<&[f32]> = images.iter().map(Vec::as_slice).collect();
-        let raw = weights.encoder.embed_raw(&refs, 8)?;
+        let raw = weights.encoder.embed_raw_windows(&refs, size, 8)?;
         let stride = config.output_stride();
         Ok(Self { cameras, raw, cells: size / stride, dim: config.embedding_dim, stride: stride as f64, size })
     }
@@ -208,9 +208,9 @@ pub fn detect(
             reason: format!("template bank has D = {}, the encoder D = {}", bank.dim(), config.embedding_dim),
         });
     }
-    let size = config.input_size;
+    let size = weights.preprocess.image_size(config.input_size);
     let (small, _) = weights.preprocess.apply(image, detector, size)?;
-    let pixels = weights.encoder.embed_pixels(small.data())?;
+    let pixels = weights.encoder.embed_pixels_windows(small.data(), size)?;
     let map = EmbeddingMap::from_interleaved(size, size, config.embedding_dim, &pixels)?;
     let (sx, sy) = (image.width() as f64 / size as f64, image.height() as f64 / size as f64);
     Ok(run_tta(&map, bank, tta)?
