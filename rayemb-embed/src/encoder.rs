@@ -420,11 +420,7 @@ impl Encoder {
     /// # Ok::<(), Box<dyn std::error::Error>>(())
     /// ```
     pub fn embed_pixels(&self, image: &[f32]) -> std::result::Result<Vec<f32>, EmbedError> {
-        let s = self.config.input_size;
-        let (h, d) = (s / self.config.output_stride(), self.config.embedding_dim);
-        let raw = self.embed_raw(&[image], 1)?;
-        let raw = Tensor::from_vec(raw, (1, h, h, d), &self.device())?;
-        Ok(Self::upsample_to_pixels(&raw, s, s)?.flatten_all()?.to_vec1::<f32>()?)
+        self.embed_pixels_windows(image, self.config.input_size)
     }
 
     /// Writes into `out` (`D` values) the embedding at pixel position `(u, v)` (pixel frame of
