@@ -94,13 +94,7 @@ fn ct_scene(
     let f = args.downsample.clone().or(recorded).unwrap_or_else(|| vec![4, 4, 2]);
     let f: [usize; 3] = f.as_slice().try_into().map_err(|_| "--downsample takes three factors")?;
     let coarse = if f == [1, 1, 1] { hu } else { hu.downsample(f)? };
-    // Templates integrate what the encoder was trained on: physical attenuation unless the
-    // weights say DiffDRR's density.
-    let conversion = match weights.training.get("hu_conversion").and_then(|v| v.as_str()) {
-        Some("diffdrr") => HuConversion::diffdrr(),
-        _ => HuConversion::physical(),
-    };
-    Ok((conversion.apply(&coarse)?, bone))
+    Ok((HuConversion::physical().apply(&coarse)?, bone))
 }
 
 fn main() -> Result<(), rayemb_dev::DevError> {

@@ -18,9 +18,7 @@
 //! at 256 px over the same 300 mm field and trains on 128 px windows of them (1.17 mm pixels, each
 //! window half the field, placed around a bone point the step's queries and templates share),
 //! for an encoder that sees 256 px images in 128 px windows (its weights' preprocessing says so).
-//! `--hu diffdrr` trains on DiffDRR's density instead of physical attenuation (air and lungs at
-//! or below -800 HU take soft tissue's minimum; `correspondence_eval` then renders its templates
-//! the same way); `--points N` sets the bone points per query (the paper's 40).
+//! `--points N` sets the bone points per query (the paper's 40).
 //! Writes the weights (safetensors with the hyper-parameters as metadata, the training record
 //! including `--downsample`, which `correspondence_eval` reads to render templates the same way), a
 //! checkpoint next to them every `--checkpoint-every` steps (`--resume` continues from it) and a
@@ -55,11 +53,6 @@ struct Args {
     /// voxels) or `hu` (DiffDRR's convention: the HU of voxels above 350 HU). CT only.
     #[arg(long, default_value = "labels")]
     contrast: String,
-    /// How the CT's HU become what the views integrate: `physical` (attenuation, mm^-1) or
-    /// `diffdrr` (DiffDRR's density: air and lungs at HU <= -800 take soft tissue's minimum).
-    /// `correspondence_eval` renders templates the same way (the weights record it).
-    #[arg(long, default_value = "physical")]
-    hu: String,
     /// Start from these weights (fine-tuning) instead of a fresh encoder; their architecture
     /// (output stride included) is kept.
     #[arg(long)]
@@ -124,26 +117,13 @@ fn scenes(args: &Args) -> Result<(Vec<TrainingScene>, String), rayemb_dev::DevEr
                 let frac = bone.map(|b| f32::from(u8::from(b))).downsample(f)?;
                 bone = frac.map(|v| v >= 0.5);
             }
-            let (mu, per_hu) = match args.hu.as_str() {
-                "physical" => (HuConversion::physical().apply(&hu)?, MU_WATER / 1000.0),
-                "diffdrr" => {
-                    // DiffDRR's density is (HU - soft minimum) / (HU max - soft minimum) above the
-                    // air cut, so one HU is 1 / (HU max - soft minimum) of it.
-                    let soft_min = hu
-                        .data()
-                        .iter()
-                        .filter(|v| **v > -800.0 && **v <= BONE_HU)
-                        .fold(f32::INFINITY, |a, v| a.min(*v));
-                    (HuConversion::diffdrr().apply(&hu)?, 1.0 / (hu.min_max().1 - soft_min))
-                }
-                other => return Err(format!("--hu {other}: expected physical or diffdrr").into()),
-            };
+            let mu = HuConversion::physical().apply(&hu)?;
             let mut scene = TrainingScene::new(&mu, &bone, 50_000, args.seed)?;
             match args.contrast.as_str() {
                 "labels" => {}
                 "hu" => {
-                    // DiffDRR scales HU strictly above its threshold.
-                    let contrast = hu.map(|v| if v > BONE_HU { per_hu * v } else { 0.0 });
+                    // DiffDRR scales HU strictly above its threshold; one HU is MU_WATER / 1000 of `mu`.
+                    let contrast = hu.map(|v| if v > BONE_HU { MU_WATER * v / 1000.0 } else { 0.0 });
                     scene = scene.with_contrast(&contrast)?;
                 }
                 other => return Err(format!("--contrast {other}: expected labels or hu").into()),
@@ -151,12 +131,8 @@ fn scenes(args: &Args) -> Result<(Vec<TrainingScene>, String), rayemb_dev::DevEr
             Ok((vec![scene], format!("{} ({:?} voxels)", path.display(), mu.dims())))
         }
         None => {
-            if args.contrast != "labels" || args.hu != "physical" {
-                return Err(format!(
-                    "--contrast {} / --hu {} need --ct: the phantom has no HU",
-                    args.contrast, args.hu
-                )
-                .into());
+            if args.contrast != "labels" {
+                return Err(format!("--contrast {} needs --ct: the phantom has no HU", args.contrast).into());
             }
             let mut scenes = Vec::with_capacity(args.phantom_seeds.len());
             for (i, seed) in args.phantom_seeds.iter().enumerate() {
@@ -236,7 +212,6 @@ fn main() -> Result<(), rayemb_dev::DevError> {
     }
     if let Some(record) = weights.training.as_object_mut() {
         record.insert("contrast".into(), serde_json::json!(args.contrast));
-        record.insert("hu_conversion".into(), serde_json::json!(args.hu));
         if let (Some(path), Some(start)) = (&args.init, &init) {
             // A fine-tuned encoder's training includes its starting weights' (their record).
             record.insert(

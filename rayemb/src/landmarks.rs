@@ -16,8 +16,8 @@ use crate::geom::{Camera, Detector, TemplateGrid};
 use crate::subspace::{EmbeddingMap, TemplateBank, TtaConfig, run_tta};
 
 /// A point counts as seen by a template when its projection lies at least this far inside the
-/// template's border (pixels of the encoder's image size, input size x zoom), as in training: points outside the
-/// field of view are masked, never clamped to the border.
+/// template's border (pixels of the encoder's image size, input size x zoom), as in training:
+/// points outside the field of view are masked, never clamped to the border.
 const VISIBLE_MARGIN_PX: f64 = 2.0;
 
 /// `n` points (CT world, mm) drawn uniformly from the voxels of `mask`, each jittered uniformly
