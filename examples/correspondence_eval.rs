@@ -61,6 +61,12 @@ struct Args {
     /// How the kept points are chosen: by peak similarity (the paper) or by peak ratio.
     #[arg(long, value_enum, default_value = "similarity")]
     ranking: RankBy,
+    /// Shift ensemble radius (0: the encoder alone); default: the weights'.
+    #[arg(long)]
+    shift_radius: Option<usize>,
+    /// Shift ensemble step (px of the encoder's input); default: the weights'.
+    #[arg(long)]
+    shift_step: Option<usize>,
     /// Seed of the points and the template subsets.
     #[arg(long, default_value_t = 0)]
     seed: u64,
@@ -100,7 +106,10 @@ fn ct_scene(
 fn main() -> Result<(), rayemb_dev::DevError> {
     let args = Args::parse();
     let weights_path = args.weights.clone().unwrap_or_else(|| rayemb_dev::repo_root().join("weights/cxr.safetensors"));
-    let weights = Weights::load(&weights_path, &candle_core::Device::Cpu)?;
+    let mut weights = Weights::load(&weights_path, &candle_core::Device::Cpu)?;
+    let ensemble = &mut weights.preprocess.shift_ensemble;
+    ensemble.radius = args.shift_radius.unwrap_or(ensemble.radius);
+    ensemble.step = args.shift_step.unwrap_or(ensemble.step);
     let (attenuation, bone, views) = match (&args.phantom_seed, &args.dataset, &args.ct, &args.mask) {
         (Some(seed), _, _, _) => {
             let p = Phantom::builder().seed(*seed).build()?;
@@ -145,10 +154,9 @@ fn main() -> Result<(), rayemb_dev::DevError> {
         let t = Instant::now();
         let found = detect(&weights, &bank, &view.image, view.camera.detector(), &tta)?;
         let ms = t.elapsed().as_secs_f64() * 1e3;
-        let errors: Vec<f64> = found
-            .iter()
-            .filter_map(|l| view.camera.project(&points[l.point]).map(|uv| (uv - l.pixel).norm()))
-            .collect();
+        let offsets: Vec<_> =
+            found.iter().filter_map(|l| view.camera.project(&points[l.point]).map(|uv| l.pixel - uv)).collect();
+        let errors: Vec<f64> = offsets.iter().map(|d| d.norm()).collect();
         if errors.is_empty() {
             println!("{}", serde_json::json!({"case": view.name, "points": 0}));
             continue;
@@ -160,6 +168,10 @@ fn main() -> Result<(), rayemb_dev::DevError> {
                 "points": errors.len(),
                 "median_err_px": median(&errors)?,
                 "frac_within_5px": errors.iter().filter(|e| **e <= 5.0).count() as f64 / errors.len() as f64,
+                "median_offset_px": [
+                    median(&offsets.iter().map(|d| d.x).collect::<Vec<_>>())?,
+                    median(&offsets.iter().map(|d| d.y).collect::<Vec<_>>())?,
+                ],
                 "ms": ms,
             })
         );
@@ -184,6 +196,7 @@ fn main() -> Result<(), rayemb_dev::DevError> {
             "rounds": args.rounds,
             "ranking": format!("{ranking:?}"),
             "zoom": weights.preprocess.zoom,
+            "shift_ensemble": weights.preprocess.shift_ensemble,
             "weights": weights_path.display().to_string(),
         })
     );

@@ -50,6 +50,28 @@ fn shipped_phantom_weights_find_bone_points() {
 }
 
 #[test]
+fn the_shift_ensemble_finds_the_shipped_phantom_weights_points_more_precisely() {
+    use rayemb::embed::ShiftEnsemble;
+    let path = rayemb_dev::repo_root().join("weights/phantoms.safetensors");
+    let ensemble = Weights::load(&path, &candle_core::Device::Cpu).unwrap();
+    assert_eq!(ensemble.preprocess.shift_ensemble, ShiftEnsemble::default());
+    let mut alone = ensemble.clone();
+    alone.preprocess.shift_ensemble = ShiftEnsemble::none();
+    let phantom = Phantom::builder().seed(9).build().unwrap();
+    let scene = TrainingScene::new(&phantom.attenuation().unwrap(), &phantom.bone_mask(), 1, 9).unwrap();
+    let det = Detector::square(256, 300.0, 1020.0).unwrap();
+    let (mut with, mut without) = (Vec::new(), Vec::new());
+    for seed in [21, 22, 23] {
+        let (camera, image) = scene.synthetic_view(&Augmentation::default(), &det, seed).unwrap();
+        with.push(median_error(&ensemble, &phantom, &camera, &image));
+        without.push(median_error(&alone, &phantom, &camera, &image));
+    }
+    eprintln!("median px per view, ensemble {with:.2?}, encoder alone {without:.2?}");
+    let (w, a) = (median(&with).unwrap(), median(&without).unwrap());
+    assert!(w < a, "ensemble {w:.2} px vs encoder alone {a:.2} px");
+}
+
+#[test]
 fn zoomed_weights_render_and_search_at_their_pixel_scale() {
     use rayemb::drr::{Renderer, Siddon};
     use rayemb::embed::{EncoderConfig, Preprocess};

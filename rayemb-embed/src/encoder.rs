@@ -4,6 +4,7 @@
 use candle_core::{Device, Result, Tensor};
 use serde::{Deserialize, Serialize};
 
+use crate::ensemble::{ShiftEnsemble, add_shifted_back, shifted};
 use crate::error::EmbedError;
 use crate::layers::{ConvBlock, Dense, Params, Patchify, Residual, interpolation_matrix, upsample2};
 
@@ -393,8 +394,78 @@ impl Encoder {
         Ok(out)
     }
 
+    /// Raw embeddings of preprocessed `side x side` images under a shift ensemble: for each
+    /// image and each of `ensemble`'s shifts (image-major), the raw cells of the shifted copy
+    /// ([`embed_raw_windows`](Self::embed_raw_windows)). Read them with
+    /// [`sample_raw_ensemble`](Self::sample_raw_ensemble); [`ShiftEnsemble::none`] is
+    /// `embed_raw_windows` itself.
+    ///
+    /// ```
+    /// # use candle_core::Device; use rayemb_embed::{Encoder, EncoderConfig, ShiftEnsemble};
+    /// let e = Encoder::new(EncoderConfig::default().with_input_size(16), 0, &Device::Cpu)?;
+    /// let img: Vec<f32> = (0..16 * 16).map(|i| (i % 5) as f32).collect();
+    /// let raw = e.embed_raw_ensemble(&[&img], 16, ShiftEnsemble::default(), 8)?;
+    /// assert_eq!(raw.len(), 9 * 4 * 4 * 32);
+    /// # Ok::<(), Box<dyn std::error::Error>>(())
+    /// ```
+    pub fn embed_raw_ensemble(
+        &self,
+        images: &[&[f32]],
+        side: usize,
+        ensemble: ShiftEnsemble,
+        batch: usize,
+    ) -> std::result::Result<Vec<f32>, EmbedError> {
+        if ensemble.passes() == 1 {
+            return self.embed_raw_windows(images, side, batch);
+        }
+        let mut copies = Vec::with_capacity(images.len() * ensemble.passes());
+        for (i, img) in images.iter().enumerate() {
+            if img.len() != side * side {
+                return Err(EmbedError::Image {
+                    reason: format!("image {i} has {} values, expected {side} x {side}", img.len()),
+                });
+            }
+            copies.extend(ensemble.shifts().into_iter().map(|s| shifted(img, side, s)));
+        }
+        let refs: Vec<&[f32]> = copies.iter().map(Vec::as_slice).collect();
+        self.embed_raw_windows(&refs, side, batch)
+    }
+
     /// Pixel embeddings (`side x side x D`) of one preprocessed `side x side` image embedded in
-    /// windows ([`embed_raw_windows`](Self::embed_raw_windows)), upsampled to pixels.
+    /// windows ([`embed_raw_windows`](Self::embed_raw_windows)), upsampled to pixels, and
+    /// averaged over `ensemble`'s shifted copies, each moved back.
+    ///
+    /// ```
+    /// # use candle_core::Device; use rayemb_embed::{Encoder, EncoderConfig, ShiftEnsemble};
+    /// let e = Encoder::new(EncoderConfig::default().with_input_size(16), 0, &Device::Cpu)?;
+    /// let px = e.embed_pixels_ensemble(&vec![0.5f32; 32 * 32], 32, ShiftEnsemble::default())?;
+    /// assert_eq!(px.len(), 32 * 32 * 32);
+    /// # Ok::<(), Box<dyn std::error::Error>>(())
+    /// ```
+    pub fn embed_pixels_ensemble(
+        &self,
+        image: &[f32],
+        side: usize,
+        ensemble: ShiftEnsemble,
+    ) -> std::result::Result<Vec<f32>, EmbedError> {
+        let (h, d, m) = (side / self.config.output_stride(), self.config.embedding_dim, ensemble.passes());
+        let raw = self.embed_raw_ensemble(&[image], side, ensemble, 8)?;
+        let raw = Tensor::from_vec(raw, (m, h, h, d), &self.device())?;
+        let maps = Self::upsample_to_pixels(&raw, side, side)?.flatten_all()?.to_vec1::<f32>()?;
+        if m == 1 {
+            return Ok(maps);
+        }
+        let mut out = vec![0f32; side * side * d];
+        for (map, s) in maps.chunks_exact(side * side * d).zip(ensemble.shifts()) {
+            add_shifted_back(map, (side, d), s, 1.0 / m as f32, &mut out);
+        }
+        Ok(out)
+    }
+
+    /// Pixel embeddings (`side x side x D`) of one preprocessed `side x side` image embedded in
+    /// windows ([`embed_raw_windows`](Self::embed_raw_windows)), upsampled to pixels: the
+    /// encoder alone, [`embed_pixels_ensemble`](Self::embed_pixels_ensemble) with
+    /// [`ShiftEnsemble::none`].
     ///
     /// ```
     /// # use candle_core::Device; use rayemb_embed::{Encoder, EncoderConfig};
@@ -403,10 +474,7 @@ impl Encoder {
     /// # Ok::<(), Box<dyn std::error::Error>>(())
     /// ```
     pub fn embed_pixels_windows(&self, image: &[f32], side: usize) -> std::result::Result<Vec<f32>, EmbedError> {
-        let (h, d) = (side / self.config.output_stride(), self.config.embedding_dim);
-        let raw = self.embed_raw_windows(&[image], side, 1)?;
-        let raw = Tensor::from_vec(raw, (1, h, h, d), &self.device())?;
-        Ok(Self::upsample_to_pixels(&raw, side, side)?.flatten_all()?.to_vec1::<f32>()?)
+        self.embed_pixels_ensemble(image, side, ShiftEnsemble::none())
     }
 
     /// Inference: pixel embeddings (`input_size x input_size x D`, interleaved, row-major
@@ -435,7 +503,48 @@ impl Encoder {
     /// Encoder::sample_raw(&raw, (1, 2, 1), 4.0, (4.0, 2.0), &mut e);
     /// assert_eq!(e, [2.0]);
     /// ```
-    pub fn sample_raw(raw: &[f32], (h, w, d): (usize, usize, usize), stride: f64, (u, v): (f64, f64), out: &mut [f32]) {
+    pub fn sample_raw(raw: &[f32], dims: (usize, usize, usize), stride: f64, uv: (f64, f64), out: &mut [f32]) {
+        out.iter_mut().for_each(|o| *o = 0.0);
+        Self::add_sample_raw(raw, dims, stride, uv, 1.0, out);
+    }
+
+    /// Writes into `out` (`D` values) the shift-ensemble embedding at pixel position `(u, v)`:
+    /// the mean over `shifts` of [`sample_raw`](Self::sample_raw) of each shifted copy's raw
+    /// cells (as [`embed_raw_ensemble`](Self::embed_raw_ensemble) returns them for one image) at
+    /// the point's place in that copy, `(u - dx, v - dy)`. What
+    /// [`embed_pixels_ensemble`](Self::embed_pixels_ensemble) gives the query at a pixel centre,
+    /// read at any point for the templates; no allocation.
+    ///
+    /// ```
+    /// # use rayemb_embed::Encoder;
+    /// let raw = vec![1.0f32, 3.0, 5.0, 7.0]; // two copies of 1 x 2 cells, D = 1, stride 4
+    /// let mut e = [0f32];
+    /// Encoder::sample_raw_ensemble(&raw, (1, 2, 1), 4.0, &[(0, 0), (0, 4)], (6.0, 2.0), &mut e);
+    /// assert_eq!(e, [(3.0 + 5.0) / 2.0]); // copy 0 at u = 6, copy 1 at u = 2
+    /// ```
+    pub fn sample_raw_ensemble(
+        raw: &[f32],
+        (h, w, d): (usize, usize, usize),
+        stride: f64,
+        shifts: &[(isize, isize)],
+        (u, v): (f64, f64),
+        out: &mut [f32],
+    ) {
+        out.iter_mut().for_each(|o| *o = 0.0);
+        let weight = 1.0 / shifts.len().max(1) as f32;
+        for (copy, &(dy, dx)) in raw.chunks_exact(h * w * d).zip(shifts) {
+            Self::add_sample_raw(copy, (h, w, d), stride, (u - dx as f64, v - dy as f64), weight, out);
+        }
+    }
+
+    fn add_sample_raw(
+        raw: &[f32],
+        (h, w, d): (usize, usize, usize),
+        stride: f64,
+        (u, v): (f64, f64),
+        weight: f32,
+        out: &mut [f32],
+    ) {
         let x = (u / stride - 0.5).clamp(0.0, (w - 1) as f64);
         let y = (v / stride - 0.5).clamp(0.0, (h - 1) as f64);
         let (x0, y0) = (x.floor() as usize, y.floor() as usize);
@@ -444,7 +553,7 @@ impl Encoder {
         let cell = |r: usize, c: usize| &raw[(r * w + c) * d..(r * w + c + 1) * d];
         let (a, b, c, e) = (cell(y0, x0), cell(y0, x1), cell(y1, x0), cell(y1, x1));
         for (k, o) in out.iter_mut().enumerate().take(d) {
-            *o = (a[k] * (1.0 - fx) + b[k] * fx) * (1.0 - fy) + (c[k] * (1.0 - fx) + e[k] * fx) * fy;
+            *o += weight * ((a[k] * (1.0 - fx) + b[k] * fx) * (1.0 - fy) + (c[k] * (1.0 - fx) + e[k] * fx) * fy);
         }
     }
 

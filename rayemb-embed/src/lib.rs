@@ -19,6 +19,11 @@
 //! mismatch; [`Preprocess`] prepares real X-rays (resize keeping the intrinsics, min-max or
 //! percentile normalisation, optional log transform).
 //!
+//! At inference templates and queries are embedded with a [`ShiftEnsemble`]
+//! ([`Preprocess::shift_ensemble`], default 3 x 3 shifts of 4 px): the mean of the embedding maps
+//! of copies of the image moved by whole pixels, each moved back, an ensemble of the one encoder
+//! that needs no training ([`Encoder::embed_pixels_ensemble`], [`Encoder::sample_raw_ensemble`]).
+//!
 //! With [`TrainConfig::zoom`] = 2 the encoder trains on 128 px windows of 256 px views (finer
 //! pixels, half the field per window) and sees larger images in overlapping windows
 //! ([`Encoder::embed_raw_windows`]; [`Preprocess::zoom`] records the scale). On the example CT it
@@ -35,6 +40,7 @@
 #![deny(missing_docs)]
 
 mod encoder;
+mod ensemble;
 mod error;
 mod layers;
 mod loss;
@@ -44,6 +50,7 @@ mod training;
 mod weights;
 
 pub use encoder::{Encoder, EncoderConfig};
+pub use ensemble::ShiftEnsemble;
 pub use error::EmbedError;
 pub use loss::{
     bilinear_sampling_matrix, gram_schmidt, info_nce, subspace_info_nce, subspace_info_nce_cells, subspace_similarity,

@@ -5,6 +5,7 @@ use rayemb_drr::Image;
 use rayemb_geom::Detector;
 use serde::{Deserialize, Serialize};
 
+use crate::ensemble::ShiftEnsemble;
 use crate::error::EmbedError;
 
 /// How intensities are mapped to about `[0, 1]`.
@@ -27,8 +28,9 @@ pub enum Normalization {
     },
 }
 
-/// Image preparation for an encoder. The default suits line-integral images (DRRs and the
-/// log-converted X-rays of `shared/eval-dev`): no log transform, min-max normalisation.
+/// Image preparation for an encoder, and how the prepared image is embedded. The default suits
+/// line-integral images (DRRs and the log-converted X-rays of `shared/eval-dev`): no log
+/// transform, min-max normalisation, whole images, the default [`ShiftEnsemble`].
 ///
 /// ```
 /// use rayemb_drr::Image;
@@ -53,6 +55,11 @@ pub struct Preprocess {
     /// Weights saved before the field existed read as 1 (whole images).
     #[serde(default = "whole_images")]
     pub zoom: usize,
+    /// The shift ensemble templates and queries are embedded with
+    /// ([`ShiftEnsemble`]; default 3 x 3 shifts of 4 px). Weights saved before the field existed
+    /// read as the default.
+    #[serde(default)]
+    pub shift_ensemble: ShiftEnsemble,
 }
 
 fn whole_images() -> usize {
@@ -61,7 +68,12 @@ fn whole_images() -> usize {
 
 impl Default for Preprocess {
     fn default() -> Self {
-        Self { log_transform: false, normalization: Normalization::MinMax, zoom: 1 }
+        Self {
+            log_transform: false,
+            normalization: Normalization::MinMax,
+            zoom: 1,
+            shift_ensemble: ShiftEnsemble::default(),
+        }
     }
 }
 
@@ -85,6 +97,18 @@ impl Preprocess {
     /// ```
     pub fn image_size(&self, input_size: usize) -> usize {
         input_size * self.zoom.max(1)
+    }
+
+    /// Sets [`Preprocess::shift_ensemble`].
+    ///
+    /// ```
+    /// use rayemb_embed::{Preprocess, ShiftEnsemble};
+    /// let p = Preprocess::default().with_shift_ensemble(ShiftEnsemble::none());
+    /// assert_eq!(p.shift_ensemble.passes(), 1);
+    /// ```
+    pub fn with_shift_ensemble(mut self, ensemble: ShiftEnsemble) -> Self {
+        self.shift_ensemble = ensemble;
+        self
     }
 
     /// Sets the log transform.

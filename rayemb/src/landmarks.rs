@@ -61,12 +61,16 @@ pub struct Templates {
     dim: usize,
     stride: f64,
     size: usize,
+    /// The shift ensemble's shifts; `raw` holds one copy per shift and template.
+    shifts: Vec<(isize, isize)>,
 }
 
 impl Templates {
     /// Renders `grid`'s views of `attenuation` around its centre with `detector` (rescaled to
     /// the encoder's input size times the weights' zoom, same field of view), normalises them as
-    /// `weights` prescribes, and embeds them (in windows, with zoom).
+    /// `weights` prescribes, and embeds them (in windows, with zoom) with the weights' shift
+    /// ensemble ([`Preprocess::shift_ensemble`](rayemb_embed::Preprocess::shift_ensemble)): one
+    /// encoder pass per template and shift.
     ///
     /// See [`Templates`] for an example.
     pub fn render(
@@ -88,9 +92,24 @@ impl Templates {
             })
             .collect::<Result<Vec<Vec<f32>>, RayembError>>()?;
         let refs: Vec<&[f32]> = images.iter().map(Vec::as_slice).collect();
-        let raw = weights.encoder.embed_raw_windows(&refs, size, 8)?;
-        let stride = config.output_stride();
-        Ok(Self { cameras, raw, cells: size / stride, dim: config.embedding_dim, stride: stride as f64, size })
+        let ensemble = weights.preprocess.shift_ensemble;
+        let (stride, d) = (config.output_stride(), config.embedding_dim);
+        let cells = size / stride;
+        let per_template = cells * cells * d * ensemble.passes();
+        // Shifts by whole cells fold into one grid per template (a few templates at a time):
+        // the default ensemble's templates then take the memory of the encoder alone's.
+        let mut raw = Vec::new();
+        for chunk in refs.chunks(8) {
+            let copies = weights.encoder.embed_raw_ensemble(chunk, size, ensemble, 8)?;
+            let folded: Option<Vec<Vec<f32>>> =
+                copies.chunks_exact(per_template).map(|t| ensemble.fold_raw(t, (cells, cells, d), stride)).collect();
+            match folded {
+                Some(grids) => raw.extend(grids.into_iter().flatten()),
+                None => raw.extend(copies),
+            }
+        }
+        let shifts = if ensemble.folds(stride) { vec![(0, 0)] } else { ensemble.shifts() };
+        Ok(Self { cameras, raw, cells, dim: d, stride: stride as f64, size, shifts })
     }
 
     /// The number of templates `K`.
@@ -144,8 +163,10 @@ impl Templates {
                         .project(p)
                         .filter(|uv| uv.x >= VISIBLE_MARGIN_PX && uv.y >= VISIBLE_MARGIN_PX && uv.x < hi && uv.y < hi);
                     if let Some(uv) = seen {
-                        let raw = &self.raw[t * n * n * d..(t + 1) * n * n * d];
-                        Encoder::sample_raw(raw, (n, n, d), self.stride, (uv.x, uv.y), &mut data[t * d..(t + 1) * d]);
+                        let copies = n * n * d * self.shifts.len();
+                        let raw = &self.raw[t * copies..(t + 1) * copies];
+                        let out = &mut data[t * d..(t + 1) * d];
+                        Encoder::sample_raw_ensemble(raw, (n, n, d), self.stride, &self.shifts, (uv.x, uv.y), out);
                         visible[t] = true;
                     }
                 }
@@ -172,7 +193,8 @@ pub struct Landmark {
 }
 
 /// Finds the points of `bank` in `image` (taken by `detector`): preprocessing to the encoder's
-/// input size, pixel embeddings, the similarity search of every point with `tta` (the paper's:
+/// input size, pixel embeddings (averaged over the weights' shift ensemble, as the templates'
+/// are), the similarity search of every point with `tta` (the paper's:
 /// top 600 by peak similarity, 10 rounds of other template subsets, keep the best), and the
 /// peaks mapped back to `image`'s pixels. Best first.
 ///
@@ -210,7 +232,7 @@ pub fn detect(
     }
     let size = weights.preprocess.image_size(config.input_size);
     let (small, _) = weights.preprocess.apply(image, detector, size)?;
-    let pixels = weights.encoder.embed_pixels_windows(small.data(), size)?;
+    let pixels = weights.encoder.embed_pixels_ensemble(small.data(), size, weights.preprocess.shift_ensemble)?;
     let map = EmbeddingMap::from_interleaved(size, size, config.embedding_dim, &pixels)?;
     let (sx, sy) = (image.width() as f64 / size as f64, image.height() as f64 / size as f64);
     Ok(run_tta(&map, bank, tta)?
