@@ -457,7 +457,7 @@ impl Encoder {
         }
         let mut out = vec![0f32; side * side * d];
         for (map, s) in maps.chunks_exact(side * side * d).zip(ensemble.shifts()) {
-            add_shifted_back(map, (side, d), s, 1.0 / m as f32, &mut out);
+            add_shifted_back(map, (side, side, d), s, 1.0 / m as f32, &mut out);
         }
         Ok(out)
     }

@@ -112,16 +112,7 @@ impl ShiftEnsemble {
         let mut out = vec![0f32; h * w * d];
         let weight = 1.0 / shifts.len() as f32;
         for (copy, &(dy, dx)) in copies.chunks_exact(h * w * d).zip(&shifts) {
-            for r in 0..h {
-                let sr = clamped(r, -dy / stride, h);
-                for c in 0..w {
-                    let from = (sr * w + clamped(c, -dx / stride, w)) * d;
-                    let to = (r * w + c) * d;
-                    for (o, v) in out[to..to + d].iter_mut().zip(&copy[from..from + d]) {
-                        *o += weight * v;
-                    }
-                }
-            }
+            add_shifted_back(copy, (h, w, d), (dy / stride, dx / stride), weight, &mut out);
         }
         Some(out)
     }
@@ -138,20 +129,21 @@ pub(crate) fn shifted(image: &[f32], side: usize, (dy, dx): (isize, isize)) -> V
     (0..side * side).map(|p| image[clamped(p / side, dy, side) * side + clamped(p % side, dx, side)]).collect()
 }
 
-/// Adds `weight` times the pixel map `src` (`side x side x d`) of a copy shifted by `(dy, dx)`
-/// into `out`, moved back: pixel `(r, c)` of the image is pixel `(r - dy, c - dx)` of the copy.
+/// Adds `weight` times the grid `src` (`h x w x d`, pixels or cells) of a copy shifted by
+/// `(dy, dx)` of its own units into `out`, moved back: element `(r, c)` of the image is element
+/// `(r - dy, c - dx)` of the copy, clamped to the copy's edge.
 pub(crate) fn add_shifted_back(
     src: &[f32],
-    (side, d): (usize, usize),
+    (h, w, d): (usize, usize, usize),
     (dy, dx): (isize, isize),
     weight: f32,
     out: &mut [f32],
 ) {
-    for r in 0..side {
-        let sr = clamped(r, -dy, side);
-        for c in 0..side {
-            let from = (sr * side + clamped(c, -dx, side)) * d;
-            let to = (r * side + c) * d;
+    for r in 0..h {
+        let sr = clamped(r, -dy, h);
+        for c in 0..w {
+            let from = (sr * w + clamped(c, -dx, w)) * d;
+            let to = (r * w + c) * d;
             for (o, s) in out[to..to + d].iter_mut().zip(&src[from..from + d]) {
                 *o += weight * s;
             }
@@ -170,7 +162,7 @@ mod tests {
         let ensemble = ShiftEnsemble::new(3, 2);
         let mut out = vec![0f32; side * side];
         for s in ensemble.shifts() {
-            add_shifted_back(&shifted(&image, side, s), (side, 1), s, 1.0 / ensemble.passes() as f32, &mut out);
+            add_shifted_back(&shifted(&image, side, s), (side, side, 1), s, 1.0 / ensemble.passes() as f32, &mut out);
         }
         let margin = ensemble.step * ensemble.radius;
         for r in margin..side - margin {
