@@ -27,6 +27,13 @@
 //! kernel (convolution, group norm and fused loss, forward and backward).
 
 use std::io::Write;
+
+// Training frees and reallocates tens of megabytes of tensors per step; glibc's allocator hands
+// blocks that large back to the kernel each time and faults them in again (about a tenth of the
+// CPU time went to the kernel). mimalloc keeps them: 0.96-0.97 -> 0.88-0.91 s per step of the
+// CT recipe over 60 steps, the same weights bit for bit.
+#[global_allocator]
+static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
 use std::path::PathBuf;
 
 use clap::Parser;

@@ -5,6 +5,7 @@
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
+use candle_core::backprop::GradStore;
 use candle_core::{Device, Tensor, Var};
 use nalgebra::{Point3, Vector3};
 use rand::{Rng, SeedableRng};
@@ -448,6 +449,12 @@ struct Sample {
     template_uv: Vec<Vec<Option<(f64, f64)>>>,
 }
 
+/// A step's queries and the milliseconds drawing them took.
+type Drawn = (Vec<Sample>, f64);
+
+/// A step's loss, its gradients and the forward and backward passes' milliseconds.
+type Passes = (f64, GradStore, [f64; 2]);
+
 /// A template that supervises queries: view `index` of the scene's grid and the window of it
 /// the encoder sees, `origin` (row, col) being the window's top-left pixel in the whole view
 /// ((0, 0) and the whole view without zoom), with the window's camera.
@@ -515,7 +522,9 @@ pub struct StepRecord {
     pub val_within_5px: Option<f64>,
     /// Wall time since the start of this run (s).
     pub elapsed_s: f64,
-    /// Time spent rendering and degrading this step's images (ms).
+    /// Time spent rendering and degrading this step's images (ms); after the first step of a
+    /// run they are drawn on another thread during the previous step's passes, so this time
+    /// overlaps theirs rather than adding to the step's.
     pub render_ms: f64,
     /// Time in the forward pass: encoder and loss (ms).
     pub forward_ms: f64,
@@ -896,13 +905,12 @@ impl Trainer {
         Ok((median, within))
     }
 
-    /// One optimiser step; returns the loss and the render, forward, backward and optimiser
-    /// times (ms).
-    fn train_step(&mut self) -> Result<(f64, [f64; 4]), EmbedError> {
+    /// Draws step `step`'s queries (their poses, images and points) and the time it took (ms).
+    /// Each step's randomness depends only on (seed, step), so a resumed run draws the same
+    /// queries, and the next step's can be drawn while this one's passes run.
+    fn draw(&self, step: usize) -> Result<Drawn, EmbedError> {
         let t0 = Instant::now();
-        // Each step's randomness depends only on (seed, step): resuming gives the same run.
-        let mut rng =
-            ChaCha8Rng::seed_from_u64(self.config.seed.wrapping_mul(0x9e37_79b9_7f4a_7c15) ^ self.step as u64);
+        let mut rng = ChaCha8Rng::seed_from_u64(self.config.seed.wrapping_mul(0x9e37_79b9_7f4a_7c15) ^ step as u64);
         // One set of templates for the step's queries: each query still sees T random templates,
         // and the encoder runs on T images instead of T per query.
         let scene = rng.random_range(0..self.scenes.len());
@@ -911,14 +919,26 @@ impl Trainer {
         let samples = (0..self.config.queries_per_step)
             .map(|_| self.sample(&mut rng, scene, focus, &windows))
             .collect::<Result<Vec<_>, _>>()?;
+        Ok((samples, t0.elapsed().as_secs_f64() * 1e3))
+    }
+
+    /// The forward and backward passes of one step's queries: the loss, its gradients and the
+    /// two passes' times (ms).
+    fn passes(&self, samples: &[Sample]) -> Result<Passes, EmbedError> {
         let t1 = Instant::now();
-        let (loss, _) = self.loss(&samples, false)?;
+        let (loss, _) = self.loss(samples, false)?;
         let value = loss.to_scalar::<f32>()? as f64;
         if !value.is_finite() {
             return Err(EmbedError::Training { reason: format!("loss is {value} at step {}", self.step) });
         }
         let t2 = Instant::now();
         let grads = loss.backward()?;
+        let ms = |a: Instant, b: Instant| (b - a).as_secs_f64() * 1e3;
+        Ok((value, grads, [ms(t1, t2), ms(t2, Instant::now())]))
+    }
+
+    /// Gradient-norm clipping and the optimiser step; returns its time (ms).
+    fn apply(&mut self, grads: &GradStore) -> Result<f64, EmbedError> {
         let t3 = Instant::now();
         let mut g: Vec<Tensor> = Vec::with_capacity(self.vars.len());
         let mut norm2 = 0.0f64;
@@ -938,9 +958,25 @@ impl Trainer {
         self.adam.lr = self.config.learning_rate_at(self.step);
         self.adam.step(&self.vars, &g)?;
         self.step += 1;
-        let t4 = Instant::now();
-        let ms = |a: Instant, b: Instant| (b - a).as_secs_f64() * 1e3;
-        Ok((value, [ms(t0, t1), ms(t1, t2), ms(t2, t3), ms(t3, t4)]))
+        Ok(t3.elapsed().as_secs_f64() * 1e3)
+    }
+
+    /// One step's passes with the next step's queries drawn meanwhile on another thread
+    /// (rendering then fills the cores the passes leave idle); returns the passes' result and
+    /// the next step's queries (`None` after the last step).
+    fn passes_drawing_next(&self, samples: &[Sample]) -> Result<(Passes, Option<Drawn>), EmbedError> {
+        let next = self.step + 1;
+        std::thread::scope(|scope| {
+            let drawing = (next < self.config.steps).then(|| scope.spawn(|| self.draw(next)));
+            let passes = self.passes(samples)?;
+            let drawn = match drawing {
+                Some(h) => Some(h.join().map_err(|_| EmbedError::Training {
+                    reason: format!("the thread drawing step {next}'s queries panicked"),
+                })??),
+                None => None,
+            };
+            Ok((passes, drawn))
+        })
     }
 
     /// Runs until `config.steps` steps are done, validating and checkpointing as configured
@@ -954,8 +990,11 @@ impl Trainer {
     ) -> Result<Vec<StepRecord>, EmbedError> {
         let start = Instant::now();
         let mut log = Vec::new();
-        while self.step < self.config.steps {
-            let (loss, [render_ms, forward_ms, backward_ms, optimizer_ms]) = self.train_step()?;
+        let mut drawn = if self.step < self.config.steps { Some(self.draw(self.step)?) } else { None };
+        while let Some((samples, render_ms)) = drawn.take() {
+            let ((loss, grads, [forward_ms, backward_ms]), next) = self.passes_drawing_next(&samples)?;
+            drawn = next;
+            let optimizer_ms = self.apply(&grads)?;
             let mut rec = StepRecord {
                 step: self.step,
                 loss,
