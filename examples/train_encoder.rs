@@ -27,6 +27,12 @@
 //! kernel (convolution, group norm and fused loss, forward and backward).
 
 use std::io::Write;
+use std::path::PathBuf;
+
+use clap::Parser;
+use indicatif::{ProgressBar, ProgressStyle};
+use rayemb::drr::{BONE_HU, HuConversion, LabelMap, MU_WATER, Mask, Phantom, TOTALSEGMENTATOR_BONES, Volume};
+use rayemb::embed::{EncoderConfig, TrainConfig, Trainer, TrainingScene, Weights};
 
 // Training frees and reallocates tens of megabytes of tensors per step; glibc's allocator hands
 // blocks that large back to the kernel each time and faults them in again (about a tenth of the
@@ -34,12 +40,6 @@ use std::io::Write;
 // CT recipe over 60 steps, the same weights bit for bit.
 #[global_allocator]
 static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
-use std::path::PathBuf;
-
-use clap::Parser;
-use indicatif::{ProgressBar, ProgressStyle};
-use rayemb::drr::{BONE_HU, HuConversion, LabelMap, MU_WATER, Mask, Phantom, TOTALSEGMENTATOR_BONES, Volume};
-use rayemb::embed::{EncoderConfig, TrainConfig, Trainer, TrainingScene, Weights};
 
 /// Train a ray-embedding encoder.
 #[derive(Parser)]
