@@ -101,3 +101,23 @@ fn zoomed_weights_render_and_search_at_their_pixel_scale() {
     assert!(found.iter().all(|l| (0.0..=128.0).contains(&l.pixel.x) && (0.0..=128.0).contains(&l.pixel.y)));
     assert!(found.iter().any(|l| l.pixel.x > 66.0 || l.pixel.y > 66.0), "peaks beyond the first window's half");
 }
+
+/// Issue 5 asks every shipped weights file to stay within 10 MB and to say how it was trained.
+#[test]
+fn every_shipped_weights_file_loads_within_10_mb_with_its_training_record() {
+    let dir = rayemb_dev::repo_root().join("weights");
+    let mut files: Vec<_> = std::fs::read_dir(&dir)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.extension().is_some_and(|x| x == "safetensors"))
+        .collect();
+    files.sort();
+    assert!(files.len() >= 4, "expected the shipped weights in {}, found {files:?}", dir.display());
+    for path in &files {
+        let bytes = std::fs::metadata(path).unwrap().len();
+        assert!(bytes <= 10_000_000, "{} is {bytes} bytes", path.display());
+        let weights = Weights::load(path, &candle_core::Device::Cpu).unwrap();
+        let steps = weights.training.get("steps").and_then(serde_json::Value::as_u64);
+        assert!(steps.is_some_and(|s| s > 0), "{} records no training steps", path.display());
+    }
+}
