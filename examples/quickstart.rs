@@ -1,84 +1,128 @@
-//! The main job on the embedded default: renders DRRs of the built-in phantom at a few C-arm
-//! views with both renderers and writes PNGs.
+//! The main job on the embedded default: registers a simulated X-ray of the built-in phantom
+//! with the shipped phantom weights (templates, landmarks, PnP, refinement), prints how far the
+//! found C-arm pose is from the truth, and writes the X-ray and the DRRs at the found poses as
+//! PNGs.
 //!
 //! ```text
 //! cargo run --release --example quickstart            # writes out/quickstart/*.png
-//! cargo run --release --example quickstart -- --ct data/cxr.nii.gz --out out/ct
+//! cargo run --release --example quickstart -- --ct data/cxr.nii.gz --mask data/mask.nii.gz \
+//!     --weights weights/cxr.safetensors --out out/ct
 //! ```
-//! Prints one JSON line per DRR and a summary line last.
+//! Prints one JSON line per stage (`prepare`, `register`) and a summary last:
+//! `{"volume", "mtre_pnp_mm", "mtre_mm", "rot_err_deg", "trans_err_mm", "register_ms", ...}`, mTRE
+//! over 100 bone points (mm).
 
 use std::path::PathBuf;
 use std::time::Instant;
 
 use clap::Parser;
-use rayemb::drr::{HuConversion, Phantom, PngOptions, Renderer, Siddon, Trilinear, Volume, Window};
-use rayemb::geom::{CArmPose, Camera, Detector};
+use rayemb::drr::{
+    HuConversion, Image, LabelMap, Mask, Phantom, PngOptions, Renderer, Siddon, TOTALSEGMENTATOR_BONES, Volume, Window,
+};
+use rayemb::embed::Weights;
+use rayemb::geom::{CArmPose, Camera, Detector, Pose, mtre};
+use rayemb::landmarks::sample_points;
+use rayemb::{Registration, RegistrationConfig};
 
-/// Render DRRs of the phantom (or of a CT) and save them as PNGs.
+/// Register a simulated X-ray of the phantom (or of a CT) and save the images as PNGs.
 #[derive(Parser)]
 struct Args {
     /// Output directory.
     #[arg(long, default_value = "out/quickstart")]
     out: PathBuf,
-    /// Render this CT (NIfTI, HU) instead of the phantom.
+    /// Register an X-ray of this CT (NIfTI, HU) instead of the phantom (needs --mask).
     #[arg(long)]
     ct: Option<PathBuf>,
+    /// The CT's label map (bones by TotalSegmentator ids).
+    #[arg(long)]
+    mask: Option<PathBuf>,
+    /// Encoder weights (default: the shipped phantom weights, or with --ct the example CT's).
+    #[arg(long)]
+    weights: Option<PathBuf>,
     /// Phantom seed.
     #[arg(long, default_value_t = 0)]
     seed: u64,
     /// Detector size in pixels (square, 300 mm field of view, 1020 mm source-to-detector).
     #[arg(long, default_value_t = 256)]
     size: usize,
+    /// The simulated X-ray's view: LAO (+) / RAO (-), CRA (+) / CAU (-), in-plane (degrees) and
+    /// source-to-isocentre distance (mm); off the template grid by default.
+    #[arg(long, value_delimiter = ',', default_value = "23,-11,4,880")]
+    view: Vec<f64>,
 }
 
 fn main() -> Result<(), rayemb_dev::DevError> {
     let args = Args::parse();
-    let t0 = Instant::now();
-    let (name, mu): (String, Volume<f32>) = match &args.ct {
-        Some(path) => (path.display().to_string(), HuConversion::physical().apply(&Volume::from_nifti(path)?)?),
-        None => (format!("phantom seed {}", args.seed), Phantom::builder().seed(args.seed).build()?.attenuation()?),
-    };
-    let load_ms = t0.elapsed().as_secs_f64() * 1e3;
-    std::fs::create_dir_all(&args.out)?;
-    let detector = Detector::square(args.size, 300.0, 1020.0)?;
-    let iso = mu.center();
-    let views = [
-        ("ap", CArmPose::ap(850.0, iso)),
-        ("lao30", CArmPose::new(30f64.to_radians(), 0.0, 0.0, 850.0, iso)),
-        ("rao45_cra20", CArmPose::new(-45f64.to_radians(), 20f64.to_radians(), 0.0, 850.0, iso)),
-        ("lateral", CArmPose::new(90f64.to_radians(), 0.0, 0.0, 850.0, iso)),
-    ];
-    let png = PngOptions::default().with_window(Window::Percentile { lo: 1.0, hi: 99.5 }).with_invert(true);
-    let mut total_ms = 0.0;
-    for (view_name, view) in views {
-        let camera = Camera::new(detector, view.world_to_camera());
-        for (renderer_name, drr) in [
-            ("siddon", {
-                let t = Instant::now();
-                let img = Siddon::default().render(&mu, &camera)?;
-                (img, t.elapsed().as_secs_f64() * 1e3)
-            }),
-            ("trilinear", {
-                let t = Instant::now();
-                let img = Trilinear::default().render(&mu, &camera)?;
-                (img, t.elapsed().as_secs_f64() * 1e3)
-            }),
-        ] {
-            let (img, ms) = drr;
-            total_ms += ms;
-            let path = args.out.join(format!("{view_name}_{renderer_name}.png"));
-            img.save_png(&path, &png)?;
-            println!(
-                "{}",
-                serde_json::json!({"view": view_name, "renderer": renderer_name, "ms": ms,
-                                   "max_optical_depth": img.max(), "png": path.display().to_string()})
-            );
+    let root = rayemb_dev::repo_root();
+    let (name, hu, bone, default_weights) = match (&args.ct, &args.mask) {
+        (Some(ct), Some(mask)) => (
+            ct.display().to_string(),
+            Volume::from_nifti(ct)?,
+            Mask::from_labels(&LabelMap::from_nifti_labels(mask)?, TOTALSEGMENTATOR_BONES),
+            root.join("weights/cxr.safetensors"),
+        ),
+        (None, None) => {
+            let p = Phantom::builder().seed(args.seed).build()?;
+            (
+                format!("phantom seed {}", args.seed),
+                p.hu().clone(),
+                p.bone_mask(),
+                root.join("weights/phantoms.safetensors"),
+            )
         }
-    }
+        _ => return Err("--ct and --mask go together".into()),
+    };
+    let [lao, cra, roll, distance]: [f64; 4] = args
+        .view
+        .as_slice()
+        .try_into()
+        .map_err(|_| "--view takes four numbers: LAO, CRA, in-plane (deg), distance (mm)")?;
+    let weights_path = args.weights.clone().unwrap_or(default_weights);
+    let weights = Weights::load(&weights_path, &candle_core::Device::Cpu)?;
+    let detector = Detector::square(args.size, 300.0, 1020.0)?;
+
+    // The "X-ray": a DRR of the volume at a pose the registration is not told.
+    let density = HuConversion::diffdrr().with_bone_multiplier(2.0).apply(&hu)?;
+    let truth = CArmPose::new(lao.to_radians(), cra.to_radians(), roll.to_radians(), distance, density.center())
+        .world_to_camera();
+    let xray = Siddon::default().render(&density, &Camera::new(detector, truth))?;
+
+    let t0 = Instant::now();
+    let registration = Registration::new(weights, &hu, &bone, &detector, RegistrationConfig::default())?;
+    let prepare_ms = t0.elapsed().as_secs_f64() * 1e3;
     println!(
         "{}",
-        serde_json::json!({"volume": name, "dims": mu.dims(), "load_ms": load_ms, "drrs": 8,
-                           "render_ms_total": total_ms, "out": args.out.display().to_string()})
+        serde_json::json!({"stage": "prepare", "templates": registration.templates().len(),
+                                      "points": registration.points().len(), "ms": prepare_ms})
+    );
+    let result = registration.register(&xray)?;
+    println!(
+        "{}",
+        serde_json::json!({"stage": "register", "landmarks": result.landmarks.len(),
+                                      "pnp_inliers": result.pnp.num_inliers, "landmarks_ms": result.timings.landmarks_ms,
+                                      "pnp_ms": result.timings.pnp_ms, "refine_ms": result.timings.refine_ms})
+    );
+
+    std::fs::create_dir_all(&args.out)?;
+    let png = PngOptions::default().with_window(Window::Percentile { lo: 1.0, hi: 99.5 }).with_invert(true);
+    let drr_at = |pose: Pose| -> Result<Image, rayemb_dev::DevError> {
+        Ok(Siddon::default().render(&density, &Camera::new(detector, pose))?)
+    };
+    xray.save_png(args.out.join("xray.png"), &png)?;
+    drr_at(result.pnp.pose)?.save_png(args.out.join("drr_pnp.png"), &png)?;
+    drr_at(result.pose)?.save_png(args.out.join("drr_registered.png"), &png)?;
+
+    let check = sample_points(&bone, 100, 1_000_003)?;
+    let (rot, trans) = result.pose.distance(&truth);
+    println!(
+        "{}",
+        serde_json::json!({
+            "volume": name, "weights": weights_path.display().to_string(),
+            "mtre_pnp_mm": mtre(&check, &truth, &result.pnp.pose)?, "mtre_mm": mtre(&check, &truth, &result.pose)?,
+            "rot_err_deg": rot.to_degrees(), "trans_err_mm": trans,
+            "register_ms": result.timings.total_ms(), "prepare_ms": prepare_ms,
+            "out": args.out.display().to_string(),
+        })
     );
     Ok(())
 }

@@ -29,4 +29,7 @@ pub enum RayembError {
     /// From `rayemb-pnp`.
     #[error(transparent)]
     Pnp(#[from] rayemb_pnp::PnpError),
+    /// From `rayemb-refine`.
+    #[error(transparent)]
+    Refine(#[from] rayemb_refine::RefineError),
 }

@@ -13,7 +13,8 @@
 //! | [`pnp`] | `rayemb-pnp` | EPnP, MAGSAC++ with PROSAC, LM polish |
 //! | [`refine`] | `rayemb-refine` | NCC similarities, exact pose gradients of trilinear DRRs, Adam refinement |
 //!
-//! and [`landmarks`] joins them into the paper's landmark detection (templates, subspaces, TTA).
+//! and [`landmarks`] joins them into the paper's landmark detection (templates, subspaces, TTA),
+//! [`registration`] into the whole pipeline: landmarks, PnP, refinement ([`Registration`]).
 //!
 //! The frames and units every module uses are written once, in [`geom`]'s crate docs.
 //!
@@ -34,6 +35,7 @@
 
 mod error;
 pub mod landmarks;
+pub mod registration;
 
 pub use error::RayembError;
 pub use rayemb_drr as drr;
@@ -42,3 +44,4 @@ pub use rayemb_geom as geom;
 pub use rayemb_pnp as pnp;
 pub use rayemb_refine as refine;
 pub use rayemb_subspace as subspace;
+pub use registration::{Registration, RegistrationConfig, RegistrationResult};

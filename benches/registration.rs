@@ -1,0 +1,43 @@
+//! Registration speed with the shipped phantom weights and the paper's settings: one whole
+//! `Registration::register` of a 256 x 256 X-ray (landmarks, PnP, refinement), and the stages
+//! without refinement. Preparing the CT (templates, points, refinement volumes: about a minute
+//! on 2 cores, once per CT) happens before the timing; `register_eval` reports it
+//! (`prepare_ms`).
+//!
+//! ```text
+//! cargo bench --bench registration
+//! ```
+
+use criterion::{Criterion, criterion_group, criterion_main};
+use rayemb::drr::{HuConversion, Phantom, Renderer, Siddon};
+use rayemb::embed::Weights;
+use rayemb::geom::{CArmPose, Camera, Detector};
+use rayemb::{Registration, RegistrationConfig};
+
+fn or_die<T, E: std::fmt::Display>(r: Result<T, E>, what: &str) -> T {
+    r.unwrap_or_else(|e| panic!("{what}: {e}"))
+}
+
+fn registration(c: &mut Criterion) {
+    let path = rayemb_dev::repo_root().join("weights/phantoms.safetensors");
+    let weights = or_die(Weights::load(&path, &candle_core::Device::Cpu), "weights");
+    let phantom = or_die(Phantom::builder().build(), "phantom");
+    let density = or_die(HuConversion::diffdrr().with_bone_multiplier(2.0).apply(phantom.hu()), "density");
+    let det = or_die(Detector::square(256, 300.0, 1020.0), "detector");
+    let truth = CArmPose::new(0.4, -0.19, 0.07, 880.0, density.center()).world_to_camera();
+    let xray = or_die(Siddon::default().render(&density, &Camera::new(det, truth)), "x-ray");
+    let mut group = c.benchmark_group("registration");
+    group.sample_size(10);
+    for (name, config) in [
+        ("register", RegistrationConfig::default()),
+        ("register_without_refinement", RegistrationConfig::default().without_refinement()),
+    ] {
+        let reg =
+            or_die(Registration::new(weights.clone(), phantom.hu(), &phantom.bone_mask(), &det, config), "prepare");
+        group.bench_function(name, |b| b.iter(|| or_die(reg.register(&xray), "register")));
+    }
+    group.finish();
+}
+
+criterion_group!(benches, registration);
+criterion_main!(benches);

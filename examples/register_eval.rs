@@ -1,0 +1,151 @@
+//! The whole registration on a benchmark in the `shared/eval-dev` format: for each X-ray,
+//! landmarks by ray embeddings, the pose by EPnP inside MAGSAC++, refinement by multi-scale NCC
+//! (`rayemb::Registration` with its defaults, the paper's), against the true pose.
+//!
+//! ```text
+//! cargo run --release --example register_eval -- ../shared/eval-dev data/cxr.nii.gz data/mask.nii.gz
+//! cargo run --release --example register_eval -- ../shared/eval-dev data/cxr.nii.gz data/mask.nii.gz \
+//!     --weights weights/cxr-long-stage2.safetensors
+//! ```
+//! One JSON line per view `{"case", "mtre_pnp_mm", "mtre_mm", "pnp_inliers", "landmark_median_px",
+//! "ms", ...}`, then a summary last: `{"cases", "median_mtre_mm", "gfr_10mm", "success_2mm",
+//! "median_mtre_pnp_mm", "gfr_10mm_pnp", "median_ms", ...}`. mTRE is over the dataset's 3D
+//! landmarks; GFR@10mm is the fraction of views with mTRE above 10 mm (the paper's gross
+//! failure rate). `ms` is one `register` call; preparing the CT (templates, points, refinement
+//! volumes: once per CT) is `prepare_ms`.
+
+use std::path::PathBuf;
+use std::time::Instant;
+
+use clap::Parser;
+use rayemb::drr::{LabelMap, Mask, TOTALSEGMENTATOR_BONES, Volume};
+use rayemb::embed::Weights;
+use rayemb::geom::{gfr, median, mtre};
+use rayemb::{Registration, RegistrationConfig};
+use rayemb_dev::eval_dev::EvalDev;
+
+/// Register every view of an eval-dev dataset and compare with the true poses.
+#[derive(Parser)]
+struct Args {
+    /// A dataset directory in the eval-dev format.
+    dataset: PathBuf,
+    /// Its CT (NIfTI, HU).
+    ct: PathBuf,
+    /// The CT's label map (bones by TotalSegmentator ids).
+    mask: PathBuf,
+    /// Encoder weights (default: the shipped example-CT weights).
+    #[arg(long)]
+    weights: Option<PathBuf>,
+    /// Stop at the PnP pose.
+    #[arg(long)]
+    no_refine: bool,
+    /// PnP inlier threshold (px of the X-ray); default: the paper's 10.
+    #[arg(long)]
+    threshold_px: Option<f64>,
+    /// Only the first N views.
+    #[arg(long)]
+    cases: Option<usize>,
+    /// Seed of the points, template subsets and minimal samples.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+}
+
+fn main() -> Result<(), rayemb_dev::DevError> {
+    let args = Args::parse();
+    let weights_path = args.weights.clone().unwrap_or_else(|| rayemb_dev::repo_root().join("weights/cxr.safetensors"));
+    let weights = Weights::load(&weights_path, &candle_core::Device::Cpu)?;
+    let set = EvalDev::open(&args.dataset)?;
+    let landmarks = set.landmark_points();
+    let first = set.load(0)?;
+    let mut config = RegistrationConfig::default().with_seed(args.seed);
+    if let Some(t) = args.threshold_px {
+        let pnp = config.pnp.with_threshold_px(t);
+        config = config.with_pnp(pnp);
+    }
+    if args.no_refine {
+        config = config.without_refinement();
+    }
+    let t0 = Instant::now();
+    let ct = Volume::from_nifti(&args.ct)?;
+    let bone = Mask::from_labels(&LabelMap::from_nifti_labels(&args.mask)?, TOTALSEGMENTATOR_BONES);
+    let registration = Registration::new(weights, &ct, &bone, first.camera.detector(), config)?;
+    let prepare_ms = t0.elapsed().as_secs_f64() * 1e3;
+
+    let n = args.cases.map_or(set.len(), |c| c.min(set.len()));
+    let (mut errors, mut pnp_errors, mut times) = (Vec::new(), Vec::new(), Vec::new());
+    for i in 0..n {
+        let case = set.load(i)?;
+        let truth = *case.camera.world_to_camera();
+        let t = Instant::now();
+        let result = registration.register(&case.image);
+        let ms = t.elapsed().as_secs_f64() * 1e3;
+        // A view the pipeline cannot register counts as a gross failure, as in the paper.
+        let r = match result {
+            Ok(r) => r,
+            Err(e) => {
+                println!("{}", serde_json::json!({"case": case.name, "error": e.to_string(), "ms": ms}));
+                errors.push(f64::INFINITY);
+                pnp_errors.push(f64::INFINITY);
+                times.push(ms);
+                continue;
+            }
+        };
+        let err_pnp = mtre(&landmarks, &truth, &r.pnp.pose)?;
+        let err = mtre(&landmarks, &truth, &r.pose)?;
+        let px: Vec<f64> = r
+            .landmarks
+            .iter()
+            .filter_map(|l| case.camera.project(&registration.points()[l.point]).map(|uv| (uv - l.pixel).norm()))
+            .collect();
+        let (rot, trans) = r.pose.distance(&truth);
+        // Where PnP's error lies: along the viewing axis (depth) or across it, at the landmarks'
+        // centroid (camera frame, mm).
+        let centroid = landmarks.iter().fold(nalgebra::Vector3::zeros(), |a, p| a + p.coords) / landmarks.len() as f64;
+        let c = nalgebra::Point3::from(centroid);
+        let gap = r.pnp.pose.apply(&c) - truth.apply(&c);
+        let true_px: Vec<_> =
+            r.landmarks.iter().filter_map(|l| case.camera.project(&registration.points()[l.point])).collect();
+        let scale = spread(&r.landmarks.iter().map(|l| l.pixel).collect::<Vec<_>>()) / spread(&true_px);
+        println!(
+            "{}",
+            serde_json::json!({
+                "case": case.name, "mtre_pnp_mm": err_pnp, "mtre_mm": err,
+                "rot_err_deg": rot.to_degrees(), "trans_err_mm": trans,
+                "pnp_inliers": r.pnp.num_inliers, "pnp_rmse_px": r.pnp.rmse_px,
+                "landmark_median_px": median(&px).ok(),
+                "pnp_depth_err_mm": gap.z, "pnp_lateral_err_mm": gap.xy().norm(), "landmark_scale": scale,
+                "ms": ms, "landmarks_ms": r.timings.landmarks_ms, "pnp_ms": r.timings.pnp_ms,
+                "refine_ms": r.timings.refine_ms, "partial_view": case.meta.render.partial_view,
+            })
+        );
+        errors.push(err);
+        pnp_errors.push(err_pnp);
+        times.push(ms);
+    }
+    if errors.is_empty() {
+        return Err("no views".into());
+    }
+    println!(
+        "{}",
+        serde_json::json!({
+            "cases": errors.len(),
+            "median_mtre_mm": median(&errors)?,
+            "gfr_10mm": gfr(&errors, 10.0)?,
+            "success_2mm": errors.iter().filter(|e| **e < 2.0).count() as f64 / errors.len() as f64,
+            "median_mtre_pnp_mm": median(&pnp_errors)?,
+            "gfr_10mm_pnp": gfr(&pnp_errors, 10.0)?,
+            "median_ms": median(&times)?,
+            "prepare_ms": prepare_ms,
+            "refine": !args.no_refine,
+            "weights": weights_path.display().to_string(),
+        })
+    );
+    Ok(())
+}
+
+/// Root-mean-square distance of pixels from their mean.
+fn spread(px: &[nalgebra::Point2<f64>]) -> f64 {
+    let n = px.len().max(1) as f64;
+    let m = px.iter().fold(nalgebra::Vector2::zeros(), |a, p| a + p.coords) / n;
+    (px.iter().map(|p| (p.coords - m).norm_squared()).sum::<f64>() / n).sqrt()
+}
