@@ -48,16 +48,23 @@ struct Args {
     /// Seed of the points, template subsets and minimal samples.
     #[arg(long, default_value_t = 0)]
     seed: u64,
+    /// A registration config as JSON (RegistrationConfig's serde form; missing fields are the
+    /// defaults) instead of the default; the flags above still apply on top.
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Print the config as JSON and exit.
+    #[arg(long)]
+    print_config: bool,
 }
 
 fn main() -> Result<(), rayemb_dev::DevError> {
     let args = Args::parse();
     let weights_path = args.weights.clone().unwrap_or_else(|| rayemb_dev::repo_root().join("weights/cxr.safetensors"));
-    let weights = Weights::load(&weights_path, &candle_core::Device::Cpu)?;
-    let set = EvalDev::open(&args.dataset)?;
-    let landmarks = set.landmark_points();
-    let first = set.load(0)?;
-    let mut config = RegistrationConfig::default().with_seed(args.seed);
+    let mut config = match &args.config {
+        Some(p) => serde_json::from_str(&std::fs::read_to_string(p).map_err(|e| format!("{}: {e}", p.display()))?)?,
+        None => RegistrationConfig::default(),
+    }
+    .with_seed(args.seed);
     if let Some(t) = args.threshold_px {
         let pnp = config.pnp.with_threshold_px(t);
         config = config.with_pnp(pnp);
@@ -65,6 +72,14 @@ fn main() -> Result<(), rayemb_dev::DevError> {
     if args.no_refine {
         config = config.without_refinement();
     }
+    if args.print_config {
+        println!("{}", serde_json::to_string_pretty(&config)?);
+        return Ok(());
+    }
+    let weights = Weights::load(&weights_path, &candle_core::Device::Cpu)?;
+    let set = EvalDev::open(&args.dataset)?;
+    let landmarks = set.landmark_points();
+    let first = set.load(0)?;
     let t0 = Instant::now();
     let ct = Volume::from_nifti(&args.ct)?;
     let bone = Mask::from_labels(&LabelMap::from_nifti_labels(&args.mask)?, TOTALSEGMENTATOR_BONES);

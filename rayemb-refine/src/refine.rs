@@ -146,6 +146,23 @@ impl Default for RefineConfig {
 }
 
 impl RefineConfig {
+    /// The default schedule with a third, finer level: the X-ray binned 2 x 2, the volume
+    /// block-averaged 2 x 2 x 1, 1.25 mm steps, at most 30 iterations. On eval-dev (256 px views)
+    /// it is what brings the shifted partial views under 2 mm after a PnP start, for about 0.8 s
+    /// more per view on 2 cores; `rayemb::Registration` uses it by default.
+    ///
+    /// ```
+    /// let c = rayemb_refine::RefineConfig::precise();
+    /// assert_eq!(c.levels().len(), 3);
+    /// assert_eq!(c.levels()[2].image_binning, 2);
+    /// assert_eq!(&c.levels()[..2], rayemb_refine::RefineConfig::default().levels());
+    /// ```
+    pub fn precise() -> Self {
+        let mut c = Self::default();
+        c.levels.push(Level { image_binning: 2, volume_downsample: [2, 2, 1], step_mm: 1.25, iterations: 30 });
+        c
+    }
+
     /// The paper's "DiffDRR-only" baseline: the same optimiser run for 150 iterations (the
     /// default schedule's levels stretched by 1.5), meant to start from a standard AP pose
     /// rather than from a landmark-based estimate.

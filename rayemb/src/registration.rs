@@ -21,18 +21,24 @@ use crate::subspace::{TemplateBank, TtaConfig};
 
 /// Settings of [`Registration`]. The defaults are the paper's: the 18 x 18 template grid, 3000
 /// points in the bone mask, the top 600 by similarity over 10 test-time-augmentation rounds of 4
-/// templates, MAGSAC++ with a 10 px threshold, 10000 iterations and confidence 0.9999, then
-/// refinement ([`RefineConfig::default`]).
+/// templates, MAGSAC++ with a 10 px threshold, 10000 iterations and confidence 0.9999; then
+/// refinement with [`RefineConfig::precise`] (the default schedule's 32 and 64 px levels of a
+/// 256 px X-ray and a 128 px one).
 ///
 /// ```
 /// use rayemb::registration::RegistrationConfig;
 /// let c = RegistrationConfig::default();
 /// assert_eq!((c.points, c.tta.top_k, c.tta.rounds, c.pnp.threshold_px), (3000, 600, 10, 10.0));
-/// assert!(c.refine.is_some());
+/// assert_eq!(c.refine, Some(rayemb::refine::RefineConfig::precise()));
 /// let fast = c.with_points(1000).with_seed(7).without_refinement();
 /// assert!(fast.refine.is_none() && fast.points == 1000 && fast.seed == 7);
+/// // Stored as JSON; missing fields read as the defaults.
+/// let json = serde_json::to_string(&fast).unwrap();
+/// assert_eq!(serde_json::from_str::<RegistrationConfig>(&json).unwrap(), fast);
+/// assert_eq!(serde_json::from_str::<RegistrationConfig>(r#"{"points": 500}"#).unwrap().tta.top_k, 600);
 /// ```
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default)]
 pub struct RegistrationConfig {
     /// The template views (rendered once per CT).
     pub templates: TemplateGrid,
@@ -64,7 +70,7 @@ impl Default for RegistrationConfig {
             points: 3000,
             tta: TtaConfig::default(),
             pnp: PnpConfig::default(),
-            refine: Some(RefineConfig::default()),
+            refine: Some(RefineConfig::precise()),
             bone_multiplier: 2.0,
             seed: 0,
         }
