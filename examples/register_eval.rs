@@ -107,20 +107,19 @@ fn main() -> Result<(), rayemb_dev::DevError> {
         };
         let err_pnp = mtre(&landmarks, &truth, &r.pnp.pose)?;
         let err = mtre(&landmarks, &truth, &r.pose)?;
-        let px: Vec<f64> = r
-            .landmarks
-            .iter()
-            .filter_map(|l| case.camera.project(&registration.points()[l.point]).map(|uv| (uv - l.pixel).norm()))
-            .collect();
         let (rot, trans) = r.pose.distance(&truth);
         // Where PnP's error lies: along the viewing axis (depth) or across it, at the landmarks'
         // centroid (camera frame, mm).
         let centroid = landmarks.iter().fold(nalgebra::Vector3::zeros(), |a, p| a + p.coords) / landmarks.len() as f64;
         let c = nalgebra::Point3::from(centroid);
         let gap = r.pnp.pose.apply(&c) - truth.apply(&c);
-        let true_px: Vec<_> =
-            r.landmarks.iter().filter_map(|l| case.camera.project(&registration.points()[l.point])).collect();
-        let scale = spread(&r.landmarks.iter().map(|l| l.pixel).collect::<Vec<_>>()) / spread(&true_px);
+        let (found_px, true_px): (Vec<_>, Vec<_>) = r
+            .landmarks
+            .iter()
+            .filter_map(|l| case.camera.project(&registration.points()[l.point]).map(|uv| (l.pixel, uv)))
+            .unzip();
+        let scale = spread(&found_px) / spread(&true_px);
+        let px: Vec<f64> = found_px.iter().zip(&true_px).map(|(f, t)| (f - t).norm()).collect();
         println!(
             "{}",
             serde_json::json!({
@@ -151,7 +150,7 @@ fn main() -> Result<(), rayemb_dev::DevError> {
             "gfr_10mm_pnp": gfr(&pnp_errors, 10.0)?,
             "median_ms": median(&times)?,
             "prepare_ms": prepare_ms,
-            "refine": !args.no_refine,
+            "refine": registration.config().refine.is_some(),
             "weights": weights_path.display().to_string(),
         })
     );

@@ -291,8 +291,8 @@ impl Registration {
     /// renders and embeds the template grid with `weights` (the CT block-averaged as
     /// [`RegistrationConfig::template_downsample`] says, physical attenuation), samples the
     /// bone points in `bone` (a mask on any grid; points in CT world) and reads their template
-    /// embeddings, and prepares refinement's volumes (DiffDRR's density). Seconds to a minute
-    /// on a laptop CPU, once per CT.
+    /// embeddings, and prepares refinement's volumes (DiffDRR's density). Once per CT: with the
+    /// default settings 43-80 s for the example CT on 2 cores, most of it the templates.
     ///
     /// See [`Registration`] for an example.
     pub fn new(
