@@ -95,8 +95,7 @@ fn ct_scene(
 ) -> Result<(Volume<f32>, Mask), rayemb_dev::DevError> {
     let hu = Volume::from_nifti(ct)?;
     let bone = Mask::from_labels(&LabelMap::from_nifti_labels(mask)?, TOTALSEGMENTATOR_BONES);
-    let recorded: Option<Vec<usize>> =
-        weights.training.get("downsample").and_then(|v| serde_json::from_value(v.clone()).ok());
+    let recorded = weights.trained_downsample().map(Vec::from);
     let f = args.downsample.clone().or(recorded).unwrap_or_else(|| vec![4, 4, 2]);
     let f: [usize; 3] = f.as_slice().try_into().map_err(|_| "--downsample takes three factors")?;
     let coarse = if f == [1, 1, 1] { hu } else { hu.downsample(f)? };

@@ -51,6 +51,23 @@ fn weights_err(path: &Path, reason: impl Into<String>) -> EmbedError {
 }
 
 impl Weights {
+    /// The CT block-averaging factors the encoder was trained with (`downsample` in the training
+    /// record, which `train_encoder` writes), if recorded: templates rendered from the CT
+    /// averaged the same way look like the training views.
+    ///
+    /// ```
+    /// # use candle_core::Device; use rayemb_embed::{Encoder, EncoderConfig, Preprocess, Weights};
+    /// # let enc = Encoder::new(EncoderConfig::default().with_input_size(16).with_widths([4, 4, 4, 4], 4), 1, &Device::Cpu)?;
+    /// let mut w = Weights { encoder: enc, preprocess: Preprocess::default(), training: serde_json::json!({"downsample": [2, 2, 1]}) };
+    /// assert_eq!(w.trained_downsample(), Some([2, 2, 1]));
+    /// w.training = serde_json::json!({"downsample": [2, 2]});
+    /// assert_eq!(w.trained_downsample(), None);
+    /// # Ok::<(), Box<dyn std::error::Error>>(())
+    /// ```
+    pub fn trained_downsample(&self) -> Option<[usize; 3]> {
+        serde_json::from_value(self.training.get("downsample")?.clone()).ok()
+    }
+
     /// The safetensors bytes (parameters and metadata).
     ///
     /// ```

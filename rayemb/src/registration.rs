@@ -42,8 +42,8 @@ use crate::subspace::{TemplateBank, TtaConfig};
 pub struct RegistrationConfig {
     /// The template views (rendered once per CT).
     pub templates: TemplateGrid,
-    /// Block-averaging of the CT before the templates are rendered; `None`: as the weights'
-    /// training record says (`downsample`), else the full CT. Templates should look like the
+    /// Block-averaging of the CT before the templates are rendered; `None`: the weights'
+    /// ([`Weights::trained_downsample`]), else the full CT. Templates should look like the
     /// encoder's training views.
     pub template_downsample: Option<[usize; 3]>,
     /// Points sampled in the bone mask (once per CT, seeded by [`seed`](Self::seed)).
@@ -315,7 +315,7 @@ impl Registration {
         // Fail on a bad solver config now, not at the first X-ray.
         PnpSolver::new(config.pnp.with_seed(config.seed))?;
         let points = sample_points(bone, config.points, config.seed)?;
-        let factors = config.template_downsample.or_else(|| recorded_downsample(&weights)).unwrap_or([1, 1, 1]);
+        let factors = config.template_downsample.or_else(|| weights.trained_downsample()).unwrap_or([1, 1, 1]);
         let coarse = if factors == [1, 1, 1] { ct.clone() } else { ct.downsample(factors)? };
         let attenuation = HuConversion::physical().apply(&coarse)?;
         let templates = Templates::render(&weights, &attenuation, &config.templates, detector)?;
@@ -406,13 +406,6 @@ impl Registration {
     pub fn config(&self) -> &RegistrationConfig {
         &self.config
     }
-}
-
-/// The CT block-averaging the weights were trained with (`train_encoder` records it).
-fn recorded_downsample(weights: &Weights) -> Option<[usize; 3]> {
-    let v = weights.training.get("downsample")?.as_array()?;
-    let f: Vec<usize> = v.iter().map(|x| x.as_u64().and_then(|x| usize::try_from(x).ok())).collect::<Option<_>>()?;
-    f.try_into().ok()
 }
 
 fn ms_since(t: Instant) -> f64 {
