@@ -21,9 +21,9 @@ use crate::subspace::{TemplateBank, TtaConfig};
 
 /// Settings of [`Registration`]. The defaults are the paper's: the 18 x 18 template grid, 3000
 /// points in the bone mask, the top 600 by similarity over 10 test-time-augmentation rounds of 4
-/// templates, MAGSAC++ with a 10 px threshold, 10000 iterations and confidence 0.9999; then
-/// refinement with [`RefineConfig::precise`] (the default schedule's 32 and 64 px levels of a
-/// 256 px X-ray and a 128 px one).
+/// templates, MAGSAC++ with a 10 px threshold, 10000 iterations and confidence 0.9999; then the
+/// paper's multi-scale NCC refinement on a schedule of ours, [`RefineConfig::precise`] (32, 64
+/// and 128 px levels of a 256 px X-ray).
 ///
 /// ```
 /// use rayemb::registration::RegistrationConfig;
