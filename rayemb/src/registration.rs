@@ -282,6 +282,9 @@ pub struct Registration {
     templates: Templates,
     points: Vec<Point3<f64>>,
     bank: TemplateBank,
+    /// The config's search and solver with its seed, built once.
+    tta: TtaConfig,
+    solver: PnpSolver,
     refiner: Option<Refiner>,
     config: RegistrationConfig,
 }
@@ -312,8 +315,9 @@ impl Registration {
                 reason: format!("bone multiplier must be positive and finite, got {}", config.bone_multiplier),
             });
         }
-        // Fail on a bad solver config now, not at the first X-ray.
-        PnpSolver::new(config.pnp.with_seed(config.seed))?;
+        // A bad solver config fails here, not at the first X-ray.
+        let solver = PnpSolver::new(config.pnp.with_seed(config.seed))?;
+        let tta = config.tta.clone().with_seed(config.seed);
         let points = sample_points(bone, config.points, config.seed)?;
         let factors = config.template_downsample.or_else(|| weights.trained_downsample()).unwrap_or([1, 1, 1]);
         let coarse = if factors == [1, 1, 1] { ct.clone() } else { ct.downsample(factors)? };
@@ -327,7 +331,7 @@ impl Registration {
             }
             None => None,
         };
-        Ok(Self { weights, detector: *detector, templates, points, bank, refiner, config })
+        Ok(Self { weights, detector: *detector, templates, points, bank, tta, solver, refiner, config })
     }
 
     /// Finds the pose of `xray`, an image of the detector given to [`new`](Self::new) (row 0 at
@@ -350,8 +354,7 @@ impl Registration {
             });
         }
         let t0 = Instant::now();
-        let tta = self.config.tta.clone().with_seed(self.config.seed);
-        let landmarks = detect(&self.weights, &self.bank, xray, &self.detector, &tta)?;
+        let landmarks = detect(&self.weights, &self.bank, xray, &self.detector, &self.tta)?;
         let landmarks_ms = ms_since(t0);
 
         let t1 = Instant::now();
@@ -359,8 +362,7 @@ impl Registration {
         let pixels: Vec<_> = landmarks.iter().map(|l| l.pixel).collect();
         let scores: Vec<f64> = landmarks.iter().map(|l| f64::from(l.similarity)).collect();
         let correspondences = Correspondences::new(&points, &pixels)?.with_scores(&scores)?;
-        let solver = PnpSolver::new(self.config.pnp.with_seed(self.config.seed))?;
-        let pnp = solver.solve(&correspondences, &Intrinsics::from_detector(&self.detector))?;
+        let pnp = self.solver.solve(&correspondences, &Intrinsics::from_detector(&self.detector))?;
         let pnp_ms = ms_since(t1);
 
         let t2 = Instant::now();
