@@ -17,7 +17,7 @@ use std::path::PathBuf;
 use std::time::Instant;
 
 use clap::Parser;
-use rayemb::drr::{HuConversion, LabelMap, Mask, Phantom, TOTALSEGMENTATOR_BONES, Volume};
+use rayemb::drr::{HuConversion, Mask, Phantom, Volume};
 use rayemb::embed::{Augmentation, TrainingScene, Weights};
 use rayemb::geom::{Camera, Detector, TemplateGrid, median, percentile};
 use rayemb::landmarks::{Templates, detect, sample_points};
@@ -31,8 +31,12 @@ struct Args {
     dataset: Option<PathBuf>,
     /// Its CT (NIfTI, HU).
     ct: Option<PathBuf>,
-    /// The CT's label map (bones by TotalSegmentator ids).
-    mask: Option<PathBuf>,
+    /// The CT's bone mask: a TotalSegmentator label map or a binary 0/1 mask (all 0 and 1:
+    /// binary), or `hu:T`; or leave it out and give `--bone-hu`.
+    mask: Option<String>,
+    /// Bone = voxels at or above this HU, instead of a mask file.
+    #[arg(long)]
+    bone_hu: Option<f32>,
     /// Encoder weights (default: the shipped example-CT weights).
     #[arg(long)]
     weights: Option<PathBuf>,
@@ -91,11 +95,11 @@ fn ct_scene(
     args: &Args,
     weights: &Weights,
     ct: &PathBuf,
-    mask: &PathBuf,
+    mask: Option<&str>,
 ) -> Result<(Volume<f32>, Mask), rayemb_dev::DevError> {
     let hu = Volume::from_nifti(ct)?;
-    let bone = Mask::from_labels(&LabelMap::from_nifti_labels(mask)?, TOTALSEGMENTATOR_BONES);
-    let recorded = weights.trained_downsample().map(Vec::from);
+    let bone = rayemb_dev::bone_source(mask, args.bone_hu)?.mask_for(&hu)?;
+    let recorded = weights.template_downsample_for(hu.spacing()).map(Vec::from);
     let f = args.downsample.clone().or(recorded).unwrap_or_else(|| vec![4, 4, 2]);
     let f: [usize; 3] = f.as_slice().try_into().map_err(|_| "--downsample takes three factors")?;
     let coarse = if f == [1, 1, 1] { hu } else { hu.downsample(f)? };
@@ -124,8 +128,8 @@ fn main() -> Result<(), rayemb_dev::DevError> {
                 .collect::<Result<Vec<_>, rayemb_dev::DevError>>()?;
             (mu, bone, views)
         }
-        (None, Some(dir), Some(ct), Some(mask)) => {
-            let (mu, bone) = ct_scene(&args, &weights, ct, mask)?;
+        (None, Some(dir), Some(ct), mask) => {
+            let (mu, bone) = ct_scene(&args, &weights, ct, mask.as_deref())?;
             let data = EvalDev::open(dir)?;
             let views = data
                 .cases()
@@ -133,7 +137,7 @@ fn main() -> Result<(), rayemb_dev::DevError> {
                 .collect::<Result<Vec<_>, _>>()?;
             (mu, bone, views)
         }
-        _ => return Err("give <dataset> <ct> <mask>, or --phantom-seed".into()),
+        _ => return Err("give <dataset> <ct> <mask> (or --bone-hu T for the mask), or --phantom-seed".into()),
     };
     let first = views.first().ok_or("no views")?;
     let t0 = Instant::now();

@@ -16,9 +16,7 @@ use std::path::PathBuf;
 use std::time::Instant;
 
 use clap::Parser;
-use rayemb::drr::{
-    HuConversion, Image, LabelMap, Mask, Phantom, PngOptions, Renderer, Siddon, TOTALSEGMENTATOR_BONES, Volume, Window,
-};
+use rayemb::drr::{HuConversion, Image, Phantom, PngOptions, Renderer, Siddon, Volume, Window};
 use rayemb::embed::Weights;
 use rayemb::geom::{CArmPose, Camera, Detector, Pose, mtre};
 use rayemb::landmarks::sample_points;
@@ -30,12 +28,17 @@ struct Args {
     /// Output directory.
     #[arg(long, default_value = "out/quickstart")]
     out: PathBuf,
-    /// Register an X-ray of this CT (NIfTI, HU) instead of the phantom (needs --mask).
+    /// Register an X-ray of this CT (NIfTI, HU) instead of the phantom (needs --mask or
+    /// --bone-hu).
     #[arg(long)]
     ct: Option<PathBuf>,
-    /// The CT's label map (bones by TotalSegmentator ids).
+    /// The CT's bone mask: a TotalSegmentator label map or a binary 0/1 mask (all 0 and 1:
+    /// binary), or `hu:T`.
     #[arg(long)]
-    mask: Option<PathBuf>,
+    mask: Option<String>,
+    /// Bone = voxels at or above this HU, instead of --mask.
+    #[arg(long)]
+    bone_hu: Option<f32>,
     /// Encoder weights (default: the shipped phantom weights, or with --ct the example CT's).
     #[arg(long)]
     weights: Option<PathBuf>,
@@ -54,14 +57,16 @@ struct Args {
 fn main() -> Result<(), rayemb_dev::DevError> {
     let args = Args::parse();
     let root = rayemb_dev::repo_root();
-    let (name, hu, bone, default_weights) = match (&args.ct, &args.mask) {
-        (Some(ct), Some(mask)) => (
-            ct.display().to_string(),
-            Volume::from_nifti(ct)?,
-            Mask::from_labels(&LabelMap::from_nifti_labels(mask)?, TOTALSEGMENTATOR_BONES),
-            root.join("weights/cxr.safetensors"),
-        ),
-        (None, None) => {
+    let (name, hu, bone, default_weights) = match &args.ct {
+        Some(ct) => {
+            let hu = Volume::from_nifti(ct)?;
+            let bone = rayemb_dev::bone_source(args.mask.as_deref(), args.bone_hu)?.mask_for(&hu)?;
+            (ct.display().to_string(), hu, bone, root.join("weights/cxr.safetensors"))
+        }
+        None if args.mask.is_some() || args.bone_hu.is_some() => {
+            return Err("--mask and --bone-hu need --ct".into());
+        }
+        None => {
             let p = Phantom::builder().seed(args.seed).build()?;
             (
                 format!("phantom seed {}", args.seed),
@@ -70,7 +75,6 @@ fn main() -> Result<(), rayemb_dev::DevError> {
                 root.join("weights/phantoms.safetensors"),
             )
         }
-        _ => return Err("--ct and --mask go together".into()),
     };
     let [lao, cra, roll, distance]: [f64; 4] = args
         .view

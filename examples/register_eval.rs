@@ -18,7 +18,7 @@ use std::path::PathBuf;
 use std::time::Instant;
 
 use clap::Parser;
-use rayemb::drr::{LabelMap, Mask, TOTALSEGMENTATOR_BONES, Volume};
+use rayemb::drr::Volume;
 use rayemb::embed::Weights;
 use rayemb::geom::{gfr, median, mtre};
 use rayemb::{Registration, RegistrationConfig};
@@ -31,8 +31,12 @@ struct Args {
     dataset: PathBuf,
     /// Its CT (NIfTI, HU).
     ct: PathBuf,
-    /// The CT's label map (bones by TotalSegmentator ids).
-    mask: PathBuf,
+    /// The CT's bone mask: a TotalSegmentator label map or a binary 0/1 mask (all 0 and 1:
+    /// binary), or `hu:T`; or leave it out and give `--bone-hu`.
+    mask: Option<String>,
+    /// Bone = voxels at or above this HU, instead of a mask file.
+    #[arg(long)]
+    bone_hu: Option<f32>,
     /// Encoder weights (default: the shipped example-CT weights).
     #[arg(long)]
     weights: Option<PathBuf>,
@@ -82,7 +86,7 @@ fn main() -> Result<(), rayemb_dev::DevError> {
     let first = set.load(0)?;
     let t0 = Instant::now();
     let ct = Volume::from_nifti(&args.ct)?;
-    let bone = Mask::from_labels(&LabelMap::from_nifti_labels(&args.mask)?, TOTALSEGMENTATOR_BONES);
+    let bone = rayemb_dev::bone_source(args.mask.as_deref(), args.bone_hu)?.mask_for(&ct)?;
     let registration = Registration::new(weights, &ct, &bone, first.camera.detector(), config)?;
     let prepare_ms = t0.elapsed().as_secs_f64() * 1e3;
 

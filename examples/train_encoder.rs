@@ -31,8 +31,10 @@ use std::path::PathBuf;
 
 use clap::Parser;
 use indicatif::{ProgressBar, ProgressStyle};
-use rayemb::drr::{BONE_HU, HuConversion, LabelMap, MU_WATER, Mask, Phantom, TOTALSEGMENTATOR_BONES, Volume};
-use rayemb::embed::{EncoderConfig, TrainConfig, Trainer, TrainingScene, Weights};
+use rayemb::drr::{BONE_HU, BoneSource, Phantom, Volume};
+use rayemb::embed::{
+    AnatomyAugmentation, BoneContrast, EncoderConfig, SceneManifest, TrainConfig, Trainer, TrainingScene, Weights,
+};
 
 // Training frees and reallocates tens of megabytes of tensors per step; glibc's allocator hands
 // blocks that large back to the kernel each time and faults them in again (about a tenth of the
@@ -50,9 +52,22 @@ struct Args {
     /// A CT (NIfTI, HU) instead of the phantom.
     #[arg(long)]
     ct: Option<PathBuf>,
-    /// Its label map (bones by TotalSegmentator ids); without it bones are voxels >= 350 HU.
+    /// Its bone mask: a TotalSegmentator label map or a binary 0/1 mask (all 0 and 1: binary),
+    /// or `hu:T`; without it (and without --bone-hu) bones are voxels >= 350 HU.
     #[arg(long)]
-    mask: Option<PathBuf>,
+    mask: Option<String>,
+    /// Bone = voxels at or above this HU, instead of --mask.
+    #[arg(long)]
+    bone_hu: Option<f32>,
+    /// Train on the scenes of this manifest (JSON: `{"scenes": [{"ct", "mask", "downsample",
+    /// "contrast", "weight"} or {"phantom_seed", "weight"}, ...]}`, paths relative to it)
+    /// instead of --ct or the phantoms.
+    #[arg(long)]
+    manifest: Option<PathBuf>,
+    /// Vary each scene's anatomy (AnatomyAugmentation's defaults: scaling, smooth deformation,
+    /// HU gain/offset, bone density, truncation, table and limbs removed, 1-3 mm spacing).
+    #[arg(long)]
+    anatomy: bool,
     /// Block-average the CT by these factors first (for example 4,4,2).
     #[arg(long, value_delimiter = ',')]
     downsample: Option<Vec<usize>>,
@@ -110,32 +125,34 @@ struct Args {
 }
 
 fn scenes(args: &Args) -> Result<(Vec<TrainingScene>, String), rayemb_dev::DevError> {
+    if let Some(path) = &args.manifest {
+        if args.ct.is_some() || args.mask.is_some() || args.bone_hu.is_some() || args.downsample.is_some() {
+            return Err(
+                "--manifest lists its own CTs, masks and downsampling: drop --ct/--mask/--bone-hu/--downsample".into(),
+            );
+        }
+        let manifest = SceneManifest::load(path)?;
+        let base = path.parent().unwrap_or(std::path::Path::new("."));
+        let loaded = manifest.scenes(base, 50_000, args.seed)?;
+        let names: Vec<String> = loaded.iter().map(|(n, s)| format!("{n} x{}", s.weight())).collect();
+        return Ok((loaded.into_iter().map(|(_, s)| s).collect(), names.join("; ")));
+    }
     match &args.ct {
         Some(path) => {
             let mut hu = Volume::from_nifti(path)?;
-            let mut bone = match &args.mask {
-                Some(m) => Mask::from_labels(&LabelMap::from_nifti_labels(m)?, TOTALSEGMENTATOR_BONES),
-                None => Mask::from_hu_threshold(&hu, BONE_HU),
+            let source = match (&args.mask, args.bone_hu) {
+                (None, None) => BoneSource::HuThreshold(BONE_HU),
+                (m, t) => rayemb_dev::bone_source(m.as_deref(), t)?,
             };
+            let mut bone = source.mask_for(&hu)?;
             if let Some(f) = &args.downsample {
                 let f: [usize; 3] = f.as_slice().try_into().map_err(|_| "--downsample takes three factors")?;
                 hu = hu.downsample(f)?;
-                // A coarse voxel is bone when most of its block is.
-                let frac = bone.map(|b| f32::from(u8::from(b))).downsample(f)?;
-                bone = frac.map(|v| v >= 0.5);
+                bone = bone.downsample_majority(f)?;
             }
-            let mu = HuConversion::physical().apply(&hu)?;
-            let mut scene = TrainingScene::new(&mu, &bone, 50_000, args.seed)?;
-            match args.contrast.as_str() {
-                "labels" => {}
-                "hu" => {
-                    // DiffDRR scales HU strictly above its threshold; one HU is MU_WATER / 1000 of `mu`.
-                    let contrast = hu.map(|v| if v > BONE_HU { MU_WATER * v / 1000.0 } else { 0.0 });
-                    scene = scene.with_contrast(&contrast)?;
-                }
-                other => return Err(format!("--contrast {other}: expected labels or hu").into()),
-            }
-            Ok((vec![scene], format!("{} ({:?} voxels)", path.display(), mu.dims())))
+            let contrast: BoneContrast = args.contrast.parse()?;
+            let scene = TrainingScene::from_ct(&hu, &bone, contrast, 50_000, args.seed)?;
+            Ok((vec![scene], format!("{} ({:?} voxels)", path.display(), hu.dims())))
         }
         None => {
             if args.contrast != "labels" {
@@ -168,6 +185,7 @@ fn main() -> Result<(), rayemb_dev::DevError> {
     config.validate_every = args.validate_every;
     config.checkpoint_every = args.checkpoint_every;
     config.time_budget_s = args.minutes.map(|m| m * 60.0);
+    config.anatomy = args.anatomy.then(AnatomyAugmentation::default);
     let checkpoint = args.out.with_extension("checkpoint.safetensors");
     let init = args.init.as_ref().map(|p| Weights::load(p, &candle_core::Device::Cpu)).transpose()?;
     let mut trainer = if args.resume {
@@ -214,11 +232,16 @@ fn main() -> Result<(), rayemb_dev::DevError> {
     }
     let mut weights = trainer.weights(&data);
     // Templates must be rendered from the CT as the encoder saw it (correspondence_eval reads it).
-    if let (Some(f), Some(record)) = (&args.downsample, weights.training.as_object_mut()) {
+    // (An encoder trained on anatomy variants records its spacing instead: Trainer::weights.)
+    if let (Some(f), Some(record), false) = (&args.downsample, weights.training.as_object_mut(), args.anatomy) {
         record.insert("downsample".into(), serde_json::json!(f));
     }
     if let Some(record) = weights.training.as_object_mut() {
-        record.insert("contrast".into(), serde_json::json!(args.contrast));
+        if args.manifest.is_none() {
+            record.insert("contrast".into(), serde_json::json!(args.contrast));
+        } else if let Some(m) = &args.manifest {
+            record.insert("manifest".into(), serde_json::json!(std::fs::read_to_string(m)?));
+        }
         if let (Some(path), Some(start)) = (&args.init, &init) {
             // A fine-tuned encoder's training includes its starting weights' (their record).
             record.insert(

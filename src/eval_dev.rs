@@ -33,11 +33,16 @@ use crate::{DevError, npy};
 /// One landmark of `landmarks.json`.
 #[derive(Debug, Clone, PartialEq, Deserialize)]
 pub struct Landmark {
-    /// Bone name (`vertebrae_T4`, `clavicula_left`, ...).
+    /// Its name (`vertebrae_T4`, `clavicula_left`, `pelvis_03`, ...).
     pub name: String,
-    /// Its TotalSegmentator label id in `mask.nii.gz`.
-    pub label: u16,
-    /// The bone's centroid in CT scanner world (mm).
+    /// Its TotalSegmentator label id in the CT's label map, when it is a labelled bone's centroid
+    /// (eval-dev); the pelvis sets' fixed points have none.
+    #[serde(default)]
+    pub label: Option<u16>,
+    /// Its voxel indices (i, j, k) in the CT, where the set gives them.
+    #[serde(default)]
+    pub voxel_ijk: Option<[f64; 3]>,
+    /// The landmark in CT scanner world (mm).
     pub world_mm: [f64; 3],
 }
 

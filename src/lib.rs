@@ -23,3 +23,16 @@ pub fn example_ct_path(name: &str) -> std::path::PathBuf {
         None => repo_root().join("data").join(name),
     }
 }
+
+/// The bone mask named on a command line: a mask file (`--mask M` or a positional argument: a
+/// TotalSegmentator label map or a binary 0/1 mask, by [`rayemb::drr::Mask::bone_from_labels`]'s
+/// rule; `hu:T` also means a threshold) or `--bone-hu T`; one of the two, not both.
+pub fn bone_source(mask: Option<&str>, bone_hu: Option<f32>) -> Result<rayemb::drr::BoneSource, DevError> {
+    match (mask, bone_hu) {
+        (Some(_), Some(_)) => Err("give a bone mask file or --bone-hu, not both".into()),
+        (Some(m), None) => Ok(m.parse()?),
+        (None, Some(t)) if t.is_finite() => Ok(rayemb::drr::BoneSource::HuThreshold(t)),
+        (None, Some(t)) => Err(format!("--bone-hu {t}: not a finite HU value").into()),
+        (None, None) => Err("no bone mask: give a mask file (label map or 0/1) or --bone-hu T".into()),
+    }
+}

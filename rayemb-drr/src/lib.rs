@@ -43,7 +43,7 @@ mod volume;
 pub use attenuation::{BONE_HU, HuConversion, MU_WATER};
 pub use error::DrrError;
 pub use image::{Image, PngOptions, Window};
-pub use mask::{Mask, TOTALSEGMENTATOR_BONES};
+pub use mask::{BoneSource, Mask, TOTALSEGMENTATOR_BONES};
 pub use nifti::nifti_bytes;
 pub use phantom::{Phantom, PhantomBuilder, PhantomLabel};
 pub use render::{DrrRenderer, RayExtent, Renderer};

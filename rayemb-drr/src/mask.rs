@@ -1,4 +1,10 @@
-//! Bone masks: from label ids of a label map, or from an HU threshold (the paper's ≥ 350 HU).
+//! Bone masks: from label ids of a label map, from a binary mask file, or from an HU threshold
+//! (the paper's ≥ 350 HU).
+//!
+//! One rule decides what a bone-mask file is ([`Mask::bone_from_labels`]): a file whose voxels are
+//! all 0 or 1 is a binary mask (every 1 is bone); any other integer label map is read as
+//! TotalSegmentator v2 classes, whose bone ids are [`TOTALSEGMENTATOR_BONES`]. Without a file,
+//! [`Mask::from_hu_threshold`] thresholds the CT.
 
 use crate::error::DrrError;
 use crate::volume::{LabelMap, Volume};
@@ -28,7 +34,131 @@ pub const TOTALSEGMENTATOR_BONES: &[u16] = &[
 /// ```
 pub type Mask = Volume<bool>;
 
+/// Where a CT's bone mask comes from: the one choice every entry point (examples, training
+/// manifests, the command line) offers.
+///
+/// ```
+/// use rayemb_drr::BoneSource;
+/// assert_eq!("hu:250".parse::<BoneSource>()?, BoneSource::HuThreshold(250.0));
+/// assert_eq!("data/mask.nii.gz".parse::<BoneSource>()?, BoneSource::File("data/mask.nii.gz".into()));
+/// # Ok::<(), rayemb_drr::DrrError>(())
+/// ```
+#[derive(Debug, Clone, PartialEq)]
+pub enum BoneSource {
+    /// A NIfTI file on the CT's grid, read by the rule of [`Mask::bone_from_labels`].
+    File(std::path::PathBuf),
+    /// Voxels at or above this HU.
+    HuThreshold(f32),
+}
+
+impl std::str::FromStr for BoneSource {
+    type Err = DrrError;
+
+    /// `hu:T` is a threshold of `T` HU; anything else is a file path.
+    fn from_str(s: &str) -> Result<Self, DrrError> {
+        match s.strip_prefix("hu:") {
+            Some(t) => match t.trim().parse::<f32>() {
+                Ok(v) if v.is_finite() => Ok(Self::HuThreshold(v)),
+                _ => Err(DrrError::InvalidParameter {
+                    what: "bone HU threshold",
+                    reason: format!("{t:?} is not a number"),
+                }),
+            },
+            None => Ok(Self::File(s.into())),
+        }
+    }
+}
+
+impl BoneSource {
+    /// The bone mask of `ct` (HU): the file read by the rule of [`Mask::bone_from_labels`] and
+    /// checked to lie on the CT's grid, or the threshold applied. An empty result is an error.
+    ///
+    /// ```
+    /// use rayemb_drr::{BoneSource, Volume};
+    /// use rayemb_drr::nalgebra::Matrix4;
+    /// let ct = Volume::new([3, 1, 1], vec![0.0f32, 300.0, 900.0], Matrix4::identity())?;
+    /// assert_eq!(BoneSource::HuThreshold(250.0).mask_for(&ct)?.count(), 2);
+    /// assert!(BoneSource::HuThreshold(2000.0).mask_for(&ct).is_err()); // no bone at all
+    /// # Ok::<(), rayemb_drr::DrrError>(())
+    /// ```
+    pub fn mask_for(&self, ct: &Volume<f32>) -> Result<Mask, DrrError> {
+        let mask = match self {
+            Self::File(path) => {
+                let labels = LabelMap::from_nifti_labels(path)?;
+                ct.check_same_grid(&labels).map_err(|e| match e {
+                    DrrError::GridMismatch { what, left, right } => DrrError::GridMismatch {
+                        what: if what == "dimensions" {
+                            "bone mask and CT dimensions"
+                        } else {
+                            "bone mask and CT voxel-to-world affine"
+                        },
+                        left: format!("{left} ({})", path.display()),
+                        right,
+                    },
+                    other => other,
+                })?;
+                Mask::bone_from_labels(&labels)?
+            }
+            Self::HuThreshold(t) => Mask::from_hu_threshold(ct, *t),
+        };
+        if mask.count() == 0 {
+            return Err(DrrError::Empty { what: "bone mask (no voxel is bone)", dims: mask.dims().to_vec() });
+        }
+        Ok(mask)
+    }
+}
+
 impl Mask {
+    /// The bone of a mask file, by the one rule: when every voxel is 0 or 1 the file is a binary
+    /// mask and every 1 is bone; otherwise its labels are TotalSegmentator v2 classes and the bone
+    /// is [`TOTALSEGMENTATOR_BONES`]. A label map with no bone label is an error that lists the
+    /// labels it has (a binary mask with no 1 is simply empty).
+    ///
+    /// ```
+    /// use rayemb_drr::{LabelMap, Mask};
+    /// use rayemb_drr::nalgebra::Matrix4;
+    /// let binary = LabelMap::new([3, 1, 1], vec![0u16, 1, 1], Matrix4::identity())?;
+    /// assert_eq!(Mask::bone_from_labels(&binary)?.count(), 2);
+    /// let classes = LabelMap::new([3, 1, 1], vec![0u16, 44, 5], Matrix4::identity())?; // C7, liver
+    /// assert_eq!(Mask::bone_from_labels(&classes)?.data(), &[false, true, false]);
+    /// let organs = LabelMap::new([2, 1, 1], vec![5u16, 6], Matrix4::identity())?;
+    /// assert!(Mask::bone_from_labels(&organs).unwrap_err().to_string().contains("[5, 6]"));
+    /// # Ok::<(), rayemb_drr::DrrError>(())
+    /// ```
+    pub fn bone_from_labels(labels: &LabelMap) -> Result<Mask, DrrError> {
+        if labels.data().iter().all(|l| *l <= 1) {
+            return Ok(labels.map(|l| l == 1));
+        }
+        let mask = Mask::from_labels(labels, TOTALSEGMENTATOR_BONES);
+        if mask.count() == 0 {
+            let mut present = [false; 65536];
+            for l in labels.data() {
+                present[*l as usize] = true;
+            }
+            let ids: Vec<usize> = (1..65536).filter(|i| present[*i]).take(20).collect();
+            return Err(DrrError::InvalidParameter {
+                what: "bone mask",
+                reason: format!(
+                    "a label map (not only 0 and 1) with none of TotalSegmentator's bone ids; its labels: {ids:?}"
+                ),
+            });
+        }
+        Ok(mask)
+    }
+
+    /// The mask block-reduced by integer `factors` per axis, as [`Volume::downsample`] does for
+    /// a CT: a coarse voxel is inside when at least half of its block is.
+    ///
+    /// ```
+    /// # use rayemb_drr::Mask; use rayemb_drr::nalgebra::Matrix4;
+    /// let m = Mask::new([4, 1, 1], vec![true, true, true, false], Matrix4::identity())?;
+    /// assert_eq!(m.downsample_majority([2, 1, 1])?.data(), &[true, true]);
+    /// # Ok::<(), rayemb_drr::DrrError>(())
+    /// ```
+    pub fn downsample_majority(&self, factors: [usize; 3]) -> Result<Mask, DrrError> {
+        Ok(self.map(|b| f32::from(u8::from(b))).downsample(factors)?.map(|v| v >= 0.5))
+    }
+
     /// Voxels at or above `threshold_hu`.
     ///
     /// ```

@@ -39,24 +39,28 @@
 //! the time of each kernel.
 #![deny(missing_docs)]
 
+mod anatomy;
 mod encoder;
 mod ensemble;
 mod error;
 mod layers;
 mod loss;
+mod manifest;
 pub(crate) mod ops;
 mod preprocess;
 mod training;
 mod weights;
 
+pub use anatomy::{AnatomyAugmentation, AnatomyTransform};
 pub use encoder::{Encoder, EncoderConfig};
 pub use ensemble::ShiftEnsemble;
 pub use error::EmbedError;
 pub use loss::{
     bilinear_sampling_matrix, gram_schmidt, info_nce, subspace_info_nce, subspace_info_nce_cells, subspace_similarity,
 };
+pub use manifest::{SceneEntry, SceneManifest};
 #[doc(hidden)]
 pub use ops::OP_NANOS;
 pub use preprocess::{Normalization, Preprocess};
-pub use training::{Augmentation, Range, StepRecord, TrainConfig, Trainer, TrainingScene};
+pub use training::{Augmentation, BoneContrast, Range, StepRecord, TrainConfig, Trainer, TrainingScene};
 pub use weights::{EXTRA_PREFIX, WEIGHTS_FORMAT, Weights};

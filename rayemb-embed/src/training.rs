@@ -3,6 +3,7 @@
 //! query are the landmarks, and InfoNCE over all query pixels is the loss.
 
 use std::path::{Path, PathBuf};
+use std::sync::{Arc, Mutex, OnceLock};
 use std::time::Instant;
 
 use candle_core::backprop::GradStore;
@@ -10,10 +11,11 @@ use candle_core::{Device, Tensor, Var};
 use nalgebra::{Point3, Vector3};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use rayemb_drr::{Image, Mask, Renderer, Siddon, Volume};
+use rayemb_drr::{BONE_HU, HuConversion, Image, MU_WATER, Mask, Renderer, Siddon, Volume};
 use rayemb_geom::{CArmPose, Camera, Detector, TemplateGrid};
 use serde::{Deserialize, Serialize};
 
+use crate::anatomy::{AnatomyAugmentation, AnatomySource, AnatomyTransform, body_mask, uniform, variant};
 use crate::encoder::{Encoder, EncoderConfig};
 use crate::error::EmbedError;
 use crate::loss::{bilinear_sampling_matrix, gram_schmidt, subspace_info_nce_cells, subspace_similarity};
@@ -140,6 +142,11 @@ pub struct TrainConfig {
     /// step's queries and templates share). Records written before the field existed read as 1.
     #[serde(default = "whole_views")]
     pub zoom: usize,
+    /// Anatomy augmentation (varied patients from each scene; see [`AnatomyAugmentation`]);
+    /// `None`: the scenes as they are (the patient-specific recipe). Records written before the
+    /// field existed read as `None`.
+    #[serde(default)]
+    pub anatomy: Option<AnatomyAugmentation>,
 }
 
 fn constant_rate() -> f64 {
@@ -173,6 +180,7 @@ impl Default for TrainConfig {
             margin_px: 2.0,
             time_budget_s: None,
             zoom: 1,
+            anatomy: None,
         }
     }
 }
@@ -231,6 +239,18 @@ impl TrainConfig {
         self
     }
 
+    /// Sets [`TrainConfig::anatomy`].
+    ///
+    /// ```
+    /// use rayemb_embed::{AnatomyAugmentation, TrainConfig};
+    /// let c = TrainConfig::default().with_anatomy(Some(AnatomyAugmentation::default()));
+    /// assert_eq!(c.anatomy.map(|a| a.every), Some(20));
+    /// ```
+    pub fn with_anatomy(mut self, anatomy: Option<AnatomyAugmentation>) -> Self {
+        self.anatomy = anatomy;
+        self
+    }
+
     /// The learning rate of step `step` (0-based): cosine from `learning_rate` at 0 to
     /// `learning_rate · final_lr_fraction` at `steps`.
     ///
@@ -250,8 +270,37 @@ impl TrainConfig {
     }
 }
 
+/// What the bone-contrast augmentation of a CT scene scales (see
+/// [`TrainingScene::from_ct`]).
+///
+/// ```
+/// assert_eq!("hu".parse::<rayemb_embed::BoneContrast>()?, rayemb_embed::BoneContrast::Hu);
+/// # Ok::<(), rayemb_embed::EmbedError>(())
+/// ```
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum BoneContrast {
+    /// The attenuation of the bone mask's voxels.
+    Labels,
+    /// DiffDRR's convention (the paper's renderer): the HU of voxels above 350 HU.
+    Hu,
+}
+
+impl std::str::FromStr for BoneContrast {
+    type Err = EmbedError;
+
+    fn from_str(s: &str) -> Result<Self, EmbedError> {
+        match s {
+            "labels" => Ok(Self::Labels),
+            "hu" => Ok(Self::Hu),
+            other => Err(EmbedError::Config { reason: format!("bone contrast {other:?}: expected labels or hu") }),
+        }
+    }
+}
+
 /// A CT prepared for training: attenuation split into soft tissue and bone (so that bone contrast
-/// can be changed per view for the price of two renders) and bone points to use as landmarks.
+/// can be changed per view for the price of two renders), its bone mask, bone points to use as
+/// landmarks, and the scene's weight when a step draws its scene.
 ///
 /// ```
 /// use rayemb_drr::{Mask, Phantom};
@@ -264,8 +313,11 @@ impl TrainConfig {
 pub struct TrainingScene {
     soft: Volume<f32>,
     bone: Volume<f32>,
+    mask: Mask,
+    body: OnceLock<Mask>,
     points: Vec<Point3<f64>>,
     isocenter: Point3<f64>,
+    weight: f64,
 }
 
 impl TrainingScene {
@@ -288,14 +340,52 @@ impl TrainingScene {
                 *h = 0.0;
             }
         }
-        Ok(Self { soft, bone: hard, points, isocenter: attenuation.center() })
+        Ok(Self {
+            soft,
+            bone: hard,
+            mask: bone.clone(),
+            body: OnceLock::new(),
+            points,
+            isocenter: attenuation.center(),
+            weight: 1.0,
+        })
+    }
+
+    /// A CT scene from HU and its bone mask (same grid): physical attenuation, with the bone
+    /// contrast that views vary chosen by `contrast`.
+    ///
+    /// ```
+    /// use rayemb_drr::Phantom;
+    /// use rayemb_embed::{BoneContrast, TrainingScene};
+    /// let p = Phantom::builder().dims([32, 32, 32]).build()?;
+    /// let scene = TrainingScene::from_ct(p.hu(), &p.bone_mask(), BoneContrast::Hu, 100, 0)?;
+    /// assert_eq!(scene.bone_points().len(), 100);
+    /// # Ok::<(), Box<dyn std::error::Error>>(())
+    /// ```
+    pub fn from_ct(
+        hu: &Volume<f32>,
+        bone: &Mask,
+        contrast: BoneContrast,
+        n_points: usize,
+        seed: u64,
+    ) -> Result<Self, EmbedError> {
+        let mu = HuConversion::physical().apply(hu)?;
+        let scene = Self::new(&mu, bone, n_points, seed)?;
+        match contrast {
+            BoneContrast::Labels => Ok(scene),
+            BoneContrast::Hu => {
+                // DiffDRR scales HU strictly above its threshold; one HU is MU_WATER / 1000 of `mu`.
+                let c = hu.map(|v| if v > BONE_HU { MU_WATER * v / 1000.0 } else { 0.0 });
+                scene.with_contrast(&c)
+            }
+        }
     }
 
     /// The same scene with another part of the attenuation under the bone-contrast multiplier
     /// `m`: views become `attenuation + (m - 1) contrast` instead of `soft + m bone`. DiffDRR (the
     /// paper's renderer) multiplies the HU of voxels above 350 HU, not the attenuation of the
-    /// labelled bones: its convention is `contrast = mu_water HU / 1000` on those voxels (see
-    /// `train_encoder --contrast hu`). `contrast` must lie on the scene's grid, within
+    /// labelled bones: its convention is `contrast = mu_water HU / 1000` on those voxels
+    /// ([`BoneContrast::Hu`]). `contrast` must lie on the scene's grid, within
     /// `[0, attenuation]`. The landmark points stay the bone mask's.
     ///
     /// ```
@@ -326,11 +416,114 @@ impl TrainingScene {
         Ok(self)
     }
 
+    /// The scene's weight when a training step draws its scene (default 1; a scene of weight 2
+    /// is drawn twice as often as one of weight 1).
+    ///
+    /// ```
+    /// # use rayemb_drr::Phantom;
+    /// # let p = Phantom::builder().dims([32, 32, 32]).build()?;
+    /// let scene = rayemb_embed::TrainingScene::new(&p.attenuation()?, &p.bone_mask(), 5, 0)?.with_weight(2.0)?;
+    /// assert_eq!(scene.weight(), 2.0);
+    /// # Ok::<(), Box<dyn std::error::Error>>(())
+    /// ```
+    pub fn with_weight(mut self, weight: f64) -> Result<Self, EmbedError> {
+        if !weight.is_finite() || weight <= 0.0 {
+            return Err(EmbedError::Config { reason: format!("scene weight {weight} must be finite and > 0") });
+        }
+        self.weight = weight;
+        Ok(self)
+    }
+
+    /// See [`with_weight`](Self::with_weight).
+    pub fn weight(&self) -> f64 {
+        self.weight
+    }
+
     /// The landmark candidates (CT world, mm).
     ///
     /// See [`TrainingScene`] for an example.
     pub fn bone_points(&self) -> &[Point3<f64>] {
         &self.points
+    }
+
+    /// The bone mask (on the scene's grid).
+    ///
+    /// ```
+    /// # use rayemb_drr::Phantom;
+    /// # let p = Phantom::builder().dims([32, 32, 32]).build()?;
+    /// let scene = rayemb_embed::TrainingScene::new(&p.attenuation()?, &p.bone_mask(), 5, 0)?;
+    /// assert_eq!(scene.bone_mask().count(), p.bone_mask().count());
+    /// # Ok::<(), Box<dyn std::error::Error>>(())
+    /// ```
+    pub fn bone_mask(&self) -> &Mask {
+        &self.mask
+    }
+
+    /// The centre the scene's views turn about (CT world, mm): the volume's centre.
+    ///
+    /// ```
+    /// # use rayemb_drr::Phantom;
+    /// # let p = Phantom::builder().dims([32, 32, 32]).build()?;
+    /// let mu = p.attenuation()?;
+    /// let scene = rayemb_embed::TrainingScene::new(&mu, &p.bone_mask(), 5, 0)?;
+    /// assert_eq!(scene.isocenter(), mu.center());
+    /// # Ok::<(), Box<dyn std::error::Error>>(())
+    /// ```
+    pub fn isocenter(&self) -> Point3<f64> {
+        self.isocenter
+    }
+
+    /// A variant of the scene drawn from `anatomy` by `seed` (another plausible patient: scaled,
+    /// deformed, resampled at another spacing, perhaps truncated, with other tissue and bone
+    /// densities, with or without what lies outside the body), with `n_points` bone points drawn
+    /// from the variant's own bone mask, and the map from this scene's points to the variant's.
+    /// A variant that keeps no bone is an error (draw another seed).
+    ///
+    /// ```
+    /// use rayemb_drr::Phantom;
+    /// use rayemb_embed::{AnatomyAugmentation, TrainingScene};
+    /// let p = Phantom::builder().dims([32, 32, 32]).build()?;
+    /// let scene = TrainingScene::new(&p.attenuation()?, &p.bone_mask(), 10, 0)?;
+    /// let (v, map) = scene.augmented(&AnatomyAugmentation::default(), 100, 7)?;
+    /// assert_eq!(v.bone_points().len(), 100);
+    /// let p0 = scene.bone_points()[0];
+    /// assert!((map.to_original(&map.to_variant(&p0)) - p0).norm() < 1e-6);
+    /// # Ok::<(), Box<dyn std::error::Error>>(())
+    /// ```
+    pub fn augmented(
+        &self,
+        anatomy: &AnatomyAugmentation,
+        n_points: usize,
+        seed: u64,
+    ) -> Result<(TrainingScene, AnatomyTransform), EmbedError> {
+        anatomy.validate()?;
+        let body = match self.body.get() {
+            Some(b) => b,
+            None => {
+                let mut total = self.soft.clone();
+                for (t, b) in total.data_mut().iter_mut().zip(self.bone.data()) {
+                    *t += *b;
+                }
+                let _ = self.body.set(body_mask(&total)?);
+                self.body.get().ok_or_else(|| EmbedError::Training { reason: "body mask".into() })?
+            }
+        };
+        let src = AnatomySource { soft: &self.soft, bone: &self.bone, mask: &self.mask, body };
+        let v = variant(&src, anatomy, seed)?;
+        if v.mask.count() == 0 {
+            return Err(EmbedError::Training { reason: format!("anatomy variant {seed} keeps no bone") });
+        }
+        let points = v.mask.sample_points(n_points, seed ^ 0x0b0e_5eed)?;
+        let scene = TrainingScene {
+            isocenter: v.soft.center(),
+            soft: v.soft,
+            bone: v.bone,
+            mask: v.mask,
+            body: OnceLock::new(),
+            points,
+            weight: self.weight,
+        };
+        Ok((scene, v.transform))
     }
 
     /// A simulated X-ray for evaluation: a random view of the scene drawn from `augmentation`
@@ -362,17 +555,23 @@ impl TrainingScene {
     }
 
     /// The DRR `soft + bone_multiplier * bone` of `camera`.
-    fn render(&self, camera: &Camera, bone_multiplier: f32) -> Result<Image, EmbedError> {
+    ///
+    /// ```
+    /// # use rayemb_drr::Phantom;
+    /// # let p = Phantom::builder().dims([32, 32, 32]).build()?;
+    /// let scene = rayemb_embed::TrainingScene::new(&p.attenuation()?, &p.bone_mask(), 5, 0)?;
+    /// let view = rayemb_geom::CArmPose::new(0.0, 0.0, 0.0, 850.0, scene.isocenter());
+    /// let cam = rayemb_geom::Camera::new(rayemb_geom::Detector::square(32, 300.0, 1020.0)?, view.world_to_camera());
+    /// assert!(scene.render(&cam, 2.0)?.max() > scene.render(&cam, 1.0)?.max());
+    /// # Ok::<(), Box<dyn std::error::Error>>(())
+    /// ```
+    pub fn render(&self, camera: &Camera, bone_multiplier: f32) -> Result<Image, EmbedError> {
         let s = Siddon::default();
         let soft = s.render(&self.soft, camera)?;
         let bone = s.render(&self.bone, camera)?;
         let data = soft.data().iter().zip(bone.data()).map(|(a, b)| a + bone_multiplier * b).collect();
         Ok(Image::new(soft.height(), soft.width(), data)?)
     }
-}
-
-fn uniform(rng: &mut ChaCha8Rng, r: Range) -> f64 {
-    if r[1] > r[0] { rng.random_range(r[0]..r[1]) } else { r[0] }
 }
 
 /// A random query view around `isocenter` (CT world).
@@ -443,7 +642,9 @@ fn gaussian_blur(v: &[f32], h: usize, w: usize, sigma: f32) -> Vec<f32> {
 /// each of the query's templates (or `None` where the template does not see it).
 struct Sample {
     image: Vec<f32>,
-    scene: usize,
+    /// Which scene or anatomy variant the sample shows (distinct templates are told apart by
+    /// it, their view and their window).
+    source: u64,
     targets: Vec<(f64, f64)>,
     templates: Vec<TemplateWindow>,
     template_uv: Vec<Vec<Option<(f64, f64)>>>,
@@ -463,7 +664,45 @@ struct TemplateWindow {
     index: usize,
     origin: (isize, isize),
     camera: Camera,
+    /// The window's normalised pixels (`image_size` squared).
+    pixels: Arc<Vec<f32>>,
 }
+
+/// A scene's template grid: the cameras, and the normalised DRRs, each rendered the first time a
+/// step uses it (rendering all 324 up front costs minutes for a 1 mm CT, and anatomy variants
+/// live for a few steps only).
+struct SceneTemplates {
+    cameras: Vec<Camera>,
+    images: Vec<OnceLock<Arc<Vec<f32>>>>,
+}
+
+impl SceneTemplates {
+    fn new(scene: &TrainingScene, grid: &TemplateGrid, detector: Detector) -> Result<Self, EmbedError> {
+        let cameras: Vec<Camera> =
+            grid.views(scene.isocenter)?.iter().map(|v| Camera::new(detector, v.world_to_camera())).collect();
+        let images = cameras.iter().map(|_| OnceLock::new()).collect();
+        Ok(Self { cameras, images })
+    }
+
+    fn image(&self, scene: &TrainingScene, index: usize) -> Result<Arc<Vec<f32>>, EmbedError> {
+        if let Some(img) = self.images[index].get() {
+            return Ok(img.clone());
+        }
+        let img = Arc::new(scene.render(&self.cameras[index], 1.0)?.normalized().into_data());
+        // Another thread may have rendered the same template meanwhile: the same pixels.
+        Ok(self.images[index].get_or_init(|| img).clone())
+    }
+}
+
+/// A scene as a step sees it: a base scene or an anatomy variant of one, with its templates.
+struct Prepared {
+    source: u64,
+    scene: TrainingScene,
+    templates: SceneTemplates,
+}
+
+/// The anatomy variant in use: its index (steps `index · every ..`) and the variant.
+type CurrentVariant = Option<(usize, Arc<Prepared>)>;
 
 /// Adam (no weight decay; the paper's optimiser) with its moments, so that training resumes
 /// exactly.
@@ -550,10 +789,9 @@ pub struct StepRecord {
 pub struct Trainer {
     encoder: Encoder,
     config: TrainConfig,
-    scenes: Vec<TrainingScene>,
+    scenes: Vec<Prepared>,
     detector: Detector,
-    /// Per scene, the template grid's cameras and normalised DRRs.
-    templates: Vec<Vec<(Camera, Vec<f32>)>>,
+    variant: Mutex<CurrentVariant>,
     validation: Vec<Sample>,
     vars: Vec<Var>,
     names: Vec<String>,
@@ -610,18 +848,19 @@ impl Trainer {
         if config.zoom == 0 {
             return Err(EmbedError::Config { reason: "zoom must be >= 1".into() });
         }
+        if let Some(a) = &config.anatomy {
+            a.validate()?;
+        }
         let device = encoder.device();
         let detector = config.detector()?;
-        let mut templates = Vec::with_capacity(scenes.len());
-        for scene in &scenes {
-            let mut grid = Vec::new();
-            for view in config.grid.views(scene.isocenter)? {
-                let cam = Camera::new(detector, view.world_to_camera());
-                let img = scene.render(&cam, 1.0)?.normalized();
-                grid.push((cam, img.into_data()));
-            }
-            templates.push(grid);
-        }
+        let scenes = scenes
+            .into_iter()
+            .enumerate()
+            .map(|(i, scene)| {
+                let templates = SceneTemplates::new(&scene, &config.grid, detector)?;
+                Ok(Prepared { source: i as u64, scene, templates })
+            })
+            .collect::<Result<Vec<_>, EmbedError>>()?;
         let (names, vars): (Vec<String>, Vec<Var>) =
             encoder.params.vars.iter().map(|(n, v)| (n.clone(), v.clone())).unzip();
         let adam = Adam::new(&vars, config.learning_rate)?;
@@ -630,7 +869,7 @@ impl Trainer {
             config,
             scenes,
             detector,
-            templates,
+            variant: Mutex::new(None),
             validation: vec![],
             vars,
             names,
@@ -642,7 +881,7 @@ impl Trainer {
         let mut rng = ChaCha8Rng::seed_from_u64(t.config.seed ^ 0x005e_ed0f_7a11_da7a);
         t.validation = (0..t.config.validation_views)
             .map(|i| {
-                let scene = i % t.scenes.len();
+                let scene = &t.scenes[i % t.scenes.len()];
                 let templates = t.pick_templates(&mut rng, scene);
                 let (focus, windows) = t.windows(&mut rng, scene, &templates)?;
                 t.sample(&mut rng, scene, focus, &windows)
@@ -671,11 +910,11 @@ impl Trainer {
     }
 
     /// `templates` distinct random template views.
-    fn pick_templates(&self, rng: &mut ChaCha8Rng, scene: usize) -> Vec<usize> {
+    fn pick_templates(&self, rng: &mut ChaCha8Rng, scene: &Prepared) -> Vec<usize> {
         let mut templates = Vec::with_capacity(self.config.templates);
-        let grid = &self.templates[scene];
-        while templates.len() < self.config.templates.min(grid.len()) {
-            let t = rng.random_range(0..grid.len());
+        let n = scene.templates.cameras.len();
+        while templates.len() < self.config.templates.min(n) {
+            let t = rng.random_range(0..n);
             if !templates.contains(&t) {
                 templates.push(t);
             }
@@ -688,21 +927,28 @@ impl Trainer {
     fn windows(
         &self,
         rng: &mut ChaCha8Rng,
-        scene: usize,
+        scene: &Prepared,
         templates: &[usize],
     ) -> Result<(Option<Point3<f64>>, Vec<TemplateWindow>), EmbedError> {
-        let grid = &self.templates[scene];
+        let cameras = &scene.templates.cameras;
         if self.config.zoom == 1 {
-            let whole = |&index: &usize| TemplateWindow { index, origin: (0, 0), camera: grid[index].0 };
-            return Ok((None, templates.iter().map(whole).collect()));
+            let whole = |&index: &usize| {
+                let pixels = scene.templates.image(&scene.scene, index)?;
+                Ok(TemplateWindow { index, origin: (0, 0), camera: cameras[index], pixels })
+            };
+            return Ok((None, templates.iter().map(whole).collect::<Result<_, EmbedError>>()?));
         }
-        let points = &self.scenes[scene].points;
+        let points = &scene.scene.points;
         let focus = points[rng.random_range(0..points.len())];
         let windows = templates
             .iter()
             .map(|&index| {
-                let (camera, origin) = self.window_around(rng, &grid[index].0, &focus)?;
-                Ok(TemplateWindow { index, origin, camera })
+                let (camera, origin) = self.window_around(rng, &cameras[index], &focus)?;
+                let whole = scene.templates.image(&scene.scene, index)?;
+                let w = self.config.image_size * self.config.zoom;
+                let (row, col) = (origin.0 as usize, origin.1 as usize);
+                let pixels = Arc::new(crate::preprocess::window(&whole, w, (row, col), self.config.image_size)?);
+                Ok(TemplateWindow { index, origin, camera, pixels })
             })
             .collect::<Result<_, EmbedError>>()?;
         Ok((Some(focus), windows))
@@ -729,33 +975,17 @@ impl Trainer {
         Ok((Camera::new(det, *whole.world_to_camera()), (row, col)))
     }
 
-    /// The normalised pixels of one template window.
-    fn template_pixels(
-        &self,
-        scene: usize,
-        index: usize,
-        (row, col): (isize, isize),
-    ) -> Result<std::borrow::Cow<'_, [f32]>, EmbedError> {
-        let whole = &self.templates[scene][index].1;
-        if self.config.zoom == 1 {
-            return Ok(std::borrow::Cow::Borrowed(whole));
-        }
-        let w = self.config.image_size * self.config.zoom;
-        let window = crate::preprocess::window(whole, w, (row as usize, col as usize), self.config.image_size)?;
-        Ok(std::borrow::Cow::Owned(window))
-    }
-
     /// Draws one query: pose, image, visible points; `templates` are its template windows and
     /// `focus` (with zoom) the bone point its window is placed around.
     fn sample(
         &self,
         rng: &mut ChaCha8Rng,
-        scene: usize,
+        scene: &Prepared,
         focus: Option<Point3<f64>>,
         templates: &[TemplateWindow],
     ) -> Result<Sample, EmbedError> {
         let a = &self.config.augmentation;
-        let data = &self.scenes[scene];
+        let data = &scene.scene;
         for _attempt in 0..20 {
             let view = random_view(rng, a, data.isocenter);
             let whole = Camera::new(self.detector, view.world_to_camera());
@@ -791,7 +1021,7 @@ impl Trainer {
                         .collect()
                 })
                 .collect();
-            return Ok(Sample { image, scene, targets, templates, template_uv });
+            return Ok(Sample { image, source: scene.source, targets, templates, template_uv });
         }
         Err(EmbedError::Training { reason: "no view with enough visible bone points in 20 tries".into() })
     }
@@ -810,15 +1040,20 @@ impl Trainer {
         let s = self.config.image_size;
         let mut images: Vec<&[f32]> = samples.iter().map(|x| x.image.as_slice()).collect();
         // Each distinct template is embedded once, however many queries use it.
-        let mut distinct: Vec<(usize, usize, (isize, isize))> =
-            samples.iter().flat_map(|x| x.templates.iter().map(|t| (x.scene, t.index, t.origin))).collect();
+        let mut distinct: Vec<(u64, usize, (isize, isize))> =
+            samples.iter().flat_map(|x| x.templates.iter().map(|t| (x.source, t.index, t.origin))).collect();
         distinct.sort_unstable();
         distinct.dedup();
-        let windows = distinct
-            .iter()
-            .map(|&(scene, t, origin)| self.template_pixels(scene, t, origin))
-            .collect::<Result<Vec<_>, _>>()?;
-        images.extend(windows.iter().map(|w| w.as_ref()));
+        for key in &distinct {
+            let pixels = samples
+                .iter()
+                .filter(|x| x.source == key.0)
+                .flat_map(|x| x.templates.iter())
+                .find(|t| (t.index, t.origin) == (key.1, key.2))
+                .map(|t| t.pixels.as_slice())
+                .ok_or_else(|| EmbedError::Training { reason: "template window lost".into() })?;
+            images.push(pixels);
+        }
         let raw = self.embed_batch(&images)?;
         let (_, h, w, d) = raw.dims4()?;
         let stride = (s / h) as f64;
@@ -839,7 +1074,7 @@ impl Trainer {
                 let sm = bilinear_sampling_matrix(&uv, h, w, stride, &self.device)?;
                 let slot = nq
                     + distinct
-                        .binary_search(&(x.scene, t.index, t.origin))
+                        .binary_search(&(x.source, t.index, t.origin))
                         .map_err(|_| EmbedError::Training { reason: "template index".into() })?;
                 let map = raw.narrow(0, slot, 1)?.reshape((h * w, d))?;
                 per_template.push(sm.matmul(&map)?); // N x D
@@ -911,15 +1146,69 @@ impl Trainer {
     fn draw(&self, step: usize) -> Result<Drawn, EmbedError> {
         let t0 = Instant::now();
         let mut rng = ChaCha8Rng::seed_from_u64(self.config.seed.wrapping_mul(0x9e37_79b9_7f4a_7c15) ^ step as u64);
+        let variant;
+        let scene = match &self.config.anatomy {
+            None => &self.scenes[self.pick_scene(&mut rng)],
+            Some(a) => {
+                variant = self.variant_for(a, step / a.every)?;
+                &*variant
+            }
+        };
         // One set of templates for the step's queries: each query still sees T random templates,
         // and the encoder runs on T images instead of T per query.
-        let scene = rng.random_range(0..self.scenes.len());
         let templates = self.pick_templates(&mut rng, scene);
         let (focus, windows) = self.windows(&mut rng, scene, &templates)?;
         let samples = (0..self.config.queries_per_step)
             .map(|_| self.sample(&mut rng, scene, focus, &windows))
             .collect::<Result<Vec<_>, _>>()?;
         Ok((samples, t0.elapsed().as_secs_f64() * 1e3))
+    }
+
+    /// A scene index drawn by the scenes' weights (uniformly when they are equal, with the draw
+    /// runs before weights existed made).
+    fn pick_scene(&self, rng: &mut ChaCha8Rng) -> usize {
+        let w0 = self.scenes[0].scene.weight;
+        if self.scenes.iter().all(|s| s.scene.weight == w0) {
+            return rng.random_range(0..self.scenes.len());
+        }
+        let total: f64 = self.scenes.iter().map(|s| s.scene.weight).sum();
+        let mut r = rng.random_range(0.0..total);
+        for (i, s) in self.scenes.iter().enumerate() {
+            if r < s.scene.weight {
+                return i;
+            }
+            r -= s.scene.weight;
+        }
+        self.scenes.len() - 1
+    }
+
+    /// Anatomy variant `index` (shared by `every` consecutive steps): its scene and its anatomy
+    /// depend only on (seed, index), so a resumed run rebuilds the same one.
+    fn variant_for(&self, a: &AnatomyAugmentation, index: usize) -> Result<Arc<Prepared>, EmbedError> {
+        let mut current =
+            self.variant.lock().map_err(|_| EmbedError::Training { reason: "variant lock poisoned".into() })?;
+        if let Some((i, v)) = current.as_ref()
+            && *i == index
+        {
+            return Ok(v.clone());
+        }
+        let mut rng = ChaCha8Rng::seed_from_u64(self.config.seed.wrapping_mul(0xa076_1d64_78bd_642f) ^ index as u64);
+        let base = &self.scenes[self.pick_scene(&mut rng)];
+        let n_points = base.scene.points.len().max(1000);
+        let mut last = None;
+        // A variant can crop all bone out of view; a few seeds in a row all doing so is rare.
+        for _attempt in 0..8 {
+            match base.scene.augmented(a, n_points, rng.random()) {
+                Ok((scene, _)) => {
+                    let templates = SceneTemplates::new(&scene, &self.config.grid, self.detector)?;
+                    let v = Arc::new(Prepared { source: (1 << 40) + index as u64, scene, templates });
+                    *current = Some((index, v.clone()));
+                    return Ok(v);
+                }
+                Err(e) => last = Some(e),
+            }
+        }
+        Err(last.unwrap_or_else(|| EmbedError::Training { reason: "no anatomy variant".into() }))
     }
 
     /// The forward and backward passes of one step's queries: the loss, its gradients and the
@@ -1036,11 +1325,22 @@ impl Trainer {
         Weights {
             encoder: self.encoder.clone(),
             preprocess: Preprocess::default().with_zoom(self.config.zoom),
-            training: serde_json::json!({
-                "data": data,
-                "steps": self.step,
-                "config": self.config,
-            }),
+            training: {
+                let mut record = serde_json::json!({
+                    "data": data,
+                    "steps": self.step,
+                    "config": self.config,
+                });
+                // An encoder trained on varied resolutions renders its templates from any CT at
+                // about the middle of that range (Weights::template_downsample_for).
+                if let (Some(a), Some(r)) = (&self.config.anatomy, record.as_object_mut()) {
+                    r.insert(
+                        "template_spacing_mm".into(),
+                        serde_json::json!(0.5 * (a.spacing_mm[0] + a.spacing_mm[1])),
+                    );
+                }
+                record
+            },
         }
     }
 

@@ -68,6 +68,27 @@ impl Weights {
         serde_json::from_value(self.training.get("downsample")?.clone()).ok()
     }
 
+    /// The block-averaging factors to render templates from a CT of voxel `spacing` (mm) as the
+    /// encoder saw its training scenes: the recorded `downsample` when there is one (one CT),
+    /// else factors that bring the CT nearest the recorded `template_spacing_mm` (an encoder
+    /// trained on varied resolutions), else `None`.
+    ///
+    /// ```
+    /// # use candle_core::Device; use rayemb_embed::{Encoder, EncoderConfig, Preprocess, Weights};
+    /// # let enc = Encoder::new(EncoderConfig::default().with_input_size(16).with_widths([4, 4, 4, 4], 4), 1, &Device::Cpu)?;
+    /// let w = Weights { encoder: enc, preprocess: Preprocess::default(), training: serde_json::json!({"template_spacing_mm": 2.0}) };
+    /// assert_eq!(w.template_downsample_for([0.7, 0.7, 2.5]), Some([3, 3, 1]));
+    /// assert_eq!(w.template_downsample_for([3.0, 3.0, 3.0]), Some([1, 1, 1]));
+    /// # Ok::<(), Box<dyn std::error::Error>>(())
+    /// ```
+    pub fn template_downsample_for(&self, spacing: [f64; 3]) -> Option<[usize; 3]> {
+        if let Some(f) = self.trained_downsample() {
+            return Some(f);
+        }
+        let target = self.training.get("template_spacing_mm")?.as_f64()?;
+        Some(spacing.map(|s| if s > 0.0 { ((target / s).round() as usize).max(1) } else { 1 }))
+    }
+
     /// The safetensors bytes (parameters and metadata).
     ///
     /// ```

@@ -42,8 +42,9 @@ use crate::subspace::{TemplateBank, TtaConfig};
 pub struct RegistrationConfig {
     /// The template views (rendered once per CT).
     pub templates: TemplateGrid,
-    /// Block-averaging of the CT before the templates are rendered; `None`: the weights'
-    /// ([`Weights::trained_downsample`]), else the full CT. Templates should look like the
+    /// Block-averaging of the CT before the templates are rendered; `None`: as the weights'
+    /// training record says ([`Weights::template_downsample_for`]: its CT's factors, or a
+    /// patient-wide encoder's spacing), else the full CT. Templates should look like the
     /// encoder's training views.
     pub template_downsample: Option<[usize; 3]>,
     /// Points sampled in the bone mask (once per CT, seeded by [`seed`](Self::seed)).
@@ -315,11 +316,14 @@ impl Registration {
                 reason: format!("bone multiplier must be positive and finite, got {}", config.bone_multiplier),
             });
         }
+        ct.check_same_grid(bone)
+            .map_err(|e| RayembError::Input { reason: format!("the bone mask must lie on the CT's grid: {e}") })?;
         // A bad solver config fails here, not at the first X-ray.
         let solver = PnpSolver::new(config.pnp.with_seed(config.seed))?;
         let tta = config.tta.clone().with_seed(config.seed);
         let points = sample_points(bone, config.points, config.seed)?;
-        let factors = config.template_downsample.or_else(|| weights.trained_downsample()).unwrap_or([1, 1, 1]);
+        let factors =
+            config.template_downsample.or_else(|| weights.template_downsample_for(ct.spacing())).unwrap_or([1, 1, 1]);
         let coarse = if factors == [1, 1, 1] { ct.clone() } else { ct.downsample(factors)? };
         let attenuation = HuConversion::physical().apply(&coarse)?;
         let templates = Templates::render(&weights, &attenuation, &config.templates, detector)?;
