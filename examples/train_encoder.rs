@@ -119,9 +119,12 @@ struct Args {
     /// Stop after this many minutes (validating and saving as at the last step).
     #[arg(long)]
     minutes: Option<f64>,
-    /// Continue from the checkpoint next to --out.
+    /// Continue from the checkpoint (--checkpoint, or the one next to --out).
     #[arg(long)]
     resume: bool,
+    /// Where checkpoints go (default: next to --out, `<out>.checkpoint.safetensors`).
+    #[arg(long)]
+    checkpoint: Option<PathBuf>,
 }
 
 fn scenes(args: &Args) -> Result<(Vec<TrainingScene>, String), rayemb_dev::DevError> {
@@ -186,7 +189,10 @@ fn main() -> Result<(), rayemb_dev::DevError> {
     config.checkpoint_every = args.checkpoint_every;
     config.time_budget_s = args.minutes.map(|m| m * 60.0);
     config.anatomy = args.anatomy.then(AnatomyAugmentation::default);
-    let checkpoint = args.out.with_extension("checkpoint.safetensors");
+    let checkpoint = args.checkpoint.clone().unwrap_or_else(|| args.out.with_extension("checkpoint.safetensors"));
+    if let Some(dir) = checkpoint.parent() {
+        std::fs::create_dir_all(dir)?;
+    }
     let init = args.init.as_ref().map(|p| Weights::load(p, &candle_core::Device::Cpu)).transpose()?;
     let mut trainer = if args.resume {
         Trainer::resume(&checkpoint, config, scenes)?

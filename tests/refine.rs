@@ -96,7 +96,10 @@ fn refinement_recovers_a_perturbed_pose_on_the_phantom() {
             mtre(&pts, truth.world_to_camera(), &r.pose).unwrap(),
         );
         assert!(after < 2.0 && after < before / 4.0, "seed {seed}: {before} -> {after} mm");
-        assert!(r.history.iter().all(|s| *s <= r.similarity + 1e-12) || r.history.len() > 60);
+        // The returned similarity is a score the last level reached, and no worse than its last one
+        // (levels' scores are not comparable, so the whole history is not bounded by it).
+        assert!(r.history.contains(&r.similarity), "{} is not in the history", r.similarity);
+        assert!(r.similarity >= *r.history.last().unwrap_or(&f64::INFINITY));
         // Determinism: the same inputs give the same pose.
         let again = refiner.refine(&xray, &truth.with_pose(start)).unwrap();
         assert_eq!(again.pose, r.pose);
@@ -167,24 +170,20 @@ fn eval_dev_cameras_reproduce_the_landmark_pixels() {
     assert!(EvalDev::open(fixtures().join("case000")).is_err()); // no landmarks.json there
 }
 
-/// Loads the example CT's DiffDRR density, or None (with a note) when it has not been fetched.
-fn example_density(downsample: [usize; 3]) -> Option<Volume<f32>> {
+/// Loads the example CT's DiffDRR density; fails, naming the fix, when it has not been fetched
+/// (the README's test command fetches it first).
+fn example_density(downsample: [usize; 3]) -> Volume<f32> {
     let path = rayemb_dev::example_ct_path("cxr.nii.gz");
-    let ct = match Volume::from_nifti(&path) {
-        Ok(ct) => ct,
-        Err(e) => {
-            eprintln!("skipping: {} ({e}); run scripts/fetch-example-ct", path.display());
-            return None;
-        }
-    };
+    let ct = Volume::from_nifti(&path)
+        .unwrap_or_else(|e| panic!("{} ({e}): run scripts/fetch-example-ct first", path.display()));
     let d = HuConversion::diffdrr().with_bone_multiplier(2.0).apply(&ct).unwrap_or_else(|e| panic!("{e}"));
-    Some(d.downsample(downsample).unwrap_or_else(|e| panic!("{e}")))
+    d.downsample(downsample).unwrap_or_else(|e| panic!("{e}"))
 }
 
 #[test]
 fn drrs_at_the_true_pose_match_the_eval_dev_images() {
     // The frames check that matters: our DRR of the CT at case.json's pose looks like the image.
-    let Some(density) = example_density([4, 4, 2]) else { return };
+    let density = example_density([4, 4, 2]);
     let vol = MarchVolume::new(&density).unwrap();
     let set = EvalDev::open(fixtures()).unwrap();
     for case in set.cases() {

@@ -17,10 +17,7 @@ fn registration_on_the_example_ct_reaches_two_millimetres_from_the_xray_alone() 
     let (ct_path, mask_path) = (rayemb_dev::example_ct_path("cxr.nii.gz"), rayemb_dev::example_ct_path("mask.nii.gz"));
     let (ct, labels) = match (Volume::from_nifti(&ct_path), LabelMap::from_nifti_labels(&mask_path)) {
         (Ok(ct), Ok(labels)) => (ct, labels),
-        (Err(e), _) | (_, Err(e)) => {
-            eprintln!("skipping: {e}; run scripts/fetch-example-ct");
-            return;
-        }
+        (Err(e), _) | (_, Err(e)) => panic!("{e}: run scripts/fetch-example-ct first"),
     };
     let bone = Mask::from_labels(&labels, TOTALSEGMENTATOR_BONES);
     let set = EvalDev::open(rayemb_dev::repo_root().join("tests/fixtures/eval-dev")).unwrap();
