@@ -31,6 +31,14 @@ fn bench_volume(c: &mut Criterion, name: &str, volume: &Volume<f32>) {
             group.bench_with_input(BenchmarkId::new("trilinear_1mm", &id), &camera, |b, cam| {
                 b.iter(|| Trilinear::default().render(volume, cam))
             });
+            // Two volumes on one grid (the trainer's soft tissue and bone): two walks or one.
+            let half = volume.map(|v| 0.5 * v);
+            group.bench_with_input(BenchmarkId::new("siddon_two_renders", &id), &camera, |b, cam| {
+                b.iter(|| (Siddon::default().render(volume, cam), Siddon::default().render(&half, cam)))
+            });
+            group.bench_with_input(BenchmarkId::new("siddon_render_pair", &id), &camera, |b, cam| {
+                b.iter(|| Siddon::default().render_pair(volume, &half, cam))
+            });
         }
     }
     group.finish();

@@ -201,6 +201,47 @@ impl Renderer for Siddon {
 }
 
 impl Siddon {
+    /// The DRRs of two volumes on one grid (soft tissue and bone, say) in one walk of each ray:
+    /// the same images as two [`Renderer::render`] calls, bit for bit, for about the price of one,
+    /// since the walk, not the voxel reads, is the cost.
+    ///
+    /// ```
+    /// use rayemb_drr::{Phantom, Renderer, Siddon};
+    /// use rayemb_geom::{CArmPose, Camera, Detector};
+    /// let mu = Phantom::builder().dims([32, 32, 32]).build()?.attenuation()?;
+    /// let bone = mu.map(|v| (v - 0.02).max(0.0));
+    /// let camera = Camera::new(Detector::square(16, 300.0, 1020.0)?, CArmPose::ap(850.0, mu.center()).world_to_camera());
+    /// let (a, b) = Siddon::default().render_pair(&mu, &bone, &camera)?;
+    /// assert_eq!(a, Siddon::default().render(&mu, &camera)?);
+    /// assert_eq!(b, Siddon::default().render(&bone, &camera)?);
+    /// # Ok::<(), Box<dyn std::error::Error>>(())
+    /// ```
+    pub fn render_pair(&self, a: &Volume<f32>, b: &Volume<f32>, camera: &Camera) -> Result<(Image, Image), DrrError> {
+        a.check_same_grid(b)?;
+        let frame = RayFrame::new(a, camera)?;
+        let (h, w) = (camera.detector().height(), camera.detector().width());
+        let (ba, bb) = (a.bricks(), b.bricks());
+        let (da, db) = (&ba.data, &bb.data);
+        let alpha_max = self.extent.alpha_max();
+        // Rows are the rayon tasks; the pixels of a row are interleaved (a, b) while rendering.
+        let mut both = vec![0f32; 2 * h * w];
+        both.par_chunks_mut(2 * w).enumerate().for_each(|(r, row)| {
+            for c in 0..w {
+                let (target, len) = frame.pixel_target(camera, r * w + c);
+                let (mut sa, mut sb) = (0.0f64, 0.0f64);
+                traverse(a.dims(), &ba.tables, &frame.source, &target, alpha_max, |i, d| {
+                    sa += da[i] as f64 * d;
+                    sb += db[i] as f64 * d;
+                });
+                row[2 * c] = (sa * len) as f32;
+                row[2 * c + 1] = (sb * len) as f32;
+            }
+        });
+        let first = both.iter().step_by(2).copied().collect();
+        let second = both.iter().skip(1).step_by(2).copied().collect();
+        Ok((Image::new(h, w, first)?, Image::new(h, w, second)?))
+    }
+
     /// How many voxel segments a render of `camera` walks, summed over all rays: the work a
     /// DRR costs, for throughput figures (voxels visited per second).
     ///

@@ -19,6 +19,13 @@
 //! mismatch; [`Preprocess`] prepares real X-rays (resize keeping the intrinsics, min-max or
 //! percentile normalisation, optional log transform).
 //!
+//! A patient-wide encoder (the paper's RayEmb*) trains across scenes: a [`SceneManifest`] lists CTs
+//! (with bone masks by [`rayemb_drr::BoneSource`]'s rule, downsampling and a weight) and phantoms,
+//! each step draws its scene by weight, and [`TrainConfig::anatomy`] ([`AnatomyAugmentation`])
+//! turns each CT into many plausible patients: scaled, smoothly deformed, resampled at 1-3 mm,
+//! truncated, with other tissue and bone densities, with or without the table and limbs, the bone
+//! mask following the same map ([`TrainingScene::augmented`], [`AnatomyTransform`]).
+//!
 //! At inference templates and queries are embedded with a [`ShiftEnsemble`]
 //! ([`Preprocess::shift_ensemble`], default 3 x 3 shifts of 4 px): the mean of the embedding maps
 //! of copies of the image moved by whole pixels, each moved back, an ensemble of the one encoder

@@ -11,7 +11,7 @@ use candle_core::{Device, Tensor, Var};
 use nalgebra::{Point3, Vector3};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use rayemb_drr::{BONE_HU, HuConversion, Image, MU_WATER, Mask, Renderer, Siddon, Volume};
+use rayemb_drr::{BONE_HU, HuConversion, Image, MU_WATER, Mask, Siddon, Volume};
 use rayemb_geom::{CArmPose, Camera, Detector, TemplateGrid};
 use serde::{Deserialize, Serialize};
 
@@ -566,9 +566,7 @@ impl TrainingScene {
     /// # Ok::<(), Box<dyn std::error::Error>>(())
     /// ```
     pub fn render(&self, camera: &Camera, bone_multiplier: f32) -> Result<Image, EmbedError> {
-        let s = Siddon::default();
-        let soft = s.render(&self.soft, camera)?;
-        let bone = s.render(&self.bone, camera)?;
+        let (soft, bone) = Siddon::default().render_pair(&self.soft, &self.bone, camera)?;
         let data = soft.data().iter().zip(bone.data()).map(|(a, b)| a + bone_multiplier * b).collect();
         Ok(Image::new(soft.height(), soft.width(), data)?)
     }
