@@ -15,8 +15,8 @@ use rayemb_drr::{MU_WATER, Mask, Volume};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
+use crate::augment::{Range, uniform};
 use crate::error::EmbedError;
-use crate::training::Range;
 
 /// How much a scene's anatomy varies between training variants. The defaults are our recipe for
 /// the patient-wide encoder (the paper augments only the views; it has 103 CTs).
@@ -230,10 +230,6 @@ impl AnatomyTransform {
         }
         y
     }
-}
-
-pub(crate) fn uniform(rng: &mut ChaCha8Rng, r: Range) -> f64 {
-    if r[1] > r[0] { rng.random_range(r[0]..r[1]) } else { r[0] }
 }
 
 fn gaussian(rng: &mut ChaCha8Rng) -> f64 {

@@ -47,6 +47,7 @@
 #![deny(missing_docs)]
 
 mod anatomy;
+mod augment;
 mod encoder;
 mod ensemble;
 mod error;
@@ -55,10 +56,12 @@ mod loss;
 mod manifest;
 pub(crate) mod ops;
 mod preprocess;
+mod scene;
 mod training;
 mod weights;
 
 pub use anatomy::{AnatomyAugmentation, AnatomyTransform};
+pub use augment::{Augmentation, Range};
 pub use encoder::{Encoder, EncoderConfig};
 pub use ensemble::ShiftEnsemble;
 pub use error::EmbedError;
@@ -69,5 +72,6 @@ pub use manifest::{SceneEntry, SceneManifest};
 #[doc(hidden)]
 pub use ops::OP_NANOS;
 pub use preprocess::{Normalization, Preprocess};
-pub use training::{Augmentation, BoneContrast, Range, StepRecord, TrainConfig, Trainer, TrainingScene};
+pub use scene::{BoneContrast, TrainingScene};
+pub use training::{StepRecord, TrainConfig, Trainer};
 pub use weights::{EXTRA_PREFIX, WEIGHTS_FORMAT, Weights};

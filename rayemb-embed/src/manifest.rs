@@ -7,7 +7,7 @@ use rayemb_drr::{BoneSource, Phantom, Volume};
 use serde::{Deserialize, Serialize};
 
 use crate::error::EmbedError;
-use crate::training::{BoneContrast, TrainingScene};
+use crate::scene::{BoneContrast, TrainingScene};
 
 /// One scene of a [`SceneManifest`]: a CT with its bone mask, or a procedural phantom.
 ///
