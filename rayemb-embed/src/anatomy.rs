@@ -83,21 +83,18 @@ impl AnatomyAugmentation {
     /// ```
     pub fn validate(&self) -> Result<(), EmbedError> {
         let bad = |what: &str, r: Range| EmbedError::Config { reason: format!("anatomy augmentation {what} {r:?}") };
+        // (name, range, its smallest allowed low end, whether that end is excluded)
         let ranges = [
-            ("scale", self.scale, true),
-            ("deformation_mm", self.deformation_mm, false),
-            ("hu_gain", self.hu_gain, true),
-            ("hu_offset", self.hu_offset, false),
-            ("bone_density", self.bone_density, false),
-            ("truncate_keep", self.truncate_keep, true),
-            ("spacing_mm", self.spacing_mm, true),
+            ("scale", self.scale, 0.0, true),
+            ("deformation_mm", self.deformation_mm, 0.0, false),
+            ("hu_gain", self.hu_gain, 0.0, true),
+            ("hu_offset", self.hu_offset, f64::NEG_INFINITY, false),
+            ("bone_density", self.bone_density, 0.0, false),
+            ("truncate_keep", self.truncate_keep, 0.0, true),
+            ("spacing_mm", self.spacing_mm, 0.0, true),
         ];
-        for (what, r, positive) in ranges {
-            if !r.iter().all(|v| v.is_finite())
-                || r[0] > r[1]
-                || (positive && r[0] <= 0.0)
-                || (!positive && what != "hu_offset" && r[0] < 0.0)
-            {
+        for (what, r, lo, strict) in ranges {
+            if !r.iter().all(|v| v.is_finite()) || r[0] > r[1] || r[0] < lo || (strict && r[0] == lo) {
                 return Err(bad(what, r));
             }
         }

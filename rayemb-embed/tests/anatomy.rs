@@ -126,7 +126,6 @@ fn a_manifest_loads_its_scenes_with_their_weights() {
     std::fs::write(dir.path().join("gone.json"), r#"{"scenes": [{"ct": "gone.nii"}]}"#).unwrap();
     let err = SceneManifest::load(dir.path().join("gone.json")).unwrap().scenes(dir.path(), 5, 0).unwrap_err();
     assert!(err.to_string().contains("gone.nii"), "{err}");
-    let _ = BoneContrast::Hu;
 }
 
 fn example_ct_scene() -> TrainingScene {
