@@ -9,8 +9,9 @@
 
 use criterion::{BenchmarkId, Criterion, criterion_group, criterion_main};
 use rayemb::drr::nalgebra::Point3;
-use rayemb::drr::{HuConversion, Image, Volume};
+use rayemb::drr::{HuConversion, Volume};
 use rayemb::geom::Camera;
+use rayemb::image::Image;
 use rayemb::refine::{MarchVolume, RayMarcher, RefineConfig, Refiner, Similarity, SimilarityWorkspace, pose_gradient};
 use rayemb_dev::eval_dev::{EvalDev, perturbed_pose};
 

@@ -10,9 +10,9 @@ use std::path::PathBuf;
 use std::time::Instant;
 
 use clap::Parser;
-use rayemb::drr::{Image, PngOptions};
 use rayemb::embed::{AnatomyAugmentation, SceneManifest};
 use rayemb::geom::{CArmPose, Camera, Detector};
+use rayemb::image::{Image, PngOptions};
 
 /// Preview anatomy variants.
 #[derive(Parser)]

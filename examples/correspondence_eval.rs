@@ -86,7 +86,7 @@ enum RankBy {
 /// One view to evaluate: its image, its true camera.
 struct View {
     name: String,
-    image: rayemb::drr::Image,
+    image: rayemb::image::Image,
     camera: Camera,
 }
 

@@ -16,9 +16,10 @@ use std::path::PathBuf;
 use std::time::Instant;
 
 use clap::Parser;
-use rayemb::drr::{HuConversion, Image, Phantom, PngOptions, Renderer, Siddon, Volume, Window};
+use rayemb::drr::{HuConversion, Phantom, Renderer, Siddon, Volume};
 use rayemb::embed::Weights;
 use rayemb::geom::{CArmPose, Camera, Detector, Pose, mtre};
+use rayemb::image::{Image, PngOptions, Window};
 use rayemb::landmarks::sample_points;
 use rayemb::{Registration, RegistrationConfig};
 

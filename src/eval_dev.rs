@@ -24,8 +24,8 @@
 use std::path::{Path, PathBuf};
 
 use nalgebra::{Matrix3, Matrix4, Point2, Point3};
-use rayemb::drr::Image;
 use rayemb::geom::{Camera, Detector, RigidTransform};
+use rayemb::image::Image;
 use serde::Deserialize;
 
 use crate::{DevError, npy};

@@ -9,7 +9,7 @@ use rayemb::geom::{Camera, Detector, TemplateGrid, median};
 use rayemb::landmarks::{Templates, detect, sample_points};
 use rayemb::subspace::TtaConfig;
 
-fn median_error(weights: &Weights, phantom: &Phantom, camera: &Camera, image: &rayemb::drr::Image) -> f64 {
+fn median_error(weights: &Weights, phantom: &Phantom, camera: &Camera, image: &rayemb::image::Image) -> f64 {
     let mu = phantom.attenuation().unwrap();
     let grid = TemplateGrid::default().with_steps(6, 6);
     let templates = Templates::render(weights, &mu, &grid, camera.detector()).unwrap();

@@ -5,8 +5,9 @@
 //! `cargo test --release --test refine -- --ignored` (needs `scripts/fetch-example-ct`).
 
 use rayemb::drr::nalgebra::{Point3, Vector3, Vector6};
-use rayemb::drr::{HuConversion, Image, Phantom, Renderer, Siddon, Volume};
+use rayemb::drr::{HuConversion, Phantom, Renderer, Siddon, Volume};
 use rayemb::geom::{CArmPose, Camera, Detector, mtre};
+use rayemb::image::Image;
 use rayemb::refine::{
     Level, MarchVolume, RayMarcher, RefineConfig, RefineError, Refiner, Similarity, Sparse, perturb, pose_gradient,
 };

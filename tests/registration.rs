@@ -1,9 +1,10 @@
 //! The whole pipeline (`rayemb::Registration`): landmarks, PnP and refinement on the example CT's
 //! eval-dev fixture views, from nothing but the X-ray; and its errors on bad input.
 
-use rayemb::drr::{Image, LabelMap, Mask, Phantom, TOTALSEGMENTATOR_BONES, Volume};
+use rayemb::drr::{LabelMap, Mask, Phantom, TOTALSEGMENTATOR_BONES, Volume};
 use rayemb::embed::Weights;
 use rayemb::geom::{Detector, TemplateGrid, mtre};
+use rayemb::image::Image;
 use rayemb::{RayembError, Registration, RegistrationConfig};
 use rayemb_dev::eval_dev::EvalDev;
 

@@ -1,6 +1,7 @@
 use std::path::PathBuf;
 
 use rayemb_geom::GeomError;
+use rayemb_image::ImageError;
 use thiserror::Error;
 
 /// Everything that can be wrong with the volumes, images and files a user passes in.
@@ -101,9 +102,9 @@ pub enum DrrError {
         /// What is wrong with it.
         reason: String,
     },
-    /// An image could not be encoded.
-    #[error("image encoding failed: {0}")]
-    Image(#[from] image::ImageError),
+    /// An image error (size, pixels, PNG export).
+    #[error(transparent)]
+    Image(#[from] ImageError),
     /// A geometry error (detector, pose).
     #[error(transparent)]
     Geom(#[from] GeomError),

@@ -7,14 +7,15 @@
 //! - renderers behind one [`Renderer`] trait: exact incremental [`Siddon`] tracing and
 //!   [`Trilinear`] ray marching, over whole detectors, pixel subsets or explicit rays, in
 //!   parallel; per-label channels with [`Siddon::render_channels`];
-//! - [`Image`] (f32, row-major, row 0 at the top) with PNG export;
+//! - DRRs as `rayemb_image::Image` (f32, row-major, row 0 at the top);
 //! - a procedural [`Phantom`], the embedded default that needs no download.
 //!
 //! Frames and units follow `rayemb_geom`'s crate docs: CT voxel coordinates have voxel centres
 //! at integers; CT world is the affine's frame in mm; a DRR pixel is `∑ value × length (mm)`.
 //!
 //! ```
-//! use rayemb_drr::{Phantom, PngOptions, Renderer, Siddon};
+//! use rayemb_drr::{Phantom, Renderer, Siddon};
+//! use rayemb_image::PngOptions;
 //! use rayemb_geom::{CArmPose, Camera, Detector};
 //!
 //! let phantom = Phantom::builder().seed(0).dims([48, 48, 48]).build()?;
@@ -31,7 +32,6 @@
 mod attenuation;
 mod bricks;
 mod error;
-mod image;
 mod mask;
 mod nifti;
 mod phantom;
@@ -42,7 +42,6 @@ mod volume;
 
 pub use attenuation::{BONE_HU, HuConversion, MU_WATER};
 pub use error::DrrError;
-pub use image::{Image, PngOptions, Window};
 pub use mask::{BoneSource, Mask, TOTALSEGMENTATOR_BONES};
 pub use nifti::nifti_bytes;
 pub use phantom::{Phantom, PhantomBuilder, PhantomLabel};

@@ -7,10 +7,10 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::error::DrrError;
-use crate::image::Image;
 use crate::siddon::Siddon;
 use crate::trilinear::Trilinear;
 use crate::volume::Volume;
+use rayemb_image::Image;
 
 /// A DRR renderer: the line integral of a volume along rays from the X-ray source.
 ///
@@ -75,7 +75,7 @@ pub trait Renderer: Sync {
                 data[(r0 + i) * w + c0..][..cols].copy_from_slice(row);
             }
         }
-        Image::new(h, w, data)
+        Ok(Image::new(h, w, data)?)
     }
 
     /// Renders the pixels with flat indices `pixels` (`row * width + col`), in that order: for

@@ -7,9 +7,9 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::error::DrrError;
-use crate::image::Image;
 use crate::render::{RayExtent, RayFrame, Renderer};
 use crate::volume::{LabelMap, Volume};
+use rayemb_image::Image;
 
 /// Exact Siddon ray tracing: each pixel is `∑ voxel value × intersection length (mm)` over the
 /// voxels the ray crosses, voxel `(i, j, k)` covering `[i - 0.5, i + 0.5) x ...` in CT voxel
@@ -330,7 +330,7 @@ impl Siddon {
                 }
             }
         });
-        (0..nc).map(|k| Image::new(h, w, interleaved.iter().skip(k).step_by(nc).copied().collect())).collect()
+        (0..nc).map(|k| Ok(Image::new(h, w, interleaved.iter().skip(k).step_by(nc).copied().collect())?)).collect()
     }
 }
 

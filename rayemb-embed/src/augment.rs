@@ -4,8 +4,8 @@
 use nalgebra::{Point3, Vector3};
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
-use rayemb_drr::Image;
 use rayemb_geom::CArmPose;
+use rayemb_image::Image;
 use serde::{Deserialize, Serialize};
 
 use crate::error::EmbedError;

@@ -55,4 +55,7 @@ pub enum EmbedError {
     /// A geometry error.
     #[error(transparent)]
     Geom(#[from] rayemb_geom::GeomError),
+    /// An image error (size, pixels, PNG export).
+    #[error(transparent)]
+    ImageData(#[from] rayemb_image::ImageError),
 }

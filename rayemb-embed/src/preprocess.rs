@@ -1,8 +1,8 @@
 //! Preparing X-rays and DRRs for the encoder: resizing to its input size with the intrinsics kept
 //! consistent, an optional log transform for raw intensity images, and normalisation.
 
-use rayemb_drr::Image;
 use rayemb_geom::Detector;
+use rayemb_image::Image;
 use serde::{Deserialize, Serialize};
 
 use crate::ensemble::ShiftEnsemble;
@@ -33,7 +33,7 @@ pub enum Normalization {
 /// transform, min-max normalisation, whole images, the default [`ShiftEnsemble`].
 ///
 /// ```
-/// use rayemb_drr::Image;
+/// use rayemb_image::Image;
 /// use rayemb_embed::Preprocess;
 /// use rayemb_geom::Detector;
 /// let img = Image::new(4, 4, (0..16).map(|v| v as f32).collect())?;
@@ -133,8 +133,8 @@ impl Preprocess {
         self
     }
 
-    /// Resizes `image` (taken by `detector`) to `size x size` (area averaging when shrinking by
-    /// an integer factor, bilinear otherwise), applies the log transform and normalises; returns
+    /// Applies the log transform, resamples `image` (taken by `detector`) to `size x size` with
+    /// [`Image::resampled`] (area weights when shrinking, linear when enlarging) and normalises; returns
     /// the image and the detector rescaled to match, so poses and projections stay valid.
     ///
     /// See [`Preprocess`] for an example; a non-square image or NaN pixels are errors.
@@ -164,41 +164,11 @@ impl Preprocess {
                 *v = -(v.max(max * 1e-6) / max).ln();
             }
         }
-        let resized = resize(&data, image.height(), image.width(), size, size);
-        let normalized = normalize(resized, self.normalization);
+        let resized = Image::new(image.height(), image.width(), data)?.resampled(size, size)?;
+        let normalized = normalize(resized.into_data(), self.normalization);
         let out = Image::new(size, size, normalized)?;
         Ok((out, detector.rescaled(size, size)?))
     }
-}
-
-fn resize(data: &[f32], h: usize, w: usize, oh: usize, ow: usize) -> Vec<f32> {
-    if h.is_multiple_of(oh) && w.is_multiple_of(ow) {
-        let (fy, fx) = (h / oh, w / ow);
-        let mut out = vec![0f32; oh * ow];
-        for (i, o) in out.iter_mut().enumerate() {
-            let (r, c) = (i / ow, i % ow);
-            let mut s = 0f32;
-            for y in r * fy..(r + 1) * fy {
-                s += data[y * w + c * fx..y * w + (c + 1) * fx].iter().sum::<f32>();
-            }
-            *o = s / (fy * fx) as f32;
-        }
-        return out;
-    }
-    // Bilinear at the output pixel centres (pixel centres at c + 0.5 in both grids).
-    let mut out = vec![0f32; oh * ow];
-    for (i, o) in out.iter_mut().enumerate() {
-        let (r, c) = (i / ow, i % ow);
-        let y = ((r as f32 + 0.5) * h as f32 / oh as f32 - 0.5).clamp(0.0, (h - 1) as f32);
-        let x = ((c as f32 + 0.5) * w as f32 / ow as f32 - 0.5).clamp(0.0, (w - 1) as f32);
-        let (y0, x0) = (y as usize, x as usize);
-        let (y1, x1) = ((y0 + 1).min(h - 1), (x0 + 1).min(w - 1));
-        let (fy, fx) = (y - y0 as f32, x - x0 as f32);
-        let top = data[y0 * w + x0] * (1.0 - fx) + data[y0 * w + x1] * fx;
-        let bottom = data[y1 * w + x0] * (1.0 - fx) + data[y1 * w + x1] * fx;
-        *o = top * (1.0 - fy) + bottom * fy;
-    }
-    out
 }
 
 fn normalize(mut v: Vec<f32>, n: Normalization) -> Vec<f32> {

@@ -6,8 +6,9 @@ use std::sync::OnceLock;
 use nalgebra::Point3;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
-use rayemb_drr::{BONE_HU, HuConversion, Image, MU_WATER, Mask, Siddon, Volume};
+use rayemb_drr::{BONE_HU, HuConversion, MU_WATER, Mask, Siddon, Volume};
 use rayemb_geom::{Camera, Detector};
+use rayemb_image::Image;
 use serde::{Deserialize, Serialize};
 
 use crate::anatomy::{AnatomyAugmentation, AnatomySource, AnatomyTransform, body_mask, variant};

@@ -59,6 +59,9 @@ pub enum RefineError {
     /// A geometry error (detector, pose).
     #[error(transparent)]
     Geom(#[from] GeomError),
+    /// An image error (size, pixels, PNG export).
+    #[error(transparent)]
+    Image(#[from] rayemb_image::ImageError),
 }
 
 /// The index of the first non-finite value, as an error naming `what`.

@@ -16,8 +16,9 @@
 //! centre rather than about the source, which keeps rotation and translation nearly decoupled.
 
 use nalgebra::{Matrix3, Matrix4, Point3, Vector3, Vector6};
-use rayemb_drr::{Image, Volume};
+use rayemb_drr::Volume;
 use rayemb_geom::{Camera, Pose, RigidTransform};
+use rayemb_image::Image;
 use rayon::prelude::*;
 
 use crate::error::RefineError;

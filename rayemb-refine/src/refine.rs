@@ -4,8 +4,9 @@
 use nalgebra::{Point3, Vector6};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use rayemb_drr::{Image, Volume};
+use rayemb_drr::Volume;
 use rayemb_geom::{Camera, Detector, Pose, RigidTransform};
+use rayemb_image::Image;
 
 use crate::adam::{Adam, StepLr};
 use crate::error::{RefineError, check_finite};
@@ -455,7 +456,8 @@ impl Refiner {
     /// log-converted X-rays, brighter where more attenuating).
     ///
     /// ```
-    /// # use rayemb_drr::{Image, Phantom};
+    /// # use rayemb_drr::Phantom;
+    /// # use rayemb_image::Image;
     /// # use rayemb_geom::{CArmPose, Camera, Detector};
     /// # use rayemb_refine::{RefineError, Refiner};
     /// # let mu = Phantom::builder().dims([32, 32, 32]).build()?.attenuation()?;
@@ -560,33 +562,17 @@ fn left_jacobian(xi: &Vector6<f64>) -> nalgebra::Matrix6<f64> {
     j
 }
 
-/// `xray` averaged over `b x b` blocks (trailing rows and columns that do not fill a block are
-/// dropped) and the detector whose pixels are those blocks.
+/// `xray` averaged over `b x b` blocks ([`Image::binned`]: trailing rows and columns that do not
+/// fill a block are dropped) and the detector whose pixels are those blocks.
 fn bin(xray: &Image, det: &Detector, b: usize) -> Result<(Image, Detector), RefineError> {
     if b == 1 {
         return Ok((xray.clone(), *det));
     }
-    let (h, w) = (xray.height() / b, xray.width() / b);
-    if h == 0 || w == 0 {
-        return Err(RefineError::InvalidParameter {
-            what: "image binning",
-            reason: format!("{b} x {b} blocks do not fit a {} x {} X-ray", xray.height(), xray.width()),
-        });
-    }
-    let src = xray.data();
-    let mut out = vec![0f32; h * w];
-    let norm = 1.0 / (b * b) as f32;
-    for r in 0..h * b {
-        for c in 0..w * b {
-            out[(r / b) * w + c / b] += src[r * xray.width() + c] * norm;
-        }
-    }
-    let [dx, dy] = det.pixel_spacing();
-    let [cx, cy] = det.principal_point();
-    let coarse = Detector::new(h, w, det.sdd(), dx * b as f64, dy * b as f64)?
-        .with_x_flip(det.x_flip())
-        .with_principal_point(cx / b as f64, cy / b as f64)?;
-    Ok((Image::new(h, w, out)?, coarse))
+    let binned =
+        xray.binned(b).map_err(|e| RefineError::InvalidParameter { what: "image binning", reason: e.to_string() })?;
+    let (h, w) = (binned.height(), binned.width());
+    let coarse = det.cropped(0, 0, h * b, w * b)?.rescaled(h, w)?;
+    Ok((binned, coarse))
 }
 
 /// Buffers of one level, allocated once per level and reused every iteration.

@@ -17,6 +17,9 @@ pub enum RayembError {
     /// From `rayemb-geom`.
     #[error(transparent)]
     Geom(#[from] rayemb_geom::GeomError),
+    /// An image error (size, pixels, PNG export).
+    #[error(transparent)]
+    Image(#[from] rayemb_image::ImageError),
     /// From `rayemb-drr`.
     #[error(transparent)]
     Drr(#[from] rayemb_drr::DrrError),

@@ -9,10 +9,11 @@
 use nalgebra::{Point2, Point3};
 use rayon::prelude::*;
 
-use crate::drr::{Image, Mask, Renderer, Siddon, Volume};
+use crate::drr::{Mask, Renderer, Siddon, Volume};
 use crate::embed::{Encoder, Weights};
 use crate::error::RayembError;
 use crate::geom::{Camera, Detector, TemplateGrid};
+use crate::image::Image;
 use crate::subspace::{EmbeddingMap, TemplateBank, TtaConfig, run_tta};
 
 /// A point counts as seen by a template when its projection lies at least this far inside the

@@ -41,6 +41,7 @@ pub use error::RayembError;
 pub use rayemb_drr as drr;
 pub use rayemb_embed as embed;
 pub use rayemb_geom as geom;
+pub use rayemb_image as image;
 pub use rayemb_pnp as pnp;
 pub use rayemb_refine as refine;
 pub use rayemb_subspace as subspace;

@@ -10,10 +10,11 @@ use std::time::Instant;
 
 use nalgebra::Point3;
 
-use crate::drr::{HuConversion, Image, Mask, Volume};
+use crate::drr::{HuConversion, Mask, Volume};
 use crate::embed::Weights;
 use crate::error::RayembError;
 use crate::geom::{Camera, Detector, Pose, TemplateGrid};
+use crate::image::Image;
 use crate::landmarks::{Landmark, Templates, detect, sample_points};
 use crate::pnp::{Correspondences, Intrinsics, PnpConfig, PnpResult, PnpSolver};
 use crate::refine::{RefineConfig, Refinement, Refiner};
@@ -261,7 +262,8 @@ pub struct RegistrationResult {
 /// On a CT and its bone labels:
 ///
 /// ```no_run
-/// use rayemb::drr::{Image, LabelMap, Mask, TOTALSEGMENTATOR_BONES, Volume};
+/// use rayemb::drr::{LabelMap, Mask, TOTALSEGMENTATOR_BONES, Volume};
+/// use rayemb::image::Image;
 /// use rayemb::embed::Weights;
 /// use rayemb::geom::Detector;
 /// use rayemb::registration::{Registration, RegistrationConfig};
