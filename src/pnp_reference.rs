@@ -212,12 +212,32 @@ pub fn load_case(dir: &Path) -> Result<Case, DevError> {
     })
 }
 
-/// Loads every `caseNN` directory of a reference directory, sorted by name; an error if there is
-/// none.
+/// Loads every `caseNN` directory of a reference directory, sorted by name, or, where it has none,
+/// of each of its subdirectories (a set made by `scripts/make-pnp-set`: `seedS/caseNN`, named so);
+/// an error if there is none.
 pub fn load_cases(dir: &Path) -> Result<Vec<Case>, DevError> {
-    let dirs = crate::reference::case_dirs(dir)?;
+    let mut dirs = crate::reference::case_dirs(dir)?;
     if dirs.is_empty() {
-        return Err(format!("no caseNN/case.json under {}", dir.display()).into());
+        let mut subdirs: Vec<PathBuf> = std::fs::read_dir(dir)
+            .map_err(|e| format!("{}: {e}", dir.display()))?
+            .filter_map(|e| e.ok().map(|e| e.path()))
+            .filter(|p| p.is_dir())
+            .collect();
+        subdirs.sort();
+        for sub in subdirs {
+            dirs.extend(crate::reference::case_dirs(&sub)?);
+        }
     }
-    dirs.iter().map(|d| load_case(d)).collect()
+    if dirs.is_empty() {
+        return Err(format!("no caseNN/case.json under {} or its subdirectories", dir.display()).into());
+    }
+    dirs.iter()
+        .map(|d| {
+            let mut case = load_case(d)?;
+            if let Ok(rel) = d.strip_prefix(dir) {
+                case.name = rel.to_string_lossy().into_owned();
+            }
+            Ok(case)
+        })
+        .collect()
 }

@@ -96,3 +96,28 @@ fn robust_solver_is_deterministic() -> Result<(), Error> {
     }
     Ok(())
 }
+
+/// A set made by `scripts/make-pnp-set` nests its cases by seed (`seedS/caseNN`); they load, named
+/// by their path under the set.
+#[test]
+fn nested_sets_load_named_by_their_path() -> Result<(), Error> {
+    let set = tempfile::tempdir()?;
+    for seed in ["seed1", "seed2"] {
+        for case in ["case00", "case03"] {
+            let (from, to) = (fixtures_dir().join(case), set.path().join(seed).join(case));
+            std::fs::create_dir_all(&to)?;
+            for file in ["points3d.npy", "points2d.npy", "inlier_truth.npy", "case.json"] {
+                std::fs::copy(from.join(file), to.join(file))?;
+            }
+        }
+    }
+    let names: Vec<String> = load_cases(set.path())?.into_iter().map(|c| c.name).collect();
+    let sep = std::path::MAIN_SEPARATOR;
+    let expected: Vec<String> = ["seed1/case00", "seed1/case03", "seed2/case00", "seed2/case03"]
+        .iter()
+        .map(|n| n.replace('/', &sep.to_string()))
+        .collect();
+    assert_eq!(names, expected);
+    assert!(load_cases(&set.path().join("seed1").join("case00")).is_err(), "a case directory is not a set");
+    Ok(())
+}
