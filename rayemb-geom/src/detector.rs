@@ -86,24 +86,12 @@ impl Detector {
     /// # Ok::<(), rayemb_geom::GeomError>(())
     /// ```
     pub fn from_intrinsics(k: &Matrix3<f64>, height: usize, width: usize, sdd: f64) -> Result<Self, GeomError> {
-        for v in k.iter() {
-            finite("intrinsic matrix entry", *v)?;
-        }
-        let bad = |reason: &str| GeomError::BadIntrinsics { reason: reason.to_string() };
-        if k[(0, 1)].abs() > 1e-9 || k[(1, 0)].abs() > 1e-9 {
-            return Err(bad("non-zero skew"));
-        }
-        if k[(2, 0)] != 0.0 || k[(2, 1)] != 0.0 || k[(2, 2)] != 1.0 {
-            return Err(bad("last row must be [0, 0, 1]"));
-        }
-        if k[(0, 0)] == 0.0 || k[(1, 1)] <= 0.0 {
-            return Err(bad("fx must be non-zero and fy positive"));
-        }
+        let intrinsics = crate::Intrinsics::from_matrix(k)?;
         positive("source-to-detector distance", sdd)?;
-        let mut d = Self::new(height, width, sdd, sdd / k[(0, 0)].abs(), sdd / k[(1, 1)])?;
-        d.x_flip = k[(0, 0)] < 0.0;
-        d.cx = k[(0, 2)];
-        d.cy = k[(1, 2)];
+        let mut d = Self::new(height, width, sdd, sdd / intrinsics.fx.abs(), sdd / intrinsics.fy)?;
+        d.x_flip = intrinsics.fx < 0.0;
+        d.cx = intrinsics.cx;
+        d.cy = intrinsics.cy;
         Ok(d)
     }
 

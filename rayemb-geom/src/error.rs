@@ -57,18 +57,6 @@ pub enum GeomError {
         /// What is wrong with it.
         reason: String,
     },
-    /// Two inputs that must have the same length do not.
-    #[error("{left_name} has {left_len} elements but {right_name} has {right_len}")]
-    MismatchedLengths {
-        /// Name of the first input.
-        left_name: &'static str,
-        /// Its length.
-        left_len: usize,
-        /// Name of the second input.
-        right_name: &'static str,
-        /// Its length.
-        right_len: usize,
-    },
     /// An input that must not be empty was.
     #[error("{what} is empty")]
     Empty {

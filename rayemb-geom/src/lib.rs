@@ -47,6 +47,7 @@
 mod carm;
 mod detector;
 mod error;
+mod intrinsics;
 mod metrics;
 mod projection;
 mod rigid;
@@ -55,6 +56,7 @@ mod template_grid;
 pub use carm::CArmPose;
 pub use detector::Detector;
 pub use error::GeomError;
+pub use intrinsics::Intrinsics;
 pub use metrics::{ErrorSummary, gfr, mean, median, mpd, mtre, percentile};
 pub use projection::{Camera, Ray};
 pub use rigid::{Axis, EulerConvention, Pose, RigidTransform};

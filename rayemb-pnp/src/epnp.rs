@@ -23,11 +23,11 @@ use rayemb_geom::Pose;
 
 use crate::correspondence::Correspondences;
 use crate::error::PnpError;
-use crate::intrinsics::Intrinsics;
 use crate::p3p::p3p_distances;
 #[cfg(test)]
 use crate::problem::pose_gap;
 use crate::problem::{Mode, Problem};
+use rayemb_geom::Intrinsics;
 
 /// Control-point pairs whose distances fix the betas: six for four points, three for three.
 const PAIRS4: [(usize, usize); 6] = [(0, 1), (0, 2), (0, 3), (1, 2), (1, 3), (2, 3)];

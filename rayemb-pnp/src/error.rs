@@ -57,12 +57,10 @@ pub enum PnpError {
         /// Standard deviation across it (mm).
         across_mm: f64,
     },
-    /// An intrinsic matrix that is not of the pinhole form `[fx 0 cx; 0 fy cy; 0 0 1]`.
-    #[error("unsupported intrinsic matrix: {reason}")]
-    BadIntrinsics {
-        /// What is wrong with it.
-        reason: String,
-    },
+    /// A geometry error: intrinsics that are not of the pinhole form (validated by
+    /// `rayemb_geom::Intrinsics`), a bad pose.
+    #[error(transparent)]
+    Geom(#[from] rayemb_geom::GeomError),
     /// A configuration value outside its valid range.
     #[error("invalid configuration: {what} = {value} ({reason})")]
     InvalidConfig {

@@ -72,7 +72,6 @@ mod config;
 mod correspondence;
 mod epnp;
 mod error;
-mod intrinsics;
 mod lm;
 mod magsac;
 mod p3p;
@@ -84,9 +83,10 @@ pub use config::{FinalFit, PnpConfig, Sampling};
 pub use correspondence::{Correspondence, Correspondences};
 pub use epnp::{epnp, epnp_weighted};
 pub use error::PnpError;
-pub use intrinsics::Intrinsics;
 pub use lm::{LmOutcome, refine_pose};
 pub use magsac::{MagsacLoss, SIGMA_QUANTILE};
+/// Re-exported from `rayemb-geom`, which validates intrinsics for every crate.
+pub use rayemb_geom::Intrinsics;
 pub use solver::{PnpResult, PnpSolver, solve_pnp};
 
 /// The pose type: object (CT world) frame to camera.

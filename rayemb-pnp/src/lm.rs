@@ -11,8 +11,8 @@ use serde::{Deserialize, Serialize};
 
 use crate::correspondence::Correspondences;
 use crate::error::PnpError;
-use crate::intrinsics::Intrinsics;
 use crate::problem::Problem;
+use rayemb_geom::Intrinsics;
 
 /// Cost (px^2) of a point that lands behind the camera, so that steps never push inliers there.
 const BEHIND_PENALTY: f64 = 1e8;

@@ -5,7 +5,7 @@ use nalgebra::{Matrix3, SymmetricEigen, Vector3};
 
 use crate::correspondence::Correspondences;
 use crate::error::PnpError;
-use crate::intrinsics::Intrinsics;
+use rayemb_geom::Intrinsics;
 
 /// Below this ratio of the smallest to the largest standard deviation of the 3D points, EPnP uses
 /// three control points in their plane. Above it the fourth control point is observable: a

@@ -13,11 +13,11 @@ use crate::config::{FinalFit, PnpConfig, Sampling};
 use crate::correspondence::Correspondences;
 use crate::epnp::{EpnpFailure, solve_kernel};
 use crate::error::PnpError;
-use crate::intrinsics::Intrinsics;
 use crate::lm::refine_kernel;
 use crate::magsac::MagsacLoss;
 use crate::problem::{Mode, Problem, pose_gap};
 use crate::sampler::{Prosac, Sampler, required_iterations};
+use rayemb_geom::Intrinsics;
 
 /// Levenberg-Marquardt steps inside one σ-consensus++ iteration: the weights change at every
 /// iteration, so a few steps suffice.

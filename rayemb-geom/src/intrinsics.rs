@@ -1,23 +1,26 @@
-//! Pinhole intrinsics as the solver uses them.
+//! Pinhole intrinsics, validated here and only here.
 
 use nalgebra::{Matrix3, Point2, Point3};
-use rayemb_geom::Detector;
 use serde::{Deserialize, Serialize};
 
-use crate::error::PnpError;
+use crate::detector::Detector;
+use crate::error::GeomError;
 
 /// Pinhole intrinsics: a camera point `(x, y, z)` with `z > 0` lands on pixel
 /// `(u, v) = (fx x / z + cx, fy y / z + cy)` (rayemb's camera and pixel frames; a negative `fx` is
-/// an x-flipped detector).
+/// an x-flipped detector; rows grow downwards, so `fy > 0`).
+///
+/// One rule decides which matrices are intrinsics, for every crate: finite entries, no skew
+/// (`|K01| <= 1e-9 |fx|`, `K10 = 0`), last row `[0, 0, 1]`, `fx != 0` and `fy > 0`.
 ///
 /// ```
-/// use rayemb_pnp::Intrinsics;
-/// use rayemb_pnp::nalgebra::{Matrix3, Point3};
+/// use rayemb_geom::Intrinsics;
+/// use rayemb_geom::nalgebra::{Matrix3, Point3};
 /// let k = Matrix3::new(761.6, 0.0, 112.0, 0.0, 761.6, 112.0, 0.0, 0.0, 1.0);
 /// let intr = Intrinsics::from_matrix(&k)?;
 /// let uv = intr.project(&Point3::new(0.0, 0.0, 850.0)).unwrap();
 /// assert_eq!((uv.x, uv.y), (112.0, 112.0));
-/// # Ok::<(), rayemb_pnp::PnpError>(())
+/// # Ok::<(), rayemb_geom::GeomError>(())
 /// ```
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct Intrinsics {
@@ -32,21 +35,21 @@ pub struct Intrinsics {
 }
 
 impl Intrinsics {
-    /// From the four numbers; focal lengths must be finite and non-zero, the principal point
-    /// finite.
+    /// From the four numbers: all finite, `fx != 0` (negative: x-flipped), `fy > 0`.
     ///
     /// ```
-    /// use rayemb_pnp::Intrinsics;
-    /// assert!(Intrinsics::new(800.0, 800.0, 64.0, 64.0).is_ok());
+    /// use rayemb_geom::Intrinsics;
+    /// assert!(Intrinsics::new(-800.0, 800.0, 64.0, 64.0).is_ok());
     /// assert!(Intrinsics::new(0.0, 800.0, 64.0, 64.0).is_err());
+    /// assert!(Intrinsics::new(800.0, -800.0, 64.0, 64.0).is_err());
     /// ```
-    pub fn new(fx: f64, fy: f64, cx: f64, cy: f64) -> Result<Self, PnpError> {
-        let bad = |reason: &str| PnpError::BadIntrinsics { reason: reason.to_string() };
+    pub fn new(fx: f64, fy: f64, cx: f64, cy: f64) -> Result<Self, GeomError> {
+        let bad = |reason: &str| GeomError::BadIntrinsics { reason: reason.to_string() };
         if ![fx, fy, cx, cy].iter().all(|v| v.is_finite()) {
             return Err(bad("entries must be finite"));
         }
-        if fx == 0.0 || fy == 0.0 {
-            return Err(bad("focal lengths must be non-zero"));
+        if fx == 0.0 || !(fy > 0.0) {
+            return Err(bad("fx must be non-zero and fy positive"));
         }
         Ok(Self { fx, fy, cx, cy })
     }
@@ -54,13 +57,13 @@ impl Intrinsics {
     /// From `K = [fx 0 cx; 0 fy cy; 0 0 1]` (zero skew).
     ///
     /// ```
-    /// use rayemb_pnp::Intrinsics;
-    /// use rayemb_pnp::nalgebra::Matrix3;
+    /// use rayemb_geom::Intrinsics;
+    /// use rayemb_geom::nalgebra::Matrix3;
     /// let skewed = Matrix3::new(800.0, 1.0, 64.0, 0.0, 800.0, 64.0, 0.0, 0.0, 1.0);
     /// assert!(Intrinsics::from_matrix(&skewed).is_err());
     /// ```
-    pub fn from_matrix(k: &Matrix3<f64>) -> Result<Self, PnpError> {
-        let bad = |reason: &str| PnpError::BadIntrinsics { reason: reason.to_string() };
+    pub fn from_matrix(k: &Matrix3<f64>) -> Result<Self, GeomError> {
+        let bad = |reason: &str| GeomError::BadIntrinsics { reason: reason.to_string() };
         if k.iter().any(|v| !v.is_finite()) {
             return Err(bad("entries must be finite"));
         }
@@ -76,7 +79,7 @@ impl Intrinsics {
     /// The intrinsics of a [`Detector`] (its x-flip becomes a negative `fx`).
     ///
     /// ```
-    /// use rayemb_pnp::Intrinsics;
+    /// use rayemb_geom::Intrinsics;
     /// use rayemb_geom::Detector;
     /// let d = Detector::square(224, 300.0, 1020.0)?;
     /// let intr = Intrinsics::from_detector(&d);
@@ -92,10 +95,10 @@ impl Intrinsics {
     /// The matrix `K`.
     ///
     /// ```
-    /// use rayemb_pnp::Intrinsics;
+    /// use rayemb_geom::Intrinsics;
     /// let k = Intrinsics::new(800.0, 700.0, 64.0, 32.0)?.matrix();
     /// assert_eq!((k[(0, 0)], k[(1, 1)], k[(0, 2)], k[(1, 2)]), (800.0, 700.0, 64.0, 32.0));
-    /// # Ok::<(), rayemb_pnp::PnpError>(())
+    /// # Ok::<(), rayemb_geom::GeomError>(())
     /// ```
     pub fn matrix(&self) -> Matrix3<f64> {
         Matrix3::new(self.fx, 0.0, self.cx, 0.0, self.fy, self.cy, 0.0, 0.0, 1.0)
@@ -104,11 +107,11 @@ impl Intrinsics {
     /// Projects a camera-frame point; `None` on or behind the source plane (`z <= 0`).
     ///
     /// ```
-    /// use rayemb_pnp::Intrinsics;
-    /// use rayemb_pnp::nalgebra::Point3;
+    /// use rayemb_geom::Intrinsics;
+    /// use rayemb_geom::nalgebra::Point3;
     /// let intr = Intrinsics::new(1000.0, 1000.0, 0.0, 0.0)?;
     /// assert!(intr.project(&Point3::new(0.0, 0.0, -1.0)).is_none());
-    /// # Ok::<(), rayemb_pnp::PnpError>(())
+    /// # Ok::<(), rayemb_geom::GeomError>(())
     /// ```
     #[inline]
     pub fn project(&self, p: &Point3<f64>) -> Option<Point2<f64>> {
@@ -126,9 +129,9 @@ impl From<&Detector> for Intrinsics {
 }
 
 impl TryFrom<&Matrix3<f64>> for Intrinsics {
-    type Error = PnpError;
+    type Error = GeomError;
 
-    fn try_from(k: &Matrix3<f64>) -> Result<Self, PnpError> {
+    fn try_from(k: &Matrix3<f64>) -> Result<Self, GeomError> {
         Self::from_matrix(k)
     }
 }
