@@ -45,7 +45,7 @@ pub use error::DrrError;
 pub use mask::{BoneSource, Mask, TOTALSEGMENTATOR_BONES};
 pub use nifti::nifti_bytes;
 pub use phantom::{Phantom, PhantomBuilder, PhantomLabel};
-pub use render::{DrrRenderer, RayExtent, Renderer};
+pub use render::{RayExtent, Renderer};
 pub use siddon::Siddon;
 pub use trilinear::Trilinear;
 pub use volume::{LabelMap, Volume};

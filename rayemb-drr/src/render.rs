@@ -7,8 +7,6 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::error::DrrError;
-use crate::siddon::Siddon;
-use crate::trilinear::Trilinear;
 use crate::volume::Volume;
 use rayemb_image::Image;
 
@@ -166,38 +164,6 @@ impl RayExtent {
         match self {
             RayExtent::BeyondDetector => f64::INFINITY,
             RayExtent::SourceToDetector => 1.0,
-        }
-    }
-}
-
-/// Either renderer, chosen at run time (for configs).
-///
-/// ```
-/// use rayemb_drr::{DrrRenderer, Trilinear};
-/// let r = DrrRenderer::Trilinear(Trilinear::default().with_step_mm(0.5)?);
-/// assert_ne!(r, DrrRenderer::default()); // the default is Siddon
-/// # Ok::<(), rayemb_drr::DrrError>(())
-/// ```
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-pub enum DrrRenderer {
-    /// Exact Siddon ray tracing.
-    Siddon(Siddon),
-    /// Trilinear ray marching.
-    Trilinear(Trilinear),
-}
-
-impl Default for DrrRenderer {
-    fn default() -> Self {
-        DrrRenderer::Siddon(Siddon::default())
-    }
-}
-
-impl Renderer for DrrRenderer {
-    #[inline]
-    fn integrate(&self, volume: &Volume<f32>, source: &[f64; 3], target: &[f64; 3], length_mm: f64) -> f32 {
-        match self {
-            DrrRenderer::Siddon(r) => r.integrate(volume, source, target, length_mm),
-            DrrRenderer::Trilinear(r) => r.integrate(volume, source, target, length_mm),
         }
     }
 }

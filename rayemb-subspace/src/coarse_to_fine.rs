@@ -19,8 +19,10 @@ use serde::{Deserialize, Serialize};
 
 use crate::embedding::EmbeddingMap;
 use crate::error::{SubspaceError, check_dim, check_len, config};
+use crate::kernel::score_run;
 use crate::peak::{Peak, peak_at};
-use crate::similarity::{SearchConfig, SearchScratch, cell_maxima, n_cells, score_run};
+use crate::search_config::{MAX_CELL_PIXELS, SearchConfig, n_cells};
+use crate::similarity::{SearchScratch, cell_maxima};
 use crate::subspace::SubspaceSet;
 
 /// The most candidates per point.
@@ -273,7 +275,7 @@ fn refine(
     }
     let mut chosen = [(0usize, 0usize); MAX_CANDIDATES];
     let mut count = 0;
-    let mut buf = [0.0f32; crate::similarity::MAX_CELL_PIXELS];
+    let mut buf = [0.0f32; MAX_CELL_PIXELS];
     let wc = coarse.width();
     for &(v, c) in &top[..want] {
         if count == config.candidates || v == f32::NEG_INFINITY {

@@ -59,8 +59,10 @@
 pub mod coarse_to_fine;
 mod embedding;
 mod error;
+mod kernel;
 pub mod naive;
 mod peak;
+mod search_config;
 mod selection;
 pub mod similarity;
 mod subspace;
@@ -72,8 +74,9 @@ pub use coarse_to_fine::{CoarseToFineConfig, coarse_to_fine, coarse_to_fine_into
 pub use embedding::EmbeddingMap;
 pub use error::SubspaceError;
 pub use peak::{Peak, subpixel_offset};
+pub use search_config::SearchConfig;
 pub use selection::{top_k, top_k_by};
-pub use similarity::{SearchConfig, SearchScratch, heatmap, search, search_into};
+pub use similarity::{SearchScratch, heatmap, search, search_into};
 pub use subspace::{Subspace, SubspaceSet, rank_tolerance};
 pub use synthetic::{SyntheticConfig, SyntheticWorkload};
 pub use template::{TemplateBank, TemplateSubsets};

@@ -4,7 +4,8 @@
 use serde::{Deserialize, Serialize};
 
 use crate::embedding::EmbeddingMap;
-use crate::similarity::{MAX_CELL_PIXELS, SearchConfig, n_cells, score_run};
+use crate::kernel::score_run;
+use crate::search_config::{MAX_CELL_PIXELS, SearchConfig, n_cells};
 use crate::subspace::SubspaceSet;
 
 /// The similarity peak of one subspace over a query embedding map.

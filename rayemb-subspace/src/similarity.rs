@@ -18,126 +18,13 @@ use faer::linalg::matmul::matmul;
 use faer::traits::pulp::{Arch, Simd, WithSimd};
 use faer::{Accum, MatMut, MatRef, Par};
 use rayon::prelude::*;
-use serde::{Deserialize, Serialize};
 
 use crate::embedding::EmbeddingMap;
-use crate::error::{SubspaceError, check_dim, config};
+use crate::error::{SubspaceError, check_dim};
+use crate::kernel::score_run;
 use crate::peak::{Peak, extract_peak};
+use crate::search_config::{SearchConfig, n_cells};
 use crate::subspace::{Subspace, SubspaceSet};
-
-/// The largest `cell_pixels`: per-point rescoring buffers live on the stack.
-pub(crate) const MAX_CELL_PIXELS: usize = 1024;
-
-/// Tiling and peak settings of the exhaustive search.
-///
-/// The defaults were measured on the paper-sized workload (3000 points, `D = 32`, `R = 4`,
-/// 224 x 224 pixels) on a 2-core Xeon with AVX-512: a `512 x 192` block of `G` (384 KiB) sits
-/// in L2 next to the `512 x 32` tile of `E^T` it came from.
-///
-/// ```
-/// use rayemb_subspace::SearchConfig;
-/// let config = SearchConfig::default().with_exclusion_radius(3.0).with_parallel(false);
-/// assert_eq!(config.tile_pixels, 512);
-/// assert_eq!(config.exclusion_radius, 3.0);
-/// ```
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct SearchConfig {
-    /// Pixels per tile (a multiple of `cell_pixels`).
-    pub tile_pixels: usize,
-    /// Points per tile (the tile of `G` has `tile_points * R` columns).
-    pub tile_points: usize,
-    /// Flat pixels per cell of the fused maximum (a multiple of 8, at most 1024).
-    pub cell_pixels: usize,
-    /// Radius in pixels around the peak excluded from the second peak (distance between pixel
-    /// centres; pixels at distance `> exclusion_radius` compete).
-    pub exclusion_radius: f64,
-    /// Whether to run pixel tiles in parallel on rayon's current pool.
-    pub parallel: bool,
-}
-
-impl Default for SearchConfig {
-    fn default() -> Self {
-        Self { tile_pixels: 512, tile_points: 48, cell_pixels: 64, exclusion_radius: 5.0, parallel: true }
-    }
-}
-
-impl SearchConfig {
-    /// Sets [`SearchConfig::tile_pixels`].
-    ///
-    /// ```
-    /// assert_eq!(rayemb_subspace::SearchConfig::default().with_tile_pixels(1024).tile_pixels, 1024);
-    /// ```
-    pub fn with_tile_pixels(mut self, tile_pixels: usize) -> Self {
-        self.tile_pixels = tile_pixels;
-        self
-    }
-
-    /// Sets [`SearchConfig::tile_points`].
-    ///
-    /// ```
-    /// assert_eq!(rayemb_subspace::SearchConfig::default().with_tile_points(16).tile_points, 16);
-    /// ```
-    pub fn with_tile_points(mut self, tile_points: usize) -> Self {
-        self.tile_points = tile_points;
-        self
-    }
-
-    /// Sets [`SearchConfig::cell_pixels`].
-    ///
-    /// ```
-    /// assert_eq!(rayemb_subspace::SearchConfig::default().with_cell_pixels(32).cell_pixels, 32);
-    /// ```
-    pub fn with_cell_pixels(mut self, cell_pixels: usize) -> Self {
-        self.cell_pixels = cell_pixels;
-        self
-    }
-
-    /// Sets [`SearchConfig::exclusion_radius`].
-    ///
-    /// ```
-    /// assert_eq!(rayemb_subspace::SearchConfig::default().with_exclusion_radius(2.5).exclusion_radius, 2.5);
-    /// ```
-    pub fn with_exclusion_radius(mut self, exclusion_radius: f64) -> Self {
-        self.exclusion_radius = exclusion_radius;
-        self
-    }
-
-    /// Sets [`SearchConfig::parallel`].
-    ///
-    /// ```
-    /// assert!(!rayemb_subspace::SearchConfig::default().with_parallel(false).parallel);
-    /// ```
-    pub fn with_parallel(mut self, parallel: bool) -> Self {
-        self.parallel = parallel;
-        self
-    }
-
-    /// Checks the settings.
-    ///
-    /// ```
-    /// use rayemb_subspace::SearchConfig;
-    /// assert!(SearchConfig::default().validate().is_ok());
-    /// assert!(SearchConfig::default().with_cell_pixels(60).validate().is_err());
-    /// assert!(SearchConfig::default().with_tile_pixels(96).validate().is_err());
-    /// ```
-    pub fn validate(&self) -> Result<(), SubspaceError> {
-        let c = self.cell_pixels;
-        config(c >= 8 && c.checked_rem(8) == Some(0) && c <= MAX_CELL_PIXELS, "cell_pixels", || {
-            format!("must be a multiple of 8 in [8, {MAX_CELL_PIXELS}], got {c}")
-        })?;
-        let t = self.tile_pixels;
-        config(t >= c && t.checked_rem(c) == Some(0), "tile_pixels", || {
-            format!("must be a positive multiple of cell_pixels {c}, got {t}")
-        })?;
-        config(self.tile_points >= 1, "tile_points", || "must be >= 1".to_string())?;
-        let r = self.exclusion_radius;
-        config(r.is_finite() && r >= 0.0, "exclusion_radius", || format!("must be finite and >= 0, got {r}"))
-    }
-
-    fn workers(&self) -> usize {
-        if self.parallel { rayon::current_num_threads().max(1) } else { 1 }
-    }
-}
 
 /// Scratch of the exhaustive search: one `tile_pixels x tile_points R` block of `G` per worker
 /// and the `cells x N` cell maxima. Reuse one across searches so the kernel allocates nothing.
@@ -228,11 +115,6 @@ fn tile_stride(map: &EmbeddingMap, set: &SubspaceSet, config: &SearchConfig) -> 
     let rows = config.tile_pixels.min(map.pixels());
     let pts = config.tile_points.min(set.len().max(1));
     rows * pts * set.cols_per_point() + ALIGN_PAD
-}
-
-/// Cells of the whole image, padded to whole pixel tiles.
-pub(crate) fn n_cells(pixels: usize, config: &SearchConfig) -> usize {
-    pixels.div_ceil(config.tile_pixels) * (config.tile_pixels / config.cell_pixels)
 }
 
 /// Exhaustive search for every subspace of `set` over every pixel of `map`: the argmax, its
@@ -485,100 +367,6 @@ fn reduce_tile_dyn(t: ReduceTile<'_>) {
             }
             out[q * n + i0 + a] = best;
         }
-    }
-}
-
-/// Exact `sim^2` of one subspace (`basis`: `D x cols` column-major) at the flat pixels
-/// `start..start + out.len()` of `map`, vectorised along pixels (the rescoring behind the peak
-/// refinements; the exhaustive pass uses the GEMM instead).
-pub(crate) fn score_run(map: &EmbeddingMap, basis: &[f32], cols: usize, start: usize, out: &mut [f32]) {
-    Arch::new().dispatch(ScoreRun { map, basis, cols, start, out });
-}
-
-struct ScoreRun<'a> {
-    map: &'a EmbeddingMap,
-    basis: &'a [f32],
-    cols: usize,
-    start: usize,
-    out: &'a mut [f32],
-}
-
-/// Basis columns accumulated per sweep over the channels by [`score_run`].
-const RUN_COLS: usize = 4;
-
-impl WithSimd for ScoreRun<'_> {
-    type Output = ();
-
-    #[inline(always)]
-    fn with_simd<S: Simd>(self, simd: S) {
-        let ScoreRun { map, basis, cols, start, out } = self;
-        let d = map.dim();
-        out.fill(0.0);
-        let mut k0 = 0;
-        while k0 < cols {
-            let chunk = &basis[k0 * d..];
-            match cols - k0 {
-                1 => add_squares::<S, 1>(simd, map, chunk, start, out),
-                2 => add_squares::<S, 2>(simd, map, chunk, start, out),
-                3 => add_squares::<S, 3>(simd, map, chunk, start, out),
-                _ => add_squares::<S, RUN_COLS>(simd, map, chunk, start, out),
-            }
-            k0 += RUN_COLS;
-        }
-        let inv = &map.inv_norm_sq()[start..start + out.len()];
-        for (o, &w) in out.iter_mut().zip(inv) {
-            *o *= w;
-        }
-    }
-}
-
-/// `out[x] += sum_{k < R} (u_k . e(start + x))^2` for the first `R` columns of `basis`, two
-/// vectors of pixels at a time so that each broadcast basis entry feeds two FMAs.
-#[inline(always)]
-fn add_squares<S: Simd, const R: usize>(simd: S, map: &EmbeddingMap, basis: &[f32], start: usize, out: &mut [f32]) {
-    let (p, d) = (map.pixels(), map.dim());
-    let lanes = S::F32_LANES;
-    let cols: [&[f32]; R] = std::array::from_fn(|k| &basis[k * d..(k + 1) * d]);
-    let planes = map.planar();
-    let len = out.len();
-    let zero = simd.splat_f32s(0.0);
-    let mut x = 0;
-    while x + 2 * lanes <= len {
-        let (mut a0, mut a1) = ([zero; R], [zero; R]);
-        for (c, plane) in planes.chunks_exact(p).enumerate() {
-            let (ev, _) = S::as_simd_f32s(&plane[start + x..start + x + 2 * lanes]);
-            let (e0, e1) = (ev[0], ev[1]);
-            for k in 0..R {
-                let u = simd.splat_f32s(cols[k][c]);
-                a0[k] = simd.mul_add_e_f32s(u, e0, a0[k]);
-                a1[k] = simd.mul_add_e_f32s(u, e1, a1[k]);
-            }
-        }
-        let (ov, _) = S::as_mut_simd_f32s(&mut out[x..x + 2 * lanes]);
-        let (mut s0, mut s1) = (ov[0], ov[1]);
-        for k in 0..R {
-            s0 = simd.mul_add_e_f32s(a0[k], a0[k], s0);
-            s1 = simd.mul_add_e_f32s(a1[k], a1[k], s1);
-        }
-        ov[0] = s0;
-        ov[1] = s1;
-        x += 2 * lanes;
-    }
-    while x < len {
-        let n = lanes.min(len - x);
-        let mut a = [zero; R];
-        for (c, plane) in planes.chunks_exact(p).enumerate() {
-            let e = simd.partial_load_f32s(&plane[start + x..start + x + n]);
-            for k in 0..R {
-                a[k] = simd.mul_add_e_f32s(simd.splat_f32s(cols[k][c]), e, a[k]);
-            }
-        }
-        let mut s = simd.partial_load_f32s(&out[x..x + n]);
-        for ak in a {
-            s = simd.mul_add_e_f32s(ak, ak, s);
-        }
-        simd.partial_store_f32s(&mut out[x..x + n], s);
-        x += n;
     }
 }
 

@@ -25,8 +25,9 @@ use crate::embedding::EmbeddingMap;
 use crate::error::{SubspaceError, check_len, config};
 use crate::peak::Peak;
 use crate::peak::{best_pixel, complete_peak};
+use crate::search_config::SearchConfig;
 use crate::selection::top_k_by;
-use crate::similarity::{SearchConfig, SearchScratch, cell_maxima, search};
+use crate::similarity::{SearchScratch, cell_maxima, search};
 use crate::subspace::SubspaceSet;
 use crate::template::{TemplateBank, TemplateSubsets};
 
