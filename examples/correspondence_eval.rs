@@ -49,8 +49,8 @@ struct Args {
     /// Side of the simulated views (px, 300 mm detector at 1020 mm).
     #[arg(long, default_value_t = 256)]
     size: usize,
-    /// Block-average the CT by these factors before rendering templates (default: as the
-    /// weights' training record says, else 4,4,2).
+    /// Block-average the CT by these factors before rendering templates (default: as
+    /// `Registration::new` chooses, `RegistrationConfig::template_downsample_for`).
     #[arg(long, value_delimiter = ',')]
     downsample: Option<Vec<usize>>,
     /// Points sampled in the bone mask per view.
@@ -99,9 +99,14 @@ fn ct_scene(
 ) -> Result<(Volume<f32>, Mask), rayemb_dev::DevError> {
     let hu = Volume::from_nifti(ct)?;
     let bone = rayemb_dev::bone_source(mask, args.bone_hu)?.mask_for(&hu)?;
-    let recorded = weights.template_downsample_for(hu.spacing()).map(Vec::from);
-    let f = args.downsample.clone().or(recorded).unwrap_or_else(|| vec![4, 4, 2]);
-    let f: [usize; 3] = f.as_slice().try_into().map_err(|_| "--downsample takes three factors")?;
+    let explicit: Option<[usize; 3]> = match &args.downsample {
+        Some(f) => Some(f.as_slice().try_into().map_err(|_| "--downsample takes three factors")?),
+        None => None,
+    };
+    // The same choice as `Registration::new`.
+    let f = rayemb::RegistrationConfig::default()
+        .with_template_downsample(explicit)
+        .template_downsample_for(weights, hu.spacing());
     let coarse = if f == [1, 1, 1] { hu } else { hu.downsample(f)? };
     Ok((HuConversion::physical().apply(&coarse)?, bone))
 }

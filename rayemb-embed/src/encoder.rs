@@ -175,6 +175,9 @@ impl Encoder {
     /// # Ok::<(), Box<dyn std::error::Error>>(())
     /// ```
     pub fn new(config: EncoderConfig, seed: u64, device: &Device) -> std::result::Result<Self, EmbedError> {
+        if !device.is_cpu() {
+            return Err(EmbedError::UnsupportedDevice { device: format!("{:?}", device.location()) });
+        }
         config.validate()?;
         let mut p = Params::new(seed, device);
         let [w0, w1, w2, w3] = config.widths;

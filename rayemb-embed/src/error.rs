@@ -12,6 +12,15 @@ use thiserror::Error;
 #[derive(Debug, Error)]
 #[non_exhaustive]
 pub enum EmbedError {
+    /// A candle device other than the CPU: the encoder's convolution, group norm and InfoNCE are
+    /// custom ops with CPU kernels only.
+    #[error(
+        "the encoder runs on the CPU only (its convolution, group norm and InfoNCE kernels are CPU custom ops), got {device}; use candle_core::Device::Cpu"
+    )]
+    UnsupportedDevice {
+        /// The device asked for.
+        device: String,
+    },
     /// Inconsistent hyper-parameters.
     #[error("invalid encoder configuration: {reason}")]
     Config {

@@ -62,6 +62,8 @@ mod weights;
 
 pub use anatomy::{AnatomyAugmentation, AnatomyTransform};
 pub use augment::{Augmentation, Range};
+/// The candle device type [`Encoder::new`] and [`Weights::load`] take (only `Device::Cpu` runs).
+pub use candle_core::Device;
 pub use encoder::{Encoder, EncoderConfig};
 pub use ensemble::ShiftEnsemble;
 pub use error::EmbedError;

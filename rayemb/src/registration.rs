@@ -92,6 +92,24 @@ impl RegistrationConfig {
         self
     }
 
+    /// The block-averaging factors the templates of a CT with voxel `spacing` (mm) are rendered
+    /// at: [`template_downsample`](Self::template_downsample) when set, else what `weights`
+    /// record ([`Weights::template_downsample_for`]), else none (`[1, 1, 1]`).
+    ///
+    /// ```
+    /// # use rayemb::embed::{Device, Encoder, EncoderConfig, Preprocess, Weights};
+    /// # let enc = Encoder::new(EncoderConfig::default().with_input_size(16).with_widths([4, 4, 4, 4], 4), 1, &Device::Cpu)?;
+    /// let weights = Weights { encoder: enc, preprocess: Preprocess::default(), training: serde_json::Value::Null };
+    /// let config = rayemb::RegistrationConfig::default();
+    /// assert_eq!(config.template_downsample_for(&weights, [1.0, 1.0, 1.0]), [1, 1, 1]);
+    /// let config = config.with_template_downsample(Some([2, 2, 1]));
+    /// assert_eq!(config.template_downsample_for(&weights, [1.0, 1.0, 1.0]), [2, 2, 1]);
+    /// # Ok::<(), Box<dyn std::error::Error>>(())
+    /// ```
+    pub fn template_downsample_for(&self, weights: &Weights, spacing: [f64; 3]) -> [usize; 3] {
+        self.template_downsample.or_else(|| weights.template_downsample_for(spacing)).unwrap_or([1, 1, 1])
+    }
+
     /// Sets [`template_downsample`](Self::template_downsample).
     ///
     /// ```
@@ -324,8 +342,7 @@ impl Registration {
         let solver = PnpSolver::new(config.pnp.with_seed(config.seed))?;
         let tta = config.tta.clone().with_seed(config.seed);
         let points = sample_points(bone, config.points, config.seed)?;
-        let factors =
-            config.template_downsample.or_else(|| weights.template_downsample_for(ct.spacing())).unwrap_or([1, 1, 1]);
+        let factors = config.template_downsample_for(&weights, ct.spacing());
         let coarse = if factors == [1, 1, 1] { ct.clone() } else { ct.downsample(factors)? };
         let attenuation = HuConversion::physical().apply(&coarse)?;
         let templates = Templates::render(&weights, &attenuation, &config.templates, detector)?;
