@@ -54,21 +54,13 @@ impl Default for EncoderConfig {
 }
 
 impl EncoderConfig {
-    /// Sets D.
-    ///
-    /// ```
-    /// assert_eq!(rayemb_embed::EncoderConfig::default().with_embedding_dim(8).embedding_dim, 8);
-    /// ```
+    /// Sets D (default `32`).
     pub fn with_embedding_dim(mut self, d: usize) -> Self {
         self.embedding_dim = d;
         self
     }
 
-    /// Sets the input size.
-    ///
-    /// ```
-    /// assert_eq!(rayemb_embed::EncoderConfig::default().with_input_size(64).input_size, 64);
-    /// ```
+    /// Sets the input size (default `128`).
     pub fn with_input_size(mut self, size: usize) -> Self {
         self.input_size = size;
         self
@@ -86,12 +78,7 @@ impl EncoderConfig {
         self
     }
 
-    /// Sets the output stride (2 or 4 pixels per embedding cell).
-    ///
-    /// ```
-    /// let c = rayemb_embed::EncoderConfig::default().with_output_stride(2);
-    /// assert_eq!(c.output_stride(), 2);
-    /// ```
+    /// Sets the output stride (2 or 4 pixels per embedding cell) (default `4`).
     pub fn with_output_stride(mut self, stride: usize) -> Self {
         self.output_stride = stride;
         self

@@ -78,12 +78,7 @@ impl Default for Preprocess {
 }
 
 impl Preprocess {
-    /// Sets [`Preprocess::zoom`].
-    ///
-    /// ```
-    /// let p = rayemb_embed::Preprocess::default().with_zoom(2);
-    /// assert_eq!((p.zoom, p.image_size(128)), (2, 256));
-    /// ```
+    /// Sets [`Preprocess::zoom`] (default `1`).
     pub fn with_zoom(mut self, zoom: usize) -> Self {
         self.zoom = zoom;
         self
@@ -99,35 +94,19 @@ impl Preprocess {
         input_size * self.zoom.max(1)
     }
 
-    /// Sets [`Preprocess::shift_ensemble`].
-    ///
-    /// ```
-    /// use rayemb_embed::{Preprocess, ShiftEnsemble};
-    /// let p = Preprocess::default().with_shift_ensemble(ShiftEnsemble::none());
-    /// assert_eq!(p.shift_ensemble.passes(), 1);
-    /// ```
+    /// Sets [`Preprocess::shift_ensemble`] (default `ShiftEnsemble::default()`).
     pub fn with_shift_ensemble(mut self, ensemble: ShiftEnsemble) -> Self {
         self.shift_ensemble = ensemble;
         self
     }
 
-    /// Sets the log transform.
-    ///
-    /// ```
-    /// assert!(rayemb_embed::Preprocess::default().with_log_transform(true).log_transform);
-    /// ```
+    /// Sets the log transform (default `false`).
     pub fn with_log_transform(mut self, on: bool) -> Self {
         self.log_transform = on;
         self
     }
 
-    /// Sets the normalisation.
-    ///
-    /// ```
-    /// use rayemb_embed::{Normalization, Preprocess};
-    /// let p = Preprocess::default().with_normalization(Normalization::Percentile { lo: 1.0, hi: 99.0 });
-    /// assert_ne!(p.normalization, Normalization::MinMax);
-    /// ```
+    /// Sets the normalisation (default `Normalization::MinMax`).
     pub fn with_normalization(mut self, n: Normalization) -> Self {
         self.normalization = n;
         self

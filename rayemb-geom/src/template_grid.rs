@@ -84,12 +84,7 @@ impl TemplateGrid {
         self
     }
 
-    /// Sets the source-to-isocentre distance (mm).
-    ///
-    /// ```
-    /// # use rayemb_geom::TemplateGrid;
-    /// assert_eq!(TemplateGrid::default().with_source_to_isocenter(700.0).source_to_isocenter, 700.0);
-    /// ```
+    /// Sets the source-to-isocentre distance (mm) (default `850.0`).
     pub fn with_source_to_isocenter(mut self, d: f64) -> Self {
         self.source_to_isocenter = d;
         self

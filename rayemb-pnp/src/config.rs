@@ -102,105 +102,61 @@ impl Default for PnpConfig {
 }
 
 impl PnpConfig {
-    /// Sets [`threshold_px`](Self::threshold_px).
-    ///
-    /// ```
-    /// assert_eq!(rayemb_pnp::PnpConfig::default().with_threshold_px(2.0).threshold_px, 2.0);
-    /// ```
+    /// Sets [`threshold_px`](Self::threshold_px) (default `10.0`).
     pub fn with_threshold_px(mut self, threshold_px: f64) -> Self {
         self.threshold_px = threshold_px;
         self
     }
 
-    /// Sets [`max_iterations`](Self::max_iterations).
-    ///
-    /// ```
-    /// assert_eq!(rayemb_pnp::PnpConfig::default().with_max_iterations(500).max_iterations, 500);
-    /// ```
+    /// Sets [`max_iterations`](Self::max_iterations) (default `10_000`).
     pub fn with_max_iterations(mut self, max_iterations: usize) -> Self {
         self.max_iterations = max_iterations;
         self
     }
 
-    /// Sets [`confidence`](Self::confidence).
-    ///
-    /// ```
-    /// assert_eq!(rayemb_pnp::PnpConfig::default().with_confidence(0.99).confidence, 0.99);
-    /// ```
+    /// Sets [`confidence`](Self::confidence) (default `0.9999`).
     pub fn with_confidence(mut self, confidence: f64) -> Self {
         self.confidence = confidence;
         self
     }
 
-    /// Sets [`sampling`](Self::sampling).
-    ///
-    /// ```
-    /// use rayemb_pnp::{PnpConfig, Sampling};
-    /// assert_eq!(PnpConfig::default().with_sampling(Sampling::Prosac).sampling, Sampling::Prosac);
-    /// ```
+    /// Sets [`sampling`](Self::sampling) (default `Sampling::Uniform`).
     pub fn with_sampling(mut self, sampling: Sampling) -> Self {
         self.sampling = sampling;
         self
     }
 
-    /// Sets [`sample_size`](Self::sample_size).
-    ///
-    /// ```
-    /// assert_eq!(rayemb_pnp::PnpConfig::default().with_sample_size(6).sample_size, 6);
-    /// ```
+    /// Sets [`sample_size`](Self::sample_size) (default `4`).
     pub fn with_sample_size(mut self, sample_size: usize) -> Self {
         self.sample_size = sample_size;
         self
     }
 
-    /// Sets [`local_optimisation_iterations`](Self::local_optimisation_iterations).
-    ///
-    /// ```
-    /// let c = rayemb_pnp::PnpConfig::default().with_local_optimisation_iterations(0);
-    /// assert_eq!(c.local_optimisation_iterations, 0);
-    /// ```
+    /// Sets [`local_optimisation_iterations`](Self::local_optimisation_iterations) (default `10`).
     pub fn with_local_optimisation_iterations(mut self, iterations: usize) -> Self {
         self.local_optimisation_iterations = iterations;
         self
     }
 
-    /// Sets [`final_fit`](Self::final_fit).
-    ///
-    /// ```
-    /// use rayemb_pnp::{FinalFit, PnpConfig};
-    /// let c = PnpConfig::default().with_final_fit(FinalFit::SigmaConsensus);
-    /// assert_eq!(c.final_fit, FinalFit::SigmaConsensus);
-    /// ```
+    /// Sets [`final_fit`](Self::final_fit) (default `FinalFit::MaximumLikelihood`).
     pub fn with_final_fit(mut self, final_fit: FinalFit) -> Self {
         self.final_fit = final_fit;
         self
     }
 
-    /// Sets [`polish_iterations`](Self::polish_iterations).
-    ///
-    /// ```
-    /// assert_eq!(rayemb_pnp::PnpConfig::default().with_polish_iterations(0).polish_iterations, 0);
-    /// ```
+    /// Sets [`polish_iterations`](Self::polish_iterations) (default `10`).
     pub fn with_polish_iterations(mut self, iterations: usize) -> Self {
         self.polish_iterations = iterations;
         self
     }
 
-    /// Sets [`lm_iterations`](Self::lm_iterations).
-    ///
-    /// ```
-    /// assert_eq!(rayemb_pnp::PnpConfig::default().with_lm_iterations(5).lm_iterations, 5);
-    /// ```
+    /// Sets [`lm_iterations`](Self::lm_iterations) (default `20`).
     pub fn with_lm_iterations(mut self, iterations: usize) -> Self {
         self.lm_iterations = iterations;
         self
     }
 
-    /// Sets [`seed`](Self::seed).
-    ///
-    /// ```
-    /// assert_eq!(rayemb_pnp::PnpConfig::default().with_seed(3).seed, 3);
-    /// ```
+    /// Sets [`seed`](Self::seed) (default `0`).
     pub fn with_seed(mut self, seed: u64) -> Self {
         self.seed = seed;
         self

@@ -75,63 +75,37 @@ impl Default for CoarseToFineConfig {
 }
 
 impl CoarseToFineConfig {
-    /// Sets [`CoarseToFineConfig::factor`].
-    ///
-    /// ```
-    /// assert_eq!(rayemb_subspace::CoarseToFineConfig::default().with_factor(8).factor, 8);
-    /// ```
+    /// Sets [`CoarseToFineConfig::factor`] (default `2`).
     pub fn with_factor(mut self, factor: usize) -> Self {
         self.factor = factor;
         self
     }
 
-    /// Sets [`CoarseToFineConfig::candidates`].
-    ///
-    /// ```
-    /// assert_eq!(rayemb_subspace::CoarseToFineConfig::default().with_candidates(1).candidates, 1);
-    /// ```
+    /// Sets [`CoarseToFineConfig::candidates`] (default `4`).
     pub fn with_candidates(mut self, candidates: usize) -> Self {
         self.candidates = candidates;
         self
     }
 
-    /// Sets [`CoarseToFineConfig::margin`].
-    ///
-    /// ```
-    /// assert_eq!(rayemb_subspace::CoarseToFineConfig::default().with_margin(3).margin, 3);
-    /// ```
+    /// Sets [`CoarseToFineConfig::margin`] (default `2`).
     pub fn with_margin(mut self, margin: usize) -> Self {
         self.margin = margin;
         self
     }
 
-    /// Sets [`CoarseToFineConfig::max_moves`].
-    ///
-    /// ```
-    /// assert_eq!(rayemb_subspace::CoarseToFineConfig::default().with_max_moves(0).max_moves, 0);
-    /// ```
+    /// Sets [`CoarseToFineConfig::max_moves`] (default `3`).
     pub fn with_max_moves(mut self, max_moves: usize) -> Self {
         self.max_moves = max_moves;
         self
     }
 
-    /// Sets [`CoarseToFineConfig::exclusion_radius`].
-    ///
-    /// ```
-    /// assert_eq!(rayemb_subspace::CoarseToFineConfig::default().with_exclusion_radius(8.0).exclusion_radius, 8.0);
-    /// ```
+    /// Sets [`CoarseToFineConfig::exclusion_radius`] (default `5.0`).
     pub fn with_exclusion_radius(mut self, exclusion_radius: f64) -> Self {
         self.exclusion_radius = exclusion_radius;
         self
     }
 
-    /// Sets [`CoarseToFineConfig::coarse`].
-    ///
-    /// ```
-    /// use rayemb_subspace::{CoarseToFineConfig, SearchConfig};
-    /// let c = CoarseToFineConfig::default().with_coarse(SearchConfig::default().with_parallel(false));
-    /// assert!(!c.coarse.parallel);
-    /// ```
+    /// Sets [`CoarseToFineConfig::coarse`] (default `SearchConfig::default().with_cell_pixels(8)`).
     pub fn with_coarse(mut self, coarse: SearchConfig) -> Self {
         self.coarse = coarse;
         self

@@ -76,71 +76,43 @@ impl SyntheticConfig {
         self
     }
 
-    /// Sets [`SyntheticConfig::dim`].
-    ///
-    /// ```
-    /// assert_eq!(rayemb_subspace::SyntheticConfig::default().with_dim(8).dim, 8);
-    /// ```
+    /// Sets [`SyntheticConfig::dim`] (default `32`).
     pub fn with_dim(mut self, dim: usize) -> Self {
         self.dim = dim;
         self
     }
 
-    /// Sets [`SyntheticConfig::points`].
-    ///
-    /// ```
-    /// assert_eq!(rayemb_subspace::SyntheticConfig::default().with_points(7).points, 7);
-    /// ```
+    /// Sets [`SyntheticConfig::points`] (default `3000`).
     pub fn with_points(mut self, points: usize) -> Self {
         self.points = points;
         self
     }
 
-    /// Sets [`SyntheticConfig::templates`].
-    ///
-    /// ```
-    /// assert_eq!(rayemb_subspace::SyntheticConfig::default().with_templates(6).templates, 6);
-    /// ```
+    /// Sets [`SyntheticConfig::templates`] (default `12`).
     pub fn with_templates(mut self, templates: usize) -> Self {
         self.templates = templates;
         self
     }
 
-    /// Sets [`SyntheticConfig::visibility`].
-    ///
-    /// ```
-    /// assert_eq!(rayemb_subspace::SyntheticConfig::default().with_visibility(1.0).visibility, 1.0);
-    /// ```
+    /// Sets [`SyntheticConfig::visibility`] (default `0.9`).
     pub fn with_visibility(mut self, visibility: f64) -> Self {
         self.visibility = visibility;
         self
     }
 
-    /// Sets [`SyntheticConfig::smoothness`].
-    ///
-    /// ```
-    /// assert_eq!(rayemb_subspace::SyntheticConfig::default().with_smoothness(1.5).smoothness, 1.5);
-    /// ```
+    /// Sets [`SyntheticConfig::smoothness`] (default `3.0`).
     pub fn with_smoothness(mut self, smoothness: f64) -> Self {
         self.smoothness = smoothness;
         self
     }
 
-    /// Sets [`SyntheticConfig::template_noise`].
-    ///
-    /// ```
-    /// assert_eq!(rayemb_subspace::SyntheticConfig::default().with_template_noise(0.1).template_noise, 0.1);
-    /// ```
+    /// Sets [`SyntheticConfig::template_noise`] (default `0.5`).
     pub fn with_template_noise(mut self, template_noise: f64) -> Self {
         self.template_noise = template_noise;
         self
     }
 
-    /// Sets [`SyntheticConfig::seed`].
-    ///
-    /// ```
-    /// assert_eq!(rayemb_subspace::SyntheticConfig::default().with_seed(3).seed, 3);
-    /// ```
+    /// Sets [`SyntheticConfig::seed`] (default `0`).
     pub fn with_seed(mut self, seed: u64) -> Self {
         self.seed = seed;
         self

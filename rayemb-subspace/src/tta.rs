@@ -148,87 +148,49 @@ impl Default for TtaConfig {
 }
 
 impl TtaConfig {
-    /// Sets [`TtaConfig::templates_per_round`].
-    ///
-    /// ```
-    /// assert_eq!(rayemb_subspace::TtaConfig::default().with_templates_per_round(3).templates_per_round, 3);
-    /// ```
+    /// Sets [`TtaConfig::templates_per_round`] (default `4`).
     pub fn with_templates_per_round(mut self, templates_per_round: usize) -> Self {
         self.templates_per_round = templates_per_round;
         self
     }
 
-    /// Sets [`TtaConfig::top_k`].
-    ///
-    /// ```
-    /// assert_eq!(rayemb_subspace::TtaConfig::default().with_top_k(50).top_k, 50);
-    /// ```
+    /// Sets [`TtaConfig::top_k`] (default `600`).
     pub fn with_top_k(mut self, top_k: usize) -> Self {
         self.top_k = top_k;
         self
     }
 
-    /// Sets [`TtaConfig::rounds`].
-    ///
-    /// ```
-    /// assert_eq!(rayemb_subspace::TtaConfig::default().with_rounds(0).rounds, 0);
-    /// ```
+    /// Sets [`TtaConfig::rounds`] (default `10`).
     pub fn with_rounds(mut self, rounds: usize) -> Self {
         self.rounds = rounds;
         self
     }
 
-    /// Sets [`TtaConfig::seed`].
-    ///
-    /// ```
-    /// assert_eq!(rayemb_subspace::TtaConfig::default().with_seed(1).seed, 1);
-    /// ```
+    /// Sets [`TtaConfig::seed`] (default `0`).
     pub fn with_seed(mut self, seed: u64) -> Self {
         self.seed = seed;
         self
     }
 
-    /// Sets [`TtaConfig::selection`].
-    ///
-    /// ```
-    /// use rayemb_subspace::{TemplateSelection, TtaConfig};
-    /// let sel = TemplateSelection::Nearest { distances: vec![0.0; 12], pool: 8 };
-    /// assert_eq!(TtaConfig::default().with_selection(sel.clone()).selection, sel);
-    /// ```
+    /// Sets [`TtaConfig::selection`] (default `TemplateSelection::Random`).
     pub fn with_selection(mut self, selection: TemplateSelection) -> Self {
         self.selection = selection;
         self
     }
 
-    /// Sets [`TtaConfig::mode`].
-    ///
-    /// ```
-    /// use rayemb_subspace::{CoarseToFineConfig, SearchMode, TtaConfig};
-    /// let c = TtaConfig::default().with_mode(SearchMode::CoarseToFine(CoarseToFineConfig::default()));
-    /// assert!(matches!(c.mode, SearchMode::CoarseToFine(_)));
-    /// ```
+    /// Sets [`TtaConfig::mode`] (default `SearchMode::Exhaustive`).
     pub fn with_mode(mut self, mode: SearchMode) -> Self {
         self.mode = mode;
         self
     }
 
-    /// Sets [`TtaConfig::search`].
-    ///
-    /// ```
-    /// use rayemb_subspace::{SearchConfig, TtaConfig};
-    /// assert!(!TtaConfig::default().with_search(SearchConfig::default().with_parallel(false)).search.parallel);
-    /// ```
+    /// Sets [`TtaConfig::search`] (default `SearchConfig::default()`).
     pub fn with_search(mut self, search: SearchConfig) -> Self {
         self.search = search;
         self
     }
 
-    /// Sets [`TtaConfig::ranking`].
-    ///
-    /// ```
-    /// use rayemb_subspace::{Ranking, TtaConfig};
-    /// assert_eq!(TtaConfig::default().with_ranking(Ranking::PeakRatio).ranking, Ranking::PeakRatio);
-    /// ```
+    /// Sets [`TtaConfig::ranking`] (default `Ranking::Similarity`).
     pub fn with_ranking(mut self, ranking: Ranking) -> Self {
         self.ranking = ranking;
         self

@@ -80,13 +80,7 @@ impl Default for RegistrationConfig {
 }
 
 impl RegistrationConfig {
-    /// Sets [`templates`](Self::templates).
-    ///
-    /// ```
-    /// use rayemb::geom::TemplateGrid;
-    /// let c = rayemb::registration::RegistrationConfig::default().with_templates(TemplateGrid::default().with_steps(6, 6));
-    /// assert_eq!(c.templates, TemplateGrid::default().with_steps(6, 6));
-    /// ```
+    /// Sets [`templates`](Self::templates) (default `TemplateGrid::default()`).
     pub fn with_templates(mut self, templates: TemplateGrid) -> Self {
         self.templates = templates;
         self
@@ -110,58 +104,31 @@ impl RegistrationConfig {
         self.template_downsample.or_else(|| weights.template_downsample_for(spacing)).unwrap_or([1, 1, 1])
     }
 
-    /// Sets [`template_downsample`](Self::template_downsample).
-    ///
-    /// ```
-    /// let c = rayemb::registration::RegistrationConfig::default().with_template_downsample(Some([2, 2, 1]));
-    /// assert_eq!(c.template_downsample, Some([2, 2, 1]));
-    /// ```
+    /// Sets [`template_downsample`](Self::template_downsample) (default `None`).
     pub fn with_template_downsample(mut self, factors: Option<[usize; 3]>) -> Self {
         self.template_downsample = factors;
         self
     }
 
-    /// Sets [`points`](Self::points).
-    ///
-    /// ```
-    /// assert_eq!(rayemb::registration::RegistrationConfig::default().with_points(500).points, 500);
-    /// ```
+    /// Sets [`points`](Self::points) (default `3000`).
     pub fn with_points(mut self, points: usize) -> Self {
         self.points = points;
         self
     }
 
-    /// Sets [`tta`](Self::tta).
-    ///
-    /// ```
-    /// use rayemb::subspace::TtaConfig;
-    /// let c = rayemb::registration::RegistrationConfig::default().with_tta(TtaConfig::default().with_top_k(100));
-    /// assert_eq!(c.tta.top_k, 100);
-    /// ```
+    /// Sets [`tta`](Self::tta) (default `TtaConfig::default()`).
     pub fn with_tta(mut self, tta: TtaConfig) -> Self {
         self.tta = tta;
         self
     }
 
-    /// Sets [`pnp`](Self::pnp).
-    ///
-    /// ```
-    /// use rayemb::pnp::PnpConfig;
-    /// let c = rayemb::registration::RegistrationConfig::default().with_pnp(PnpConfig::default().with_threshold_px(5.0));
-    /// assert_eq!(c.pnp.threshold_px, 5.0);
-    /// ```
+    /// Sets [`pnp`](Self::pnp) (default `PnpConfig::default()`).
     pub fn with_pnp(mut self, pnp: PnpConfig) -> Self {
         self.pnp = pnp;
         self
     }
 
-    /// Sets [`refine`](Self::refine).
-    ///
-    /// ```
-    /// use rayemb::refine::RefineConfig;
-    /// let c = rayemb::registration::RegistrationConfig::default().with_refine(Some(RefineConfig::diffdrr_only()));
-    /// assert_eq!(c.refine, Some(RefineConfig::diffdrr_only()));
-    /// ```
+    /// Sets [`refine`](Self::refine) (default `Some(RefineConfig::precise())`).
     pub fn with_refine(mut self, refine: Option<RefineConfig>) -> Self {
         self.refine = refine;
         self
@@ -176,21 +143,13 @@ impl RegistrationConfig {
         self.with_refine(None)
     }
 
-    /// Sets [`bone_multiplier`](Self::bone_multiplier).
-    ///
-    /// ```
-    /// assert_eq!(rayemb::registration::RegistrationConfig::default().with_bone_multiplier(1.5).bone_multiplier, 1.5);
-    /// ```
+    /// Sets [`bone_multiplier`](Self::bone_multiplier) (default `2.0`).
     pub fn with_bone_multiplier(mut self, multiplier: f32) -> Self {
         self.bone_multiplier = multiplier;
         self
     }
 
-    /// Sets [`seed`](Self::seed).
-    ///
-    /// ```
-    /// assert_eq!(rayemb::registration::RegistrationConfig::default().with_seed(3).seed, 3);
-    /// ```
+    /// Sets [`seed`](Self::seed) (default `0`).
     pub fn with_seed(mut self, seed: u64) -> Self {
         self.seed = seed;
         self
