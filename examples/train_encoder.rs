@@ -219,11 +219,17 @@ fn main() -> Result<(), rayemb_dev::DevError> {
     trainer.run(Some(&checkpoint), |rec| {
         bar.set_position(rec.step as u64);
         if std::env::var_os("RAYEMB_PROFILE").is_some() {
-            let ms: Vec<String> = rayemb::embed::OP_NANOS
-                .iter()
-                .map(|a| format!("{:.0}", a.swap(0, std::sync::atomic::Ordering::Relaxed) as f64 / 1e6))
-                .collect();
-            eprintln!("step {} ops ms (conv f/b, norm f/b, loss f/b): {}", rec.step, ms.join(" "));
+            let t = rayemb::embed::take_kernel_times();
+            eprintln!(
+                "step {} kernel ms: conv {:.0}/{:.0}, norm {:.0}/{:.0}, loss {:.0}/{:.0} (forward/backward)",
+                rec.step,
+                t.conv_forward_ms,
+                t.conv_backward_ms,
+                t.norm_forward_ms,
+                t.norm_backward_ms,
+                t.loss_forward_ms,
+                t.loss_backward_ms
+            );
         }
         let val = rec.val_median_px.map(|v| format!(" val {v:.2} px")).unwrap_or_default();
         bar.set_message(format!("loss {:.3}{val}", rec.loss));

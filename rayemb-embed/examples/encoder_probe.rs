@@ -26,11 +26,11 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             g.get_ids().count()
         );
         let _ = DType::F32;
-        let ms: Vec<f64> = rayemb_embed::OP_NANOS
-            .iter()
-            .map(|a| a.swap(0, std::sync::atomic::Ordering::Relaxed) as f64 / 1e6)
-            .collect();
-        println!("  conv fwd {:.0} bwd {:.0}, gn fwd {:.0} bwd {:.0} ms", ms[0], ms[1], ms[2], ms[3]);
+        let t = rayemb_embed::take_kernel_times();
+        println!(
+            "  conv fwd {:.0} bwd {:.0}, gn fwd {:.0} bwd {:.0} ms",
+            t.conv_forward_ms, t.conv_backward_ms, t.norm_forward_ms, t.norm_backward_ms
+        );
     }
     Ok(())
 }

@@ -71,8 +71,7 @@ pub use loss::{
     bilinear_sampling_matrix, gram_schmidt, info_nce, subspace_info_nce, subspace_info_nce_cells, subspace_similarity,
 };
 pub use manifest::{SceneEntry, SceneManifest};
-#[doc(hidden)]
-pub use ops::OP_NANOS;
+pub use ops::{KernelTimes, take_kernel_times};
 pub use preprocess::{Normalization, Preprocess};
 pub use scene::{BoneContrast, TrainingScene};
 pub use training::{StepRecord, TrainConfig, Trainer};

@@ -8,13 +8,62 @@ use candle_core::{CpuStorage, CustomOp2, CustomOp3, Layout, Result, Shape, Tenso
 use faer::linalg::matmul::matmul;
 use faer::{Accum, MatMut, MatRef, Par};
 use rayon::prelude::*;
+use std::sync::atomic::{AtomicU64, Ordering};
 
-/// Nanoseconds spent in the custom ops' passes (conv forward, conv backward, group norm
-/// forward, group norm backward, fused loss forward, fused loss backward), for profiling.
-pub static OP_NANOS: [std::sync::atomic::AtomicU64; 6] = [const { std::sync::atomic::AtomicU64::new(0) }; 6];
+/// Nanoseconds spent in each kernel since the last [`take_kernel_times`] (indexed by `Kernel`).
+/// Process-wide because candle's custom ops carry no context; only the profiling of examples
+/// reads it.
+static KERNEL_NANOS: [AtomicU64; 6] = [const { AtomicU64::new(0) }; 6];
 
-fn tally(slot: usize, since: std::time::Instant) {
-    OP_NANOS[slot].fetch_add(since.elapsed().as_nanos() as u64, std::sync::atomic::Ordering::Relaxed);
+/// The hand-written kernels whose time [`take_kernel_times`] reports.
+#[derive(Clone, Copy)]
+enum Kernel {
+    ConvForward,
+    ConvBackward,
+    NormForward,
+    NormBackward,
+    LossForward,
+    LossBackward,
+}
+
+fn tally(kernel: Kernel, since: std::time::Instant) {
+    KERNEL_NANOS[kernel as usize].fetch_add(since.elapsed().as_nanos() as u64, Ordering::Relaxed);
+}
+
+/// Milliseconds the hand-written kernels spent, summed over every thread of the process, since
+/// the previous call (which this one resets), for profiling a training step.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct KernelTimes {
+    /// Convolution, forward passes.
+    pub conv_forward_ms: f64,
+    /// Convolution, backward passes.
+    pub conv_backward_ms: f64,
+    /// Group normalisation, forward passes.
+    pub norm_forward_ms: f64,
+    /// Group normalisation, backward passes.
+    pub norm_backward_ms: f64,
+    /// The fused subspace InfoNCE loss, forward passes.
+    pub loss_forward_ms: f64,
+    /// The fused subspace InfoNCE loss, backward passes.
+    pub loss_backward_ms: f64,
+}
+
+/// Reads and resets the kernels' time counters (see [`KernelTimes`]).
+///
+/// ```
+/// let t = rayemb_embed::take_kernel_times();
+/// println!("convolutions: {:.0} ms forward, {:.0} ms backward", t.conv_forward_ms, t.conv_backward_ms);
+/// ```
+pub fn take_kernel_times() -> KernelTimes {
+    let ms = |k: Kernel| KERNEL_NANOS[k as usize].swap(0, Ordering::Relaxed) as f64 / 1e6;
+    KernelTimes {
+        conv_forward_ms: ms(Kernel::ConvForward),
+        conv_backward_ms: ms(Kernel::ConvBackward),
+        norm_forward_ms: ms(Kernel::NormForward),
+        norm_backward_ms: ms(Kernel::NormBackward),
+        loss_forward_ms: ms(Kernel::LossForward),
+        loss_backward_ms: ms(Kernel::LossBackward),
+    }
 }
 
 fn slice<'a>(s: &'a CpuStorage, l: &Layout) -> Result<&'a [f32]> {
@@ -214,7 +263,7 @@ impl CustomOp2 for ConvOp {
         let cols = self.gather(slice(s1, l1)?, dims);
         let mut out = vec![0f32; rows * co];
         gemm(&mut out, &cols, false, slice(s2, l2)?, false, rows, k, co);
-        tally(0, t0);
+        tally(Kernel::ConvForward, t0);
         Ok((CpuStorage::F32(out), Shape::from((dims.0, ho, wo, co))))
     }
 
@@ -232,7 +281,7 @@ impl CustomOp2 for ConvOp {
         gemm(&mut dcols, &dy, false, &wv, true, rows, co, k);
         let dx = self.scatter(&dcols, dims);
         let dev = x.device();
-        tally(1, t0);
+        tally(Kernel::ConvBackward, t0);
         Ok((Some(Tensor::from_vec(dx, dims, dev)?), Some(Tensor::from_vec(dw, (k, co), dev)?)))
     }
 }
@@ -300,7 +349,7 @@ impl CustomOp3 for GroupNormOp {
                 o[ch] = if self.relu { y.max(0.0) } else { y };
             }
         });
-        tally(2, t0);
+        tally(Kernel::NormForward, t0);
         Ok((CpuStorage::F32(out), Shape::from((b, h, w, c))))
     }
 
@@ -386,7 +435,7 @@ impl CustomOp3 for GroupNormOp {
                     (a, b)
                 },
             );
-        tally(3, t0);
+        tally(Kernel::NormBackward, t0);
         let dev = x.device();
         let to = |v: Vec<f64>| Tensor::from_vec(v.into_iter().map(|x| x as f32).collect::<Vec<_>>(), c, dev);
         Ok((Some(Tensor::from_vec(dx, (b, h, w, c), dev)?), Some(to(dgamma)?), Some(to(dbeta)?)))
@@ -669,7 +718,7 @@ impl CustomOp2 for RawSubspaceInfoNce {
                 },
             )
             .collect();
-        tally(4, t0);
+        tally(Kernel::LossForward, t0);
         Ok((CpuStorage::F32(out), Shape::from(n)))
     }
 
@@ -740,7 +789,7 @@ impl CustomOp2 for RawSubspaceInfoNce {
             }
         }
         let dev = basis.device();
-        tally(5, t0);
+        tally(Kernel::LossBackward, t0);
         Ok((Some(Tensor::from_vec(du, (n, t, d), dev)?), Some(Tensor::from_vec(dr, (h, w, d), dev)?)))
     }
 }
@@ -801,6 +850,17 @@ mod tests {
                 .reshape((b * (h / k) * (wd / k), k * k * c))?,
         };
         cols.matmul(w)
+    }
+
+    #[test]
+    fn kernel_times_count_the_kernels_that_ran() {
+        let x = uniform(-1f32, 1f32, (1, 64, 64, 16), 7);
+        let w = uniform(-1f32, 1f32, (9 * 16, 16), 8);
+        let before = take_kernel_times();
+        let y = x.apply_op2(&w, ConvOp(Window::Same3x3)).unwrap();
+        assert_eq!(y.dims4().unwrap(), (1, 64, 64, 16));
+        // Other tests' kernels may run meanwhile and add to the counters, never take from them.
+        assert!(take_kernel_times().conv_forward_ms > 0.0, "before: {before:?}");
     }
 
     #[test]

@@ -48,7 +48,7 @@ impl Intrinsics {
         if ![fx, fy, cx, cy].iter().all(|v| v.is_finite()) {
             return Err(bad("entries must be finite"));
         }
-        if fx == 0.0 || !(fy > 0.0) {
+        if fx == 0.0 || fy <= 0.0 {
             return Err(bad("fx must be non-zero and fy positive"));
         }
         Ok(Self { fx, fy, cx, cy })
@@ -115,7 +115,8 @@ impl Intrinsics {
     /// ```
     #[inline]
     pub fn project(&self, p: &Point3<f64>) -> Option<Point2<f64>> {
-        if !(p.z > 0.0) {
+        // NaN depth is not in front of the camera either.
+        if p.z.is_nan() || p.z <= 0.0 {
             return None;
         }
         Some(Point2::new(self.fx * p.x / p.z + self.cx, self.fy * p.y / p.z + self.cy))

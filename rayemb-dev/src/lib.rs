@@ -10,9 +10,10 @@ pub mod reference;
 /// The error type of the dev helpers.
 pub type DevError = Box<dyn std::error::Error + Send + Sync>;
 
-/// The repository root (where `Cargo.toml` of the workspace lives).
+/// The repository root (where `Cargo.toml` of the workspace lives, one level above this crate).
 pub fn repo_root() -> std::path::PathBuf {
-    std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+    let crate_dir = std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR"));
+    crate_dir.parent().map(std::path::Path::to_path_buf).unwrap_or(crate_dir)
 }
 
 /// The example CT `data/cxr.nii.gz` (fetched by `scripts/fetch-example-ct`), or
