@@ -119,6 +119,10 @@ struct Args {
     /// Stop after this many minutes (validating and saving as at the last step).
     #[arg(long)]
     minutes: Option<f64>,
+    /// With --minutes: decay the learning rate over the minutes too (whichever of --steps and
+    /// --minutes ends first ends the schedule), for fine-tuning a new CT under a time budget.
+    #[arg(long, requires = "minutes")]
+    decay_over_minutes: bool,
     /// Continue from the checkpoint (--checkpoint, or the one next to --out).
     #[arg(long)]
     resume: bool,
@@ -188,6 +192,7 @@ fn main() -> Result<(), rayemb_dev::DevError> {
     config.validate_every = args.validate_every;
     config.checkpoint_every = args.checkpoint_every;
     config.time_budget_s = args.minutes.map(|m| m * 60.0);
+    config.decay_over_time_budget = args.decay_over_minutes;
     config.anatomy = args.anatomy.then(AnatomyAugmentation::default);
     let checkpoint = args.checkpoint.clone().unwrap_or_else(|| args.out.with_extension("checkpoint.safetensors"));
     if let Some(dir) = checkpoint.parent() {
@@ -206,12 +211,11 @@ fn main() -> Result<(), rayemb_dev::DevError> {
         std::fs::create_dir_all(dir)?;
     }
     let log_path = args.out.with_extension("metrics.jsonl");
-    let mut log = std::fs::OpenOptions::new()
-        .create(true)
-        .append(args.resume)
-        .write(true)
-        .truncate(!args.resume)
-        .open(&log_path)?;
+    // A sitting cut off after its last checkpoint logged steps that the resumed run repeats: keep
+    // only the records up to the checkpoint's step so the log has each step once.
+    let kept = if args.resume { log_up_to(&log_path, trainer.steps_done()) } else { String::new() };
+    let mut log = std::fs::File::create(&log_path)?;
+    log.write_all(kept.as_bytes())?;
     let bar = ProgressBar::new(args.steps as u64);
     bar.set_style(ProgressStyle::with_template("{bar:40} {pos}/{len} {elapsed_precise} eta {eta} {msg}")?);
     bar.set_position(trainer.steps_done() as u64);
@@ -268,4 +272,21 @@ fn main() -> Result<(), rayemb_dev::DevError> {
         serde_json::json!({"weights": args.out.display().to_string(), "steps": trainer.steps_done(), "data": data})
     );
     Ok(())
+}
+
+/// The lines of the metrics log at `path` whose `step` is at most `last_step` (all of them, with
+/// a newline each; nothing if the file is missing).
+fn log_up_to(path: &std::path::Path, last_step: usize) -> String {
+    let text = std::fs::read_to_string(path).unwrap_or_default();
+    let mut kept = String::new();
+    for line in text.lines() {
+        let step = serde_json::from_str::<serde_json::Value>(line)
+            .ok()
+            .and_then(|v| v.get("step").and_then(serde_json::Value::as_u64));
+        if step.is_some_and(|s| s as usize <= last_step) {
+            kept.push_str(line);
+            kept.push('\n');
+        }
+    }
+    kept
 }

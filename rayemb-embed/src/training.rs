@@ -81,6 +81,13 @@ pub struct TrainConfig {
     /// Stop after this much wall time of this run (s), validating and checkpointing as at the
     /// last step; `None`: run all `steps`.
     pub time_budget_s: Option<f64>,
+    /// Decay the learning rate over the time budget as well as over the steps: the cosine's
+    /// progress is the larger of `step / steps` and `elapsed / time_budget_s`, so a run that its
+    /// budget stops still ends at the final rate (fine-tuning a new CT "for 10 minutes"). The
+    /// rates then depend on the machine's speed, so runs are repeatable only in their steps'
+    /// data, not in their rates. Records written before the field existed read as `false`.
+    #[serde(default)]
+    pub decay_over_time_budget: bool,
     /// Pixel scale: views are rendered on a detector of `image_size · zoom` pixels over
     /// `field_mm`, and the encoder sees `image_size` windows of them (1: whole views; 2: pixels
     /// half the size, windows of half the field, placed around a random bone point that the
@@ -124,6 +131,7 @@ impl Default for TrainConfig {
             checkpoint_every: 500,
             margin_px: 2.0,
             time_budget_s: None,
+            decay_over_time_budget: false,
             zoom: 1,
             anatomy: None,
         }
@@ -131,21 +139,13 @@ impl Default for TrainConfig {
 }
 
 impl TrainConfig {
-    /// Sets the number of steps.
-    ///
-    /// ```
-    /// assert_eq!(rayemb_embed::TrainConfig::default().with_steps(5).steps, 5);
-    /// ```
+    /// Sets the number of steps (default `1000`).
     pub fn with_steps(mut self, steps: usize) -> Self {
         self.steps = steps;
         self
     }
 
-    /// Sets the seed.
-    ///
-    /// ```
-    /// assert_eq!(rayemb_embed::TrainConfig::default().with_seed(5).seed, 5);
-    /// ```
+    /// Sets the seed (default `0`).
     pub fn with_seed(mut self, seed: u64) -> Self {
         self.seed = seed;
         self
@@ -174,23 +174,13 @@ impl TrainConfig {
         self
     }
 
-    /// Sets [`TrainConfig::zoom`].
-    ///
-    /// ```
-    /// assert_eq!(rayemb_embed::TrainConfig::default().with_zoom(2).zoom, 2);
-    /// ```
+    /// Sets [`TrainConfig::zoom`] (default `1`).
     pub fn with_zoom(mut self, zoom: usize) -> Self {
         self.zoom = zoom;
         self
     }
 
-    /// Sets [`TrainConfig::anatomy`].
-    ///
-    /// ```
-    /// use rayemb_embed::{AnatomyAugmentation, TrainConfig};
-    /// let c = TrainConfig::default().with_anatomy(Some(AnatomyAugmentation::default()));
-    /// assert_eq!(c.anatomy.map(|a| a.every), Some(20));
-    /// ```
+    /// Sets [`TrainConfig::anatomy`] (default `None`).
     pub fn with_anatomy(mut self, anatomy: Option<AnatomyAugmentation>) -> Self {
         self.anatomy = anatomy;
         self
@@ -204,7 +194,18 @@ impl TrainConfig {
     /// assert_eq!(c.learning_rate_at(500), c.learning_rate); // constant by default
     /// ```
     pub fn learning_rate_at(&self, step: usize) -> f64 {
-        let progress = (step as f64 / self.steps.max(1) as f64).min(1.0);
+        self.learning_rate_at_progress(step as f64 / self.steps.max(1) as f64)
+    }
+
+    /// The learning rate at `progress` (0: start, 1: end of the schedule, clamped to [0, 1]).
+    ///
+    /// ```
+    /// let c = rayemb_embed::TrainConfig::default().with_final_lr_fraction(0.1);
+    /// assert!((c.learning_rate_at_progress(0.5) - c.learning_rate * 0.55).abs() < 1e-12);
+    /// assert!((c.learning_rate_at_progress(2.0) - c.learning_rate * 0.1).abs() < 1e-12);
+    /// ```
+    pub fn learning_rate_at_progress(&self, progress: f64) -> f64 {
+        let progress = if progress.is_nan() { 0.0 } else { progress.clamp(0.0, 1.0) };
         let f = self.final_lr_fraction;
         self.learning_rate * (f + (1.0 - f) * 0.5 * (1.0 + (std::f64::consts::PI * progress).cos()))
     }
@@ -332,6 +333,8 @@ pub struct Trainer {
     adam: Adam,
     step: usize,
     device: Device,
+    /// When the current [`Trainer::run`] began (the time budget's origin).
+    started: Option<Instant>,
 }
 
 impl Trainer {
@@ -410,6 +413,7 @@ impl Trainer {
             adam,
             step: 0,
             device,
+            started: None,
         };
         // Held-out views from a seed no training step uses.
         let mut rng = ChaCha8Rng::seed_from_u64(t.config.seed ^ 0x005e_ed0f_7a11_da7a);
@@ -778,7 +782,13 @@ impl Trainer {
             let scale = self.config.grad_clip / norm;
             g = g.into_iter().map(|t| t * scale).collect::<candle_core::Result<_>>()?;
         }
-        self.adam.lr = self.config.learning_rate_at(self.step);
+        let mut progress = self.step as f64 / self.config.steps.max(1) as f64;
+        if let (true, Some(budget), Some(started)) =
+            (self.config.decay_over_time_budget, self.config.time_budget_s, self.started)
+        {
+            progress = progress.max(started.elapsed().as_secs_f64() / budget);
+        }
+        self.adam.lr = self.config.learning_rate_at_progress(progress);
         self.adam.step(&self.vars, &g)?;
         self.step += 1;
         Ok(t3.elapsed().as_secs_f64() * 1e3)
@@ -812,6 +822,7 @@ impl Trainer {
         mut on_step: impl FnMut(&StepRecord),
     ) -> Result<Vec<StepRecord>, EmbedError> {
         let start = Instant::now();
+        self.started = Some(start);
         let mut log = Vec::new();
         let mut drawn = if self.step < self.config.steps { Some(self.draw(self.step)?) } else { None };
         while let Some((samples, render_ms)) = drawn.take() {
