@@ -16,7 +16,8 @@ use std::time::Instant;
 
 use clap::Parser;
 use rayemb::drr::{HuConversion, Volume};
-use rayemb::geom::{CArmPose, mtre};
+use rayemb::eval::{MethodSummary, ViewMetrics};
+use rayemb::geom::{CArmPose, mean, median, mtre};
 use rayemb::refine::{RefineConfig, Refiner, Sparse};
 use rayemb_dev::eval_dev::{EvalDev, perturbed_pose};
 
@@ -57,15 +58,6 @@ struct Args {
     print_config: bool,
 }
 
-fn median(mut v: Vec<f64>) -> f64 {
-    if v.is_empty() {
-        return f64::NAN;
-    }
-    v.sort_by(f64::total_cmp);
-    let n = v.len();
-    if n % 2 == 1 { v[n / 2] } else { 0.5 * (v[n / 2 - 1] + v[n / 2]) }
-}
-
 fn main() -> Result<(), rayemb_dev::DevError> {
     let args = Args::parse();
     let mut config = match &args.config {
@@ -90,7 +82,7 @@ fn main() -> Result<(), rayemb_dev::DevError> {
     eprintln!("CT read, converted and prepared in {:.0} ms", t0.elapsed().as_secs_f64() * 1e3);
 
     let n = args.cases.map_or(set.len(), |c| c.min(set.len()));
-    let (mut errors, mut times) = (Vec::with_capacity(n), Vec::with_capacity(n));
+    let (mut views, mut times) = (Vec::with_capacity(n), Vec::with_capacity(n));
     for i in 0..n {
         let case = set.load(i)?;
         let truth = *case.camera.world_to_camera();
@@ -110,27 +102,27 @@ fn main() -> Result<(), rayemb_dev::DevError> {
         let r = refiner.refine(&case.image, &initial)?;
         let ms = t.elapsed().as_secs_f64() * 1e3;
         let init = mtre(&landmarks, &truth, &start)?;
-        let err = mtre(&landmarks, &truth, &r.pose)?;
-        let (rot, trans) = r.pose.distance(&truth);
+        let view = ViewMetrics::new(&landmarks, &case.camera, &r.pose)?;
         println!(
             "{}",
             serde_json::json!({
-                "case": case.name, "mtre_init_mm": init, "mtre_mm": err, "ms": ms,
+                "case": case.name, "mtre_init_mm": init, "mtre_mm": view.mtre_mm, "mpd_mm": view.mpd_mm, "ms": ms,
                 "iterations": r.iterations, "similarity": r.similarity,
-                "rot_err_deg": rot.to_degrees(), "trans_err_mm": trans,
+                "rot_err_deg": view.rotation_err_rad.to_degrees(), "trans_err_mm": view.translation_err_mm,
                 "partial_view": case.meta.render.partial_view,
             })
         );
-        errors.push(err);
+        views.push(view);
         times.push(ms);
     }
-    let success = errors.iter().filter(|e| **e < 2.0).count() as f64 / errors.len().max(1) as f64;
+    let views: Vec<Option<ViewMetrics>> = views.into_iter().map(Some).collect();
+    let summary = MethodSummary::new(&views, mean(&times)?)?;
     println!(
         "{}",
         serde_json::json!({
-            "cases": errors.len(), "median_mtre_mm": median(errors.clone()), "success_2mm": success,
-            "median_ms": median(times.clone()), "mean_mtre_mm": errors.iter().sum::<f64>() / errors.len().max(1) as f64,
-            "baseline": args.baseline, "bone_multiplier": args.bone_multiplier,
+            "cases": summary.cases, "median_mtre_mm": summary.mtre_p50, "success_2mm": summary.success_2mm,
+            "median_ms": median(&times)?, "mean_mtre_mm": mean(&views.iter().flatten().map(|v| v.mtre_mm).collect::<Vec<_>>())?,
+            "baseline": args.baseline, "bone_multiplier": args.bone_multiplier, "summary": summary,
         })
     );
     Ok(())

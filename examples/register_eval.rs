@@ -9,9 +9,10 @@
 //! ```
 //! One JSON line per view `{"case", "mtre_pnp_mm", "mtre_mm", "pnp_inliers", "landmark_median_px",
 //! "ms", ...}`, then a summary last: `{"cases", "median_mtre_mm", "gfr_10mm", "success_2mm",
-//! "median_mtre_pnp_mm", "gfr_10mm_pnp", "median_ms", ...}`. mTRE is over the dataset's 3D
-//! landmarks; GFR@10mm is the fraction of views with mTRE above 10 mm (the paper's gross
-//! failure rate). `ms` is one `register` call; preparing the CT (templates, points, refinement
+//! "median_mtre_pnp_mm", "gfr_10mm_pnp", "median_ms", "registered": {..}, "pnp": {..}}`, the last two
+//! `rayemb::eval::MethodSummary`s (mTRE and mPD percentiles, GFR at 10 and 5 mm) of the registered
+//! and the PnP poses. mTRE is over the dataset's 3D landmarks; GFR@10mm is the fraction of views
+//! with mTRE above 10 mm (the paper's gross failure rate). `ms` is one `register` call; preparing the CT (templates, points, refinement
 //! volumes: once per CT) is `prepare_ms`.
 
 use std::path::PathBuf;
@@ -20,7 +21,8 @@ use std::time::Instant;
 use clap::Parser;
 use rayemb::drr::Volume;
 use rayemb::embed::Weights;
-use rayemb::geom::{gfr, median, mtre};
+use rayemb::eval::{MethodSummary, ViewMetrics};
+use rayemb::geom::{mean, median};
 use rayemb::{Registration, RegistrationConfig};
 use rayemb_dev::eval_dev::EvalDev;
 
@@ -91,71 +93,77 @@ fn main() -> Result<(), rayemb_dev::DevError> {
     let prepare_ms = t0.elapsed().as_secs_f64() * 1e3;
 
     let n = args.cases.map_or(set.len(), |c| c.min(set.len()));
-    let (mut errors, mut pnp_errors, mut times) = (Vec::new(), Vec::new(), Vec::new());
+    let (mut refined, mut pnp, mut times) = (Vec::new(), Vec::new(), Vec::new());
     for i in 0..n {
         let case = set.load(i)?;
-        let truth = *case.camera.world_to_camera();
         let t = Instant::now();
         let result = registration.register(&case.image);
         let ms = t.elapsed().as_secs_f64() * 1e3;
+        times.push(ms);
         // A view the pipeline cannot register counts as a gross failure, as in the paper.
         let r = match result {
             Ok(r) => r,
             Err(e) => {
                 println!("{}", serde_json::json!({"case": case.name, "error": e.to_string(), "ms": ms}));
-                errors.push(f64::INFINITY);
-                pnp_errors.push(f64::INFINITY);
-                times.push(ms);
+                refined.push(None);
+                pnp.push(None);
                 continue;
             }
         };
-        let err_pnp = mtre(&landmarks, &truth, &r.pnp.pose)?;
-        let err = mtre(&landmarks, &truth, &r.pose)?;
-        let (rot, trans) = r.pose.distance(&truth);
-        // Where PnP's error lies: along the viewing axis (depth) or across it, at the landmarks'
-        // centroid (camera frame, mm).
-        let centroid = landmarks.iter().fold(nalgebra::Vector3::zeros(), |a, p| a + p.coords) / landmarks.len() as f64;
-        let c = nalgebra::Point3::from(centroid);
-        let gap = r.pnp.pose.apply(&c) - truth.apply(&c);
         let (found_px, true_px): (Vec<_>, Vec<_>) = r
             .landmarks
             .iter()
             .filter_map(|l| case.camera.project(&registration.points()[l.point]).map(|uv| (l.pixel, uv)))
             .unzip();
+        let metrics = ViewMetrics::new(&landmarks, &case.camera, &r.pnp.pose)
+            .and_then(|m| m.with_landmark_errors(&found_px, &true_px))
+            .and_then(|m| Ok((m, ViewMetrics::new(&landmarks, &case.camera, &r.pose)?)));
+        let (at_pnp, at_end) = match metrics {
+            Ok(m) => m,
+            Err(e) => {
+                println!("{}", serde_json::json!({"case": case.name, "error": e.to_string(), "ms": ms}));
+                refined.push(None);
+                pnp.push(None);
+                continue;
+            }
+        };
         let scale = spread(&found_px) / spread(&true_px);
-        let px: Vec<f64> = found_px.iter().zip(&true_px).map(|(f, t)| (f - t).norm()).collect();
         println!(
             "{}",
             serde_json::json!({
-                "case": case.name, "mtre_pnp_mm": err_pnp, "mtre_mm": err,
-                "rot_err_deg": rot.to_degrees(), "trans_err_mm": trans,
+                "case": case.name, "mtre_pnp_mm": at_pnp.mtre_mm, "mtre_mm": at_end.mtre_mm,
+                "mpd_pnp_mm": at_pnp.mpd_mm, "mpd_mm": at_end.mpd_mm,
+                "rot_err_deg": at_end.rotation_err_rad.to_degrees(), "trans_err_mm": at_end.translation_err_mm,
                 "pnp_inliers": r.pnp.num_inliers, "pnp_rmse_px": r.pnp.rmse_px,
-                "landmark_median_px": median(&px).ok(),
-                "pnp_depth_err_mm": gap.z, "pnp_lateral_err_mm": gap.xy().norm(), "landmark_scale": scale,
+                "landmark_median_px": median(&at_pnp.landmark_errors_px).ok(),
+                // Where PnP's error lies: along the viewing axis or across it (camera frame).
+                "pnp_depth_err_mm": at_pnp.depth_err_mm, "pnp_lateral_err_mm": at_pnp.lateral_err_mm,
+                "landmark_scale": scale,
                 "ms": ms, "landmarks_ms": r.timings.landmarks_ms, "pnp_ms": r.timings.pnp_ms,
                 "refine_ms": r.timings.refine_ms, "partial_view": case.meta.render.partial_view,
             })
         );
-        errors.push(err);
-        pnp_errors.push(err_pnp);
-        times.push(ms);
+        refined.push(Some(at_end));
+        pnp.push(Some(at_pnp));
     }
-    if errors.is_empty() {
-        return Err("no views".into());
-    }
+    let ms_per_image = mean(&times)?;
+    let end = MethodSummary::new(&refined, ms_per_image)?;
+    let start = MethodSummary::new(&pnp, ms_per_image)?;
     println!(
         "{}",
         serde_json::json!({
-            "cases": errors.len(),
-            "median_mtre_mm": median(&errors)?,
-            "gfr_10mm": gfr(&errors, 10.0)?,
-            "success_2mm": errors.iter().filter(|e| **e < 2.0).count() as f64 / errors.len() as f64,
-            "median_mtre_pnp_mm": median(&pnp_errors)?,
-            "gfr_10mm_pnp": gfr(&pnp_errors, 10.0)?,
+            "cases": end.cases,
+            "median_mtre_mm": end.mtre_p50,
+            "gfr_10mm": end.gfr10,
+            "success_2mm": end.success_2mm,
+            "median_mtre_pnp_mm": start.mtre_p50,
+            "gfr_10mm_pnp": start.gfr10,
             "median_ms": median(&times)?,
             "prepare_ms": prepare_ms,
             "refine": registration.config().refine.is_some(),
             "weights": weights_path.display().to_string(),
+            "registered": end,
+            "pnp": start,
         })
     );
     Ok(())

@@ -168,11 +168,6 @@ pub fn camera_from_euler(meta: &CaseJson) -> Result<Camera, DevError> {
     Ok(Camera::new(detector, view.world_to_camera()))
 }
 
-fn median(mut v: Vec<f64>) -> f64 {
-    v.sort_by(f64::total_cmp);
-    v[v.len() / 2]
-}
-
 /// Our Siddon DRR of the case's own rays (DiffDRR's source and targets), row-major.
 pub fn render_reference_rays(case: &Case, density: &Volume<f32>) -> Result<Vec<f32>, DevError> {
     let source = Point3::from(Vector3::from(case.meta.source));
@@ -215,7 +210,7 @@ pub fn compare(case: &Case, density: &Volume<f32>, timing_reps: usize) -> Result
         max_target_err_mm,
         max_proj_err_px,
         euler_target_err_mm,
-        median_ms: median(times),
+        median_ms: rayemb::geom::median(&times)?,
         diffdrr_ms: case.meta.diffdrr_cpu_render_seconds_2threads * 1e3,
     })
 }

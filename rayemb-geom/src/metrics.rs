@@ -88,6 +88,10 @@ pub fn percentile(values: &[f64], q: f64) -> Result<f64, GeomError> {
     let pos = q / 100.0 * (s.len() - 1) as f64;
     let lo = pos.floor() as usize;
     let hi = pos.ceil() as usize;
+    if s[hi] == s[lo] {
+        // Also keeps two infinite order statistics (failed views) from making NaN.
+        return Ok(s[lo]);
+    }
     Ok(s[lo] + (s[hi] - s[lo]) * (pos - lo as f64))
 }
 
@@ -179,5 +183,6 @@ mod tests {
         assert!(percentile(&[1.0, f64::NAN], 50.0).is_err());
         assert!(percentile(&[1.0], 101.0).is_err());
         assert_eq!(percentile(&[7.0], 30.0).unwrap(), 7.0);
+        assert_eq!(percentile(&[1.0, f64::INFINITY, f64::INFINITY], 90.0).unwrap(), f64::INFINITY);
     }
 }

@@ -34,6 +34,7 @@
 #![deny(missing_docs)]
 
 mod error;
+pub mod eval;
 pub mod landmarks;
 pub mod registration;
 
