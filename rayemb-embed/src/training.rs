@@ -306,6 +306,10 @@ pub struct StepRecord {
     pub backward_ms: f64,
     /// Time in gradient clipping and the optimiser (ms).
     pub optimizer_ms: f64,
+    /// The learning rate of this step's update. Records written before the field existed
+    /// read as 0.
+    #[serde(default)]
+    pub learning_rate: f64,
 }
 
 /// Trains an encoder on one or more scenes (CTs or phantoms): each step draws its queries and
@@ -839,6 +843,7 @@ impl Trainer {
                 forward_ms,
                 backward_ms,
                 optimizer_ms,
+                learning_rate: self.adam.lr,
             };
             let last = self.step == self.config.steps
                 || self.config.time_budget_s.is_some_and(|b| start.elapsed().as_secs_f64() >= b);

@@ -175,6 +175,21 @@ fn the_learning_rate_decays_by_cosine_and_bad_rates_are_refused() {
 }
 
 #[test]
+fn a_time_budget_can_end_the_decay_of_the_rate() {
+    // A budget far shorter than one step: the run stops after its first step, and with the
+    // decay tied to the budget that step already uses the final rate.
+    let mut c = tiny_config(1000).with_final_lr_fraction(0.1);
+    c.time_budget_s = Some(1e-9);
+    let steps_only = Trainer::new(tiny_encoder(), c.clone(), [scene()]).unwrap().run(None, |_| {}).unwrap();
+    assert_eq!(steps_only.len(), 1);
+    assert!((steps_only[0].learning_rate - c.learning_rate).abs() < 1e-12, "{:?}", steps_only[0]);
+    c.decay_over_time_budget = true;
+    let by_time = Trainer::new(tiny_encoder(), c.clone(), [scene()]).unwrap().run(None, |_| {}).unwrap();
+    assert_eq!(by_time.len(), 1);
+    assert!((by_time[0].learning_rate - 0.1 * c.learning_rate).abs() < 1e-12, "{:?}", by_time[0]);
+}
+
+#[test]
 fn a_zoomed_trainer_learns_on_windows_and_its_weights_embed_in_windows() {
     let config = tiny_config(40).with_zoom(2);
     let mut t = Trainer::new(tiny_encoder(), config.clone(), [scene()]).unwrap();
