@@ -100,25 +100,19 @@ fn main() -> Result<(), rayemb_dev::DevError> {
         let result = registration.register(&case.image);
         let ms = t.elapsed().as_secs_f64() * 1e3;
         times.push(ms);
+        let measured = result.and_then(|r| {
+            let (found_px, true_px): (Vec<_>, Vec<_>) = r
+                .landmarks
+                .iter()
+                .filter_map(|l| case.camera.project(&registration.points()[l.point]).map(|uv| (l.pixel, uv)))
+                .unzip();
+            let at_pnp =
+                ViewMetrics::new(&landmarks, &case.camera, &r.pnp.pose)?.with_landmark_errors(&found_px, &true_px)?;
+            let at_end = ViewMetrics::new(&landmarks, &case.camera, &r.pose)?;
+            Ok((r, found_px, true_px, at_pnp, at_end))
+        });
         // A view the pipeline cannot register counts as a gross failure, as in the paper.
-        let r = match result {
-            Ok(r) => r,
-            Err(e) => {
-                println!("{}", serde_json::json!({"case": case.name, "error": e.to_string(), "ms": ms}));
-                refined.push(None);
-                pnp.push(None);
-                continue;
-            }
-        };
-        let (found_px, true_px): (Vec<_>, Vec<_>) = r
-            .landmarks
-            .iter()
-            .filter_map(|l| case.camera.project(&registration.points()[l.point]).map(|uv| (l.pixel, uv)))
-            .unzip();
-        let metrics = ViewMetrics::new(&landmarks, &case.camera, &r.pnp.pose)
-            .and_then(|m| m.with_landmark_errors(&found_px, &true_px))
-            .and_then(|m| Ok((m, ViewMetrics::new(&landmarks, &case.camera, &r.pose)?)));
-        let (at_pnp, at_end) = match metrics {
+        let (r, found_px, true_px, at_pnp, at_end) = match measured {
             Ok(m) => m,
             Err(e) => {
                 println!("{}", serde_json::json!({"case": case.name, "error": e.to_string(), "ms": ms}));
