@@ -112,13 +112,13 @@ impl ViewMetrics {
 pub struct MethodSummary {
     /// Number of views.
     pub cases: usize,
-    /// mTRE percentiles (mm).
+    /// 25th percentile of mTRE (mm).
     pub mtre_p25: f64,
     /// Median mTRE (mm).
     pub mtre_p50: f64,
     /// 95th percentile of mTRE (mm).
     pub mtre_p95: f64,
-    /// mPD percentiles (mm on the detector).
+    /// 25th percentile of mPD (mm on the detector).
     pub mpd_p25: f64,
     /// Median mPD (mm).
     pub mpd_p50: f64,
