@@ -213,9 +213,12 @@ fn main() -> Result<(), rayemb_dev::DevError> {
     let log_path = args.out.with_extension("metrics.jsonl");
     // A sitting cut off after its last checkpoint logged steps that the resumed run repeats: keep
     // only the records up to the checkpoint's step so the log has each step once.
+    // Written whole and renamed, so a crash here leaves the old log, not half of it.
     let kept = if args.resume { log_up_to(&log_path, trainer.steps_done()) } else { String::new() };
-    let mut log = std::fs::File::create(&log_path)?;
-    log.write_all(kept.as_bytes())?;
+    let tmp = log_path.with_extension("metrics.jsonl.tmp");
+    std::fs::write(&tmp, kept)?;
+    std::fs::rename(&tmp, &log_path)?;
+    let mut log = std::fs::OpenOptions::new().append(true).open(&log_path)?;
     let bar = ProgressBar::new(args.steps as u64);
     bar.set_style(ProgressStyle::with_template("{bar:40} {pos}/{len} {elapsed_precise} eta {eta} {msg}")?);
     bar.set_position(trainer.steps_done() as u64);
