@@ -4,7 +4,17 @@
 //!   `v in [r, r + 1)`, the pixel frame written down in `rayemb_geom`'s crate docs;
 //! - [`Image::resampled`] and [`Image::binned`], the one resampler every crate uses (area
 //!   weights when shrinking, linear when enlarging), with [`Image::cropped`];
-//! - PNG export ([`Image::save_png`], [`PngOptions`], [`Window`]).
+//! - PNG export ([`Image::save_png`], [`PngOptions`], [`Window`]);
+//! - X-ray readers: [`XrayFile::read`] recognises DICOM, PNG, TIFF and npy files by their
+//!   content and returns the pixels as stored (DICOM rescale applied, never normalised or
+//!   inverted) with the [`XrayMeta`] the file carries: pixel spacing, source distances,
+//!   photometric interpretation, pixel intensity relationship (raw `LIN` or `LOG`), bits
+//!   stored;
+//! - the [`IntensityModel`] that converts an X-ray to line integrals once (line integrals as
+//!   they are, raw intensities by `-ln(I / I0)`, display-inverted images by a flip), with
+//!   [`IntensityModel::from_meta`] for what a file's tags imply, and the [`FieldOfView`] (a
+//!   border, a circle, a mask) as per-pixel weights;
+//! - a DICOM writer for tests and examples ([`Image::save_dicom`], [`DicomXrayOptions`]).
 //!
 //! The crate sits at the bottom of the workspace, beside `rayemb-geom`, and depends on neither
 //! of them: an image knows its pixels, a `rayemb_geom::Detector` knows their geometry, and
@@ -19,11 +29,21 @@
 //! ```
 #![deny(missing_docs)]
 
+mod atomic;
+mod dicom;
 mod error;
+mod fov;
 mod image;
+mod intensity;
+mod npy;
 mod png;
+mod read;
 mod resample;
 
+pub use dicom::DicomXrayOptions;
 pub use error::ImageError;
+pub use fov::{Circle, FieldOfView};
 pub use image::Image;
+pub use intensity::IntensityModel;
 pub use png::{PngOptions, Window};
+pub use read::{IntensityRelationship, Photometric, XrayFile, XrayFormat, XrayMeta};

@@ -4,6 +4,7 @@ use std::path::Path;
 
 use serde::{Deserialize, Serialize};
 
+use crate::atomic::write_atomically;
 use crate::error::ImageError;
 use crate::image::Image;
 
@@ -122,22 +123,11 @@ impl Image {
             let px: Vec<u8> = grey.iter().map(|g| (g * 255.0).round() as u8).collect();
             image::DynamicImage::ImageLuma8(image::ImageBuffer::from_raw(w, h, px).ok_or_else(buffer_error)?)
         };
-        let file_name = path.file_name().ok_or_else(|| ImageError::InvalidParameter {
-            what: "PNG path",
-            reason: format!("{} has no file name", path.display()),
-        })?;
-        let tmp = path.with_file_name(format!(".{}.tmp{}", file_name.to_string_lossy(), std::process::id()));
-        let written = dynimg.save_with_format(&tmp, image::ImageFormat::Png);
-        if let Err(e) = written {
-            let _ = std::fs::remove_file(&tmp);
-            return Err(match e {
+        write_atomically(path, "PNG path", |tmp| {
+            dynimg.save_with_format(tmp, image::ImageFormat::Png).map_err(|e| match e {
                 image::ImageError::IoError(io) => ImageError::io(path, io),
                 other => ImageError::Codec(other),
-            });
-        }
-        std::fs::rename(&tmp, path).map_err(|e| {
-            let _ = std::fs::remove_file(&tmp);
-            ImageError::io(path, e)
+            })
         })
     }
 }
