@@ -102,6 +102,116 @@ pub enum DrrError {
         /// What is wrong with it.
         reason: String,
     },
+    /// A file that claims to be DICOM (the `DICM` magic, or a `.dcm` name) but cannot be parsed,
+    /// is truncated, or holds something a CT slice cannot be (several frames, colour samples).
+    #[error("{path}: invalid DICOM: {reason}")]
+    Dicom {
+        /// The file.
+        path: PathBuf,
+        /// What is wrong with it.
+        reason: String,
+    },
+    /// A directory with no DICOM image file in it (files without the DICOM magic and
+    /// DICOMDIR index files are not counted).
+    #[error("{dir}: no DICOM files")]
+    NoDicomFiles {
+        /// The directory.
+        dir: PathBuf,
+    },
+    /// A directory that holds slices of more than one series; pick one with
+    /// [`Volume::from_dicom_series_uid`](crate::Volume::from_dicom_series_uid).
+    #[error("{dir}: {} DICOM series ({}); pick one by its SeriesInstanceUID", .uids.len(), .uids.join(", "))]
+    MultipleSeries {
+        /// The directory.
+        dir: PathBuf,
+        /// Every SeriesInstanceUID found, sorted.
+        uids: Vec<String>,
+    },
+    /// The series asked for is not in the directory.
+    #[error("{dir}: no DICOM series {uid:?}; the directory holds {}", .available.join(", "))]
+    SeriesNotFound {
+        /// The directory.
+        dir: PathBuf,
+        /// The SeriesInstanceUID asked for.
+        uid: String,
+        /// The SeriesInstanceUIDs found, sorted.
+        available: Vec<String>,
+    },
+    /// A slice whose grid differs from the rest of its series (rows, columns, pixel spacing,
+    /// orientation, or a position off the line through the others).
+    #[error("{file}: {what} is {got}, but {reference} has {expected}")]
+    InconsistentSlices {
+        /// The slice that differs.
+        file: PathBuf,
+        /// The slice it was compared with.
+        reference: PathBuf,
+        /// Which attribute differs.
+        what: &'static str,
+        /// The reference's value.
+        expected: String,
+        /// This slice's value.
+        got: String,
+    },
+    /// Slices that are not evenly spaced along the slice normal (a missing slice, or a series
+    /// of several stacks).
+    #[error(
+        "{dir}: slices are not evenly spaced: {gap_mm} mm between {first} and {second}, the other gaps are {expected_mm} mm"
+    )]
+    UnevenSlices {
+        /// The directory.
+        dir: PathBuf,
+        /// The slice before the gap (along the normal).
+        first: PathBuf,
+        /// The slice after the gap.
+        second: PathBuf,
+        /// The gap found (mm, along the slice normal).
+        gap_mm: f64,
+        /// The median gap of the series (mm).
+        expected_mm: f64,
+    },
+    /// Two slices of one series at the same position.
+    #[error("{first} and {second} are both at {position_mm} mm along the slice normal")]
+    DuplicateSlices {
+        /// One slice.
+        first: PathBuf,
+        /// The other.
+        second: PathBuf,
+        /// Their position along the slice normal (mm, DICOM patient frame).
+        position_mm: f64,
+    },
+    /// A DICOM file in a transfer syntax this build cannot decode (compressed pixel data).
+    #[error(
+        "{path}: transfer syntax {name} ({uid}) is not supported; only uncompressed (Implicit or Explicit VR Little Endian) DICOM is read"
+    )]
+    UnsupportedTransferSyntax {
+        /// The file.
+        path: PathBuf,
+        /// The transfer syntax UID.
+        uid: String,
+        /// Its name.
+        name: &'static str,
+    },
+    /// A DICOM slice without an element a CT volume needs.
+    #[error("{path}: DICOM element {element} is missing")]
+    MissingDicomElement {
+        /// The file.
+        path: PathBuf,
+        /// The element's keyword (for example `ImagePositionPatient`).
+        element: &'static str,
+    },
+    /// A DICOM element whose value is unusable (not numbers, the wrong count, not finite,
+    /// direction cosines that are not unit or not orthogonal).
+    #[error("{path}: DICOM element {element} = {value:?}: {reason}")]
+    BadDicomElement {
+        /// The file.
+        path: PathBuf,
+        /// The element's keyword.
+        element: &'static str,
+        /// Its value as text.
+        value: String,
+        /// What is wrong with it.
+        reason: String,
+    },
     /// An image error (size, pixels, PNG export).
     #[error(transparent)]
     Image(#[from] ImageError),

@@ -1,7 +1,11 @@
 //! CT volumes and digitally reconstructed radiographs (DRRs).
 //!
 //! - [`Volume`] (CT voxels with their voxel-to-world affine), [`LabelMap`] and [`Mask`], read
-//!   from NIfTI-1 (`.nii`, `.nii.gz`) with [`Volume::from_nifti`];
+//!   from NIfTI-1 (`.nii`, `.nii.gz`) with [`Volume::from_nifti`]; CTs also from a directory of
+//!   uncompressed DICOM slices with [`Volume::from_dicom_series`] (or one series of several with
+//!   [`Volume::from_dicom_series_uid`]), and from either with [`Volume::open`]. Both readers
+//!   give CT world in RAS+ mm (DICOM's LPS patient frame is flipped in x and y), so a DICOM
+//!   series and its NIfTI conversion read as the same volume;
 //! - [`HuConversion`]: Hounsfield units to DiffDRR's density (to match the peer) or to physical
 //!   attenuation;
 //! - renderers behind one [`Renderer`] trait: exact incremental [`Siddon`] tracing and
@@ -31,6 +35,7 @@
 
 mod attenuation;
 mod bricks;
+mod dicom;
 mod error;
 mod mask;
 mod nifti;
