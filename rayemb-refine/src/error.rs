@@ -45,6 +45,38 @@ pub enum RefineError {
         /// Its standard deviation.
         std: f64,
     },
+    /// A field-of-view mask with a weight outside `[0, 1]` (or NaN). Weights are 0 outside the
+    /// field of view, 1 inside, fractions for partly covered pixels.
+    #[error("{what}: weight {value} at index {index} is not in [0, 1]")]
+    InvalidMask {
+        /// Which input.
+        what: &'static str,
+        /// The first offending index (row-major).
+        index: usize,
+        /// Its value.
+        value: f32,
+    },
+    /// A field-of-view mask whose size differs from the X-ray's.
+    #[error("FOV mask is {got:?} pixels (height, width), the X-ray {expected:?}")]
+    MaskSize {
+        /// The X-ray's height and width.
+        expected: [usize; 2],
+        /// The mask's height and width.
+        got: [usize; 2],
+    },
+    /// A field-of-view mask with (almost) nothing inside: its weights sum to fewer pixels than
+    /// the similarity needs.
+    #[error("{what} holds {weight:.3} pixels' worth of weight at binning {binning}; at least {required} needed")]
+    MaskTooSmall {
+        /// Which mask (or which part of a similarity found too little of it).
+        what: &'static str,
+        /// The image binning it was seen at (1: the image as given).
+        binning: usize,
+        /// The weights' sum found (for a patch window: the best-covered window's).
+        weight: f64,
+        /// The least sum accepted.
+        required: f64,
+    },
     /// An invalid setting.
     #[error("invalid {what}: {reason}")]
     InvalidParameter {
@@ -81,4 +113,12 @@ pub(crate) fn check_len(what: &'static str, values: &[f32], expected: usize) -> 
         return Err(RefineError::SizeMismatch { what, expected, got: values.len() });
     }
     Ok(())
+}
+
+/// Refuses a mask weight outside `[0, 1]` (NaN included).
+pub(crate) fn check_weights(what: &'static str, weights: &[f32]) -> Result<(), RefineError> {
+    match weights.iter().position(|v| !(0.0..=1.0).contains(v)) {
+        Some(index) => Err(RefineError::InvalidMask { what, index, value: weights[index] }),
+        None => Ok(()),
+    }
 }

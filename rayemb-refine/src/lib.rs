@@ -4,12 +4,16 @@
 //!
 //! - [`ncc`](global_ncc): global NCC, patch NCC ([`local_ncc`], box sums over every window),
 //!   gradient NCC and the paper's weighted multi-scale sum ([`Similarity`]), each with its exact
-//!   gradient with respect to the DRR's pixels;
+//!   gradient with respect to the DRR's pixels, and each also within a field-of-view mask
+//!   ([`global_ncc_masked`], [`Similarity::evaluate_masked`]: per-pixel weights in `[0, 1]`,
+//!   pixels of weight 0 take no part whatever their values);
 //! - [`RayMarcher`]: trilinear ray marching at a fixed step whose pose Jacobian is exact, computed
 //!   in the same pass as the DRR;
 //! - [`Refiner`]: Adam (AMSGrad) on the se(3) log parameters of a perturbation of the pose, with
 //!   separate rotation and translation learning rates, StepLR, best-pose tracking, early
-//!   stopping, a coarse-to-fine schedule ([`Level`]) and optional sparse rendering ([`Sparse`]).
+//!   stopping, a coarse-to-fine schedule ([`Level`]) and optional sparse rendering ([`Sparse`]);
+//!   [`Refiner::refine_masked`] scores only the X-ray's field of view (a collimated or circular
+//!   C-arm image).
 //!
 //! Frames follow `rayemb_geom`'s crate docs: poses map CT world to camera (mm, rad); images are
 //! row-major `f32` with row 0 at the top. Perturbations ([`perturb`]) are in the camera frame,
@@ -45,6 +49,6 @@ mod refine;
 
 pub use adam::{Adam, StepLr};
 pub use error::RefineError;
-pub use ncc::{PatchSize, Similarity, SimilarityWorkspace, global_ncc, local_ncc};
+pub use ncc::{PatchSize, Similarity, SimilarityWorkspace, global_ncc, global_ncc_masked, local_ncc};
 pub use ray_march::{MarchVolume, RayMarcher, perturb, pose_gradient};
 pub use refine::{EarlyStop, Level, RefineConfig, Refinement, Refiner, Sparse};

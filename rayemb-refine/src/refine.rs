@@ -9,8 +9,8 @@ use rayemb_geom::{Camera, Detector, Pose, RigidTransform};
 use rayemb_image::Image;
 
 use crate::adam::{Adam, StepLr};
-use crate::error::{RefineError, check_finite};
-use crate::ncc::{Similarity, SimilarityWorkspace, global_ncc, std_of};
+use crate::error::{RefineError, check_finite, check_weights};
+use crate::ncc::{Similarity, SimilarityWorkspace, global_ncc, global_ncc_drawn, std_of};
 use crate::ray_march::{MarchVolume, RayMarcher, perturb, pose_gradient};
 
 /// One resolution of the coarse-to-fine schedule.
@@ -86,7 +86,9 @@ impl Default for EarlyStop {
 }
 
 /// Sparse rendering: each iteration renders a fresh seeded random `fraction` of the pixels and
-/// scores them by global NCC (patch terms need whole neighbourhoods, so they are dropped).
+/// scores them by global NCC (patch terms need whole neighbourhoods, so they are dropped). With
+/// a field-of-view mask ([`Refiner::refine_masked`]) only pixels of weight > 0 are drawn (the
+/// fraction is of those) and their weights enter the NCC.
 ///
 /// ```
 /// let s = rayemb_refine::Sparse { fraction: 0.25, seed: 7 };
@@ -378,6 +380,10 @@ pub struct Refinement {
     pub history: Vec<f64>,
 }
 
+/// The least weight a field-of-view mask must keep at every level (the sum of its binned
+/// weights, in that level's pixels).
+const MIN_INSIDE_PIXELS: f64 = 16.0;
+
 /// Pose refinement against one CT: holds the ray-marching volumes of every level, prepared once.
 ///
 /// ```
@@ -470,6 +476,66 @@ impl Refiner {
     /// # Ok::<(), Box<dyn std::error::Error>>(())
     /// ```
     pub fn refine(&self, xray: &Image, initial: &Camera) -> Result<Refinement, RefineError> {
+        self.refine_masked(xray, None, initial)
+    }
+
+    /// [`refine`](Self::refine) within the X-ray's field of view. `fov` (`None`: the whole
+    /// image, [`refine`](Self::refine)) is an image of the X-ray's size holding per-pixel
+    /// weights in `[0, 1]`: 0 outside the field of view (beyond a collimator or the image
+    /// intensifier's circle, where a real X-ray is black, or huge after log conversion, while
+    /// the DRR still shows anatomy), 1 inside, fractions for partly covered pixels. The
+    /// similarity is the masked one ([`Similarity::evaluate_masked`]; sparse mode draws only
+    /// pixels of weight > 0 and weighs them), so pixels outside take no part at all: the
+    /// X-ray's values there may be anything, even NaN or infinite (inside they must be finite).
+    ///
+    /// Each level bins the X-ray as [`refine`](Self::refine) does (block means,
+    /// [`Image::binned`]) and the mask by the least weight in each block: a coarse pixel counts
+    /// only as much as its least-covered pixel, so a block reaching outside the field of view
+    /// gets weight 0 (and its mean, which may have read anything, is never used). The covered
+    /// fraction (the mask's block mean) would be the obvious weight, but a partly covered
+    /// block pairs the mean of the X-ray's inside part with a DRR of the whole block: a bias
+    /// along the field of view's edge that pulls the pose (on a collimated 64-pixel phantom
+    /// view refined at 32 pixels, 2.5 to 4 mm from the truth instead of 0.35 to 1.2 mm). With
+    /// an all-ones mask the refinement is [`refine`](Self::refine)'s.
+    ///
+    /// Errors, besides [`refine`](Self::refine)'s: a mask of another size
+    /// ([`RefineError::MaskSize`]), a weight outside `[0, 1]` or NaN
+    /// ([`RefineError::InvalidMask`]), a mask whose weights sum to fewer than 16 pixels at the
+    /// X-ray's resolution or at any level's binning (of that level's pixels;
+    /// [`RefineError::MaskTooSmall`]), and an X-ray that is constant inside the mask
+    /// ([`RefineError::Constant`]); a mask too thin for the similarity (no patch-NCC window a
+    /// quarter covered at some level, see [`Similarity::evaluate_masked`]) fails at that
+    /// level's first iteration.
+    ///
+    /// ```
+    /// use rayemb_drr::{Phantom, Renderer, Siddon};
+    /// use rayemb_geom::{CArmPose, Camera, Detector, nalgebra::Vector3};
+    /// use rayemb_image::Image;
+    /// use rayemb_refine::{Level, RefineConfig, RefineError, Refiner};
+    /// let mu = Phantom::builder().dims([48, 48, 48]).build()?.attenuation()?;
+    /// let truth = Camera::new(Detector::square(48, 300.0, 1020.0)?, CArmPose::ap(850.0, mu.center()).world_to_camera());
+    /// let mut xray = Siddon::default().render(&mu, &truth)?;
+    /// // A circular collimator: outside the disc the log-converted X-ray is a huge constant.
+    /// let inside = |i: usize| ((i / 48) as f64 - 23.5).hypot((i % 48) as f64 - 23.5) < 20.0;
+    /// let fov = Image::new(48, 48, (0..48 * 48).map(|i| if inside(i) { 1.0 } else { 0.0 }).collect())?;
+    /// let blocked = 10.0 * xray.max();
+    /// xray.data_mut().iter_mut().enumerate().filter(|(i, _)| !inside(*i)).for_each(|(_, v)| *v = blocked);
+    /// let start = truth.with_pose(CArmPose::ap(850.0, mu.center() + Vector3::new(4.0, 0.0, -3.0)).world_to_camera());
+    /// let config = RefineConfig::default().with_levels(vec![Level::new(1, [1, 1, 1], 2.0, 60)?])?.with_learning_rates(7e-3, 1.0)?;
+    /// let refiner = Refiner::new(&mu, config)?;
+    /// let r = refiner.refine_masked(&xray, Some(&fov), &start)?;
+    /// let (_, err_mm) = r.pose.distance(truth.world_to_camera());
+    /// assert!(err_mm < 2.0, "{err_mm}");
+    /// let small = Image::new(24, 24, vec![1.0; 24 * 24])?;
+    /// assert!(matches!(refiner.refine_masked(&xray, Some(&small), &start), Err(RefineError::MaskSize { .. })));
+    /// # Ok::<(), Box<dyn std::error::Error>>(())
+    /// ```
+    pub fn refine_masked(
+        &self,
+        xray: &Image,
+        fov: Option<&Image>,
+        initial: &Camera,
+    ) -> Result<Refinement, RefineError> {
         let det = *initial.detector();
         if xray.height() != det.height() || xray.width() != det.width() {
             return Err(RefineError::SizeMismatch {
@@ -481,11 +547,46 @@ impl Refiner {
         if xray.data().is_empty() {
             return Err(RefineError::Empty { what: "X-ray" });
         }
-        check_finite("X-ray", xray.data())?;
-        let (std, constant) = std_of(xray.data());
-        if constant {
-            return Err(RefineError::Constant { what: "X-ray", std });
+        match fov {
+            None => {
+                check_finite("X-ray", xray.data())?;
+                let (std, constant) = std_of(xray.data(), None);
+                if constant {
+                    return Err(RefineError::Constant { what: "X-ray", std });
+                }
+            }
+            Some(mask) => {
+                if (mask.height(), mask.width()) != (xray.height(), xray.width()) {
+                    return Err(RefineError::MaskSize {
+                        expected: [xray.height(), xray.width()],
+                        got: [mask.height(), mask.width()],
+                    });
+                }
+                check_weights("FOV mask", mask.data())?;
+                check_inside_weight(mask, 1)?;
+                let (x, w) = (xray.data(), mask.data());
+                if let Some(index) = (0..x.len()).find(|&i| w[i] > 0.0 && !x[i].is_finite()) {
+                    return Err(RefineError::NonFinite { what: "X-ray (inside the FOV mask)", index });
+                }
+                let (std, constant) = std_of(x, Some(w));
+                if constant {
+                    return Err(RefineError::Constant { what: "X-ray inside the FOV mask", std });
+                }
+            }
         }
+        // Every level's images first: a mask too small for some level fails before any work.
+        let images = self
+            .config
+            .levels
+            .iter()
+            .map(|l| {
+                let li = bin(xray, fov, &det, l.image_binning)?;
+                if let Some(m) = &li.mask {
+                    check_inside_weight(m, l.image_binning)?;
+                }
+                Ok(li)
+            })
+            .collect::<Result<Vec<_>, RefineError>>()?;
         let p0 = *initial.world_to_camera();
         let pivot = p0.apply(&self.center);
         let lr = {
@@ -498,9 +599,9 @@ impl Refiner {
         let mut iteration = 0usize;
         let mut best = (f64::NEG_INFINITY, xi);
         let mut rng = self.config.sparse.map(|s| ChaCha8Rng::seed_from_u64(s.seed));
-        for (li, level) in self.config.levels.iter().enumerate() {
-            let (image, detector) = bin(xray, &det, level.image_binning)?;
-            let mut ws = LevelWorkspace::new(&image, self.config.sparse);
+        for (li, (level, LevelImage { image, mask, detector })) in self.config.levels.iter().zip(&images).enumerate() {
+            let (mask, detector) = (mask.as_ref(), *detector);
+            let mut ws = LevelWorkspace::new(image, mask, self.config.sparse);
             let marcher = RayMarcher::default().with_step_mm(level.step_mm)?;
             let volume = &self.volumes[self.level_volume[li]];
             // Scores of different levels are not comparable: each level restarts the search
@@ -516,7 +617,8 @@ impl Refiner {
                     volume,
                     &camera,
                     &pivot,
-                    &image,
+                    image,
+                    mask,
                     &self.config.similarity,
                     rng.as_mut(),
                 )?;
@@ -562,17 +664,54 @@ fn left_jacobian(xi: &Vector6<f64>) -> nalgebra::Matrix6<f64> {
     j
 }
 
-/// `xray` averaged over `b x b` blocks ([`Image::binned`]: trailing rows and columns that do not
-/// fill a block are dropped) and the detector whose pixels are those blocks.
-fn bin(xray: &Image, det: &Detector, b: usize) -> Result<(Image, Detector), RefineError> {
-    if b == 1 {
-        return Ok((xray.clone(), *det));
+/// Refuses a (binned) mask whose weights sum to fewer than [`MIN_INSIDE_PIXELS`].
+fn check_inside_weight(mask: &Image, binning: usize) -> Result<(), RefineError> {
+    let weight = mask.data().iter().map(|v| f64::from(*v)).sum::<f64>();
+    if weight < MIN_INSIDE_PIXELS {
+        return Err(RefineError::MaskTooSmall { what: "FOV mask", binning, weight, required: MIN_INSIDE_PIXELS });
     }
-    let binned =
+    Ok(())
+}
+
+/// One level's X-ray, its field-of-view weights (if masked) and the detector whose pixels they
+/// are.
+struct LevelImage {
+    image: Image,
+    mask: Option<Image>,
+    detector: Detector,
+}
+
+/// `xray` averaged over `b x b` blocks ([`Image::binned`]: trailing rows and columns that do not
+/// fill a block are dropped) and the detector whose pixels are those blocks. With a mask, each
+/// block's weight is the least weight of its pixels (see [`Refiner::refine_masked`] for why
+/// not their mean), and blocks of weight 0, whose means may have read anything, are set to 0.
+fn bin(xray: &Image, fov: Option<&Image>, det: &Detector, b: usize) -> Result<LevelImage, RefineError> {
+    if b == 1 {
+        return Ok(LevelImage { image: xray.clone(), mask: fov.cloned(), detector: *det });
+    }
+    let mut image =
         xray.binned(b).map_err(|e| RefineError::InvalidParameter { what: "image binning", reason: e.to_string() })?;
-    let (h, w) = (binned.height(), binned.width());
-    let coarse = det.cropped(0, 0, h * b, w * b)?.rescaled(h, w)?;
-    Ok((binned, coarse))
+    let (h, w) = (image.height(), image.width());
+    let mask = match fov {
+        None => None,
+        Some(fov) => {
+            let mut weight = vec![f32::INFINITY; h * w];
+            for r in 0..h * b {
+                for c in 0..w * b {
+                    let o = (r / b) * w + c / b;
+                    weight[o] = weight[o].min(fov.get(r, c));
+                }
+            }
+            for (v, wt) in image.data_mut().iter_mut().zip(&weight) {
+                if *wt <= 0.0 {
+                    *v = 0.0;
+                }
+            }
+            Some(Image::new(h, w, weight)?)
+        }
+    };
+    let detector = det.cropped(0, 0, h * b, w * b)?.rescaled(h, w)?;
+    Ok(LevelImage { image, mask, detector })
 }
 
 /// Buffers of one level, allocated once per level and reused every iteration.
@@ -581,25 +720,57 @@ struct LevelWorkspace {
     jacobian: Vec<[f32; 6]>,
     grad: Vec<f64>,
     similarity: SimilarityWorkspace,
-    /// Sparse mode: a permutation of all pixels whose prefix is the current draw, and the
-    /// X-ray's values at those pixels.
+    /// Sparse mode: a permutation of all pixels (with a mask: of those of weight > 0) whose
+    /// prefix is the current draw, and the X-ray's values and the mask's weights at those pixels.
     permutation: Vec<usize>,
     subset: Vec<usize>,
     fixed: Vec<f32>,
+    fixed_weights: Vec<f32>,
 }
 
 impl LevelWorkspace {
-    fn new(image: &Image, sparse: Option<Sparse>) -> Self {
+    fn new(image: &Image, mask: Option<&Image>, sparse: Option<Sparse>) -> Self {
         let n = image.data().len();
-        let k = sparse.map_or(n, |s| ((s.fraction * n as f64).round() as usize).clamp(2.min(n), n));
+        let permutation: Vec<usize> = match (sparse, mask) {
+            (None, _) => Vec::new(),
+            (Some(_), None) => (0..n).collect(),
+            (Some(_), Some(m)) => (0..n).filter(|i| m.data()[*i] > 0.0).collect(),
+        };
+        let drawable = if sparse.is_some() { permutation.len() } else { n };
+        let k =
+            sparse.map_or(n, |s| ((s.fraction * drawable as f64).round() as usize).clamp(2.min(drawable), drawable));
+        let sparse_len = if sparse.is_some() { k } else { 0 };
         Self {
             values: vec![0.0; k],
             jacobian: vec![[0.0; 6]; k],
             grad: vec![0.0; k],
             similarity: SimilarityWorkspace::new(image.height(), image.width()),
-            permutation: if sparse.is_some() { (0..n).collect() } else { Vec::new() },
-            subset: vec![0; if sparse.is_some() { k } else { 0 }],
-            fixed: vec![0.0; if sparse.is_some() { k } else { 0 }],
+            permutation,
+            subset: vec![0; sparse_len],
+            fixed: vec![0.0; sparse_len],
+            fixed_weights: vec![0.0; if mask.is_some() { sparse_len } else { 0 }],
+        }
+    }
+
+    /// Sparse mode: draws the next subset of pixels and gathers the X-ray's values (and the
+    /// mask's weights) there.
+    fn draw(&mut self, rng: &mut ChaCha8Rng, image: &Image, mask: Option<&Image>) {
+        // A partial Fisher-Yates shuffle draws k distinct pixels without allocating.
+        let (n, k) = (self.permutation.len(), self.subset.len());
+        for i in 0..k {
+            let j = rng.random_range(i..n);
+            self.permutation.swap(i, j);
+        }
+        self.subset.copy_from_slice(&self.permutation[..k]);
+        // Sorted, neighbouring rays run one after another through the same voxels.
+        self.subset.sort_unstable();
+        for (f, p) in self.fixed.iter_mut().zip(&self.subset) {
+            *f = image.data()[*p];
+        }
+        if let Some(m) = mask {
+            for (f, p) in self.fixed_weights.iter_mut().zip(&self.subset) {
+                *f = m.data()[*p];
+            }
         }
     }
 
@@ -611,23 +782,13 @@ impl LevelWorkspace {
         camera: &Camera,
         pivot: &Point3<f64>,
         image: &Image,
+        mask: Option<&Image>,
         similarity: &Similarity,
         rng: Option<&mut ChaCha8Rng>,
     ) -> Result<(f64, Vector6<f64>), RefineError> {
         let score = match rng {
             Some(rng) => {
-                // A partial Fisher-Yates shuffle draws k distinct pixels without allocating.
-                let (n, k) = (self.permutation.len(), self.subset.len());
-                for i in 0..k {
-                    let j = rng.random_range(i..n);
-                    self.permutation.swap(i, j);
-                }
-                self.subset.copy_from_slice(&self.permutation[..k]);
-                // Sorted, neighbouring rays run one after another through the same voxels.
-                self.subset.sort_unstable();
-                for (f, p) in self.fixed.iter_mut().zip(&self.subset) {
-                    *f = image.data()[*p];
-                }
+                self.draw(rng, image, mask);
                 marcher.render_into(
                     volume,
                     camera,
@@ -636,14 +797,18 @@ impl LevelWorkspace {
                     &mut self.values,
                     Some(&mut self.jacobian),
                 )?;
-                global_ncc(&self.values, &self.fixed, Some(&mut self.grad))?
+                match mask {
+                    None => global_ncc(&self.values, &self.fixed, Some(&mut self.grad))?,
+                    Some(_) => global_ncc_drawn(&self.values, &self.fixed, &self.fixed_weights, Some(&mut self.grad))?,
+                }
             }
             None => {
                 marcher.render_into(volume, camera, pivot, None, &mut self.values, Some(&mut self.jacobian))?;
-                similarity.evaluate_with(
+                similarity.evaluate_masked_with(
                     &mut self.similarity,
                     &self.values,
                     image.data(),
+                    mask.map(Image::data),
                     image.height(),
                     image.width(),
                     Some(&mut self.grad),
@@ -675,12 +840,53 @@ mod tests {
     fn binning_keeps_projections() {
         let det = Detector::new(10, 12, 1000.0, 1.0, 1.5).unwrap().with_principal_point(5.5, 4.0).unwrap();
         let img = Image::new(10, 12, (0..120).map(|i| i as f32).collect()).unwrap();
-        let (b, d) = bin(&img, &det, 2).unwrap();
+        let LevelImage { image: b, mask, detector: d } = bin(&img, None, &det, 2).unwrap();
+        assert!(mask.is_none());
         assert_eq!((b.height(), b.width()), (5, 6));
         assert_eq!(b.get(0, 0), (0.0 + 1.0 + 12.0 + 13.0) / 4.0);
         let p = Point3::new(30.0, -20.0, 800.0);
         let pose = Pose::identity();
         let (fine, coarse) = (Camera::new(det, pose).project(&p).unwrap(), Camera::new(d, pose).project(&p).unwrap());
         assert!((fine.x / 2.0 - coarse.x).abs() < 1e-12 && (fine.y / 2.0 - coarse.y).abs() < 1e-12);
+    }
+
+    #[test]
+    fn masked_binning_takes_each_blocks_least_weight_and_never_reads_outside() {
+        let det = Detector::new(4, 6, 1000.0, 1.0, 1.0).unwrap();
+        let mut img = Image::new(4, 6, (0..24).map(|i| i as f32).collect()).unwrap();
+        // Block (0, 2) (pixels 4, 5, 10, 11) has one pixel outside, which holds NaN.
+        let mut fov = Image::new(4, 6, vec![1.0; 24]).unwrap();
+        fov.data_mut()[5] = 0.0;
+        img.data_mut()[5] = f32::NAN;
+        fov.data_mut()[18] = 0.5; // a partly covered pixel in block (1, 0)
+        let LevelImage { image, mask, .. } = bin(&img, Some(&fov), &det, 2).unwrap();
+        let mask = mask.unwrap();
+        assert_eq!(mask.data(), &[1.0, 1.0, 0.0, 0.5, 1.0, 1.0]);
+        assert_eq!(image.get(0, 0), (0.0 + 1.0 + 6.0 + 7.0) / 4.0); // an inside block: its plain mean
+        assert_eq!(image.get(0, 2), 0.0); // the block reaching outside: not its NaN mean
+        assert!(image.data().iter().all(|v| v.is_finite()));
+    }
+
+    #[test]
+    fn sparse_draws_only_pixels_inside_the_mask() {
+        let (h, w) = (8, 8);
+        let img = Image::new(h, w, (0..h * w).map(|i| i as f32).collect()).unwrap();
+        let fov = Image::new(h, w, (0..h * w).map(|i| if i % w < 3 { 0.0 } else { 0.75 }).collect()).unwrap();
+        let sparse = Sparse { fraction: 0.5, seed: 1 };
+        let mut ws = LevelWorkspace::new(&img, Some(&fov), Some(sparse));
+        // Half of the 40 inside pixels.
+        assert_eq!(ws.subset.len(), 20);
+        let mut rng = ChaCha8Rng::seed_from_u64(1);
+        let mut seen = vec![false; h * w];
+        for _ in 0..20 {
+            ws.draw(&mut rng, &img, Some(&fov));
+            for (k, p) in ws.subset.iter().enumerate() {
+                assert!(fov.data()[*p] > 0.0, "pixel {p} is outside");
+                assert_eq!((ws.fixed[k], ws.fixed_weights[k]), (img.data()[*p], 0.75));
+                seen[*p] = true;
+            }
+        }
+        // The draws vary and reach every inside pixel.
+        assert_eq!(seen.iter().filter(|s| **s).count(), 40);
     }
 }
