@@ -50,12 +50,12 @@ fn registration_on_the_example_ct_reaches_two_millimetres_from_the_xray_alone() 
     // Bad X-rays are errors that name the problem.
     let small = Image::new(64, 64, vec![0.5; 64 * 64]).unwrap();
     let e = reg.register(&small).unwrap_err();
-    assert!(matches!(&e, RayembError::Input { reason } if reason.contains("64 x 64")), "{e}");
+    assert!(matches!(&e, RayembError::XraySize { got: [64, 64], .. }), "{e}");
     let mut data = case.image.data().to_vec();
     data[300] = f32::NAN;
     let nan = Image::new(case.image.height(), case.image.width(), data).unwrap();
     let e = reg.register(&nan).unwrap_err();
-    assert!(matches!(&e, RayembError::Input { reason } if reason.contains("pixel 300")), "{e}");
+    assert!(e.to_string().contains("pixel 300"), "{e}");
 }
 
 #[test]
@@ -78,6 +78,66 @@ fn registration_of_a_phantom_xray_recovers_its_pose() {
     eprintln!("phantom: mTRE {err:.2} mm (PnP {err_pnp:.2} mm, {} inliers)", r.pnp.num_inliers);
     assert!(err < 1.0, "mTRE {err:.2} mm after refinement (PnP {err_pnp:.2} mm)");
     assert!(err < err_pnp, "refinement made it worse: {err_pnp:.2} -> {err:.2} mm");
+    assert!(r.agreement > 0.5 && r.warnings.is_empty(), "agreement {}, {:?}", r.agreement, r.warnings);
+}
+
+#[test]
+fn a_c_arm_style_xray_registers_like_its_line_integrals() {
+    // The same view as a C-arm delivers it: 4x the pixels, raw intensities with noise, a
+    // circular collimator (no photons outside); and the 256 px line integrals it came from.
+    use rayemb::Xray;
+    use rayemb::drr::{HuConversion, Renderer, Siddon};
+    use rayemb::geom::{CArmPose, Camera};
+    use rayemb::image::{FieldOfView, IntensityModel};
+    let phantom = Phantom::builder().build().unwrap();
+    let density = HuConversion::diffdrr().with_bone_multiplier(2.0).apply(phantom.hu()).unwrap();
+    let small = Detector::square(256, 300.0, 1020.0).unwrap();
+    let large = small.rescaled(1024, 1024).unwrap();
+    let truth = CArmPose::new(-0.3, 0.15, -0.05, 870.0, density.center()).world_to_camera();
+    let lines = Siddon::default().render(&density, &Camera::new(large, truth)).unwrap();
+    let scale = 4.0 / lines.max();
+    let fov = FieldOfView::circle(512.0, 512.0, 470.0);
+    let inside = fov.weights(1024, 1024).unwrap();
+    let mut state = 0x9e3779b97f4a7c15u64;
+    let raw: Vec<f32> = lines
+        .data()
+        .iter()
+        .zip(inside.data())
+        .map(|(x, w)| {
+            // A 1 % multiplicative noise from a small deterministic generator.
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            let noise = 1.0 + 0.01 * ((state >> 11) as f64 / (1u64 << 53) as f64 - 0.5) as f32;
+            if *w < 0.5 { 0.0 } else { 60000.0 * (-x * scale).exp() * noise }
+        })
+        .collect();
+    let raw = rayemb::image::Image::new(1024, 1024, raw).unwrap();
+    let config =
+        RegistrationConfig::default().with_templates(TemplateGrid::default().with_steps(6, 6)).with_points(1000);
+    let check = rayemb::landmarks::sample_points(&phantom.bone_mask(), 100, 7).unwrap();
+
+    let reg_large =
+        Registration::new(weights("phantoms.safetensors"), phantom.hu(), &phantom.bone_mask(), &large, config.clone())
+            .unwrap();
+    assert_eq!(reg_large.working_detector().width(), 256);
+    let xray = Xray::new(raw.clone()).with_intensity(IntensityModel::Raw { air_level: None }).with_fov(fov.clone());
+    let r = reg_large.register_xray(&xray).unwrap();
+    let err = mtre(&check, &truth, &r.pose).unwrap();
+    eprintln!("C-arm style: mTRE {err:.2} mm, agreement {:.2}, {:?}", r.agreement, r.timings);
+    assert!(err < 1.0, "mTRE {err:.2} mm");
+    assert!(r.agreement > 0.5 && r.warnings.is_empty(), "agreement {}, {:?}", r.agreement, r.warnings);
+    // Landmarks come back in the 1024 px frame, inside the collimator.
+    assert!(r.landmarks.iter().all(|l| (l.pixel.x - 512.0).hypot(l.pixel.y - 512.0) < 470.0 + 4.0));
+
+    // The same raw image given as line integrals: bone dark, and the result says so. (The
+    // refinement maximises NCC and can find a wrong pose that correlates, 0.82 here, so the
+    // landmarks' disagreement is what gives it away.)
+    let wrong = reg_large.register_xray(&Xray::new(raw).with_fov(fov));
+    if let Ok(w) = wrong {
+        eprintln!("raw as line integrals: agreement {:.2}, {:?}", w.agreement, w.warnings);
+        assert!(w.warnings.iter().any(|w| w.to_string().contains("intensity model")), "{:?}", w.warnings);
+    }
 }
 
 #[test]
@@ -88,10 +148,16 @@ fn bad_registration_settings_are_errors_before_any_rendering() {
     let w = weights("phantoms.safetensors");
     let too_few = RegistrationConfig::default().with_points(3);
     let e = Registration::new(w.clone(), ct, &phantom.bone_mask(), &det, too_few).unwrap_err();
-    assert!(matches!(&e, RayembError::Input { reason } if reason.contains("at least 4 points")), "{e}");
+    assert!(
+        matches!(&e, RayembError::Config { what: "points", reason } if reason.contains("at least 4 points")),
+        "{e}"
+    );
     let bad_bone = RegistrationConfig::default().with_bone_multiplier(f32::NAN);
     let e = Registration::new(w.clone(), ct, &phantom.bone_mask(), &det, bad_bone).unwrap_err();
-    assert!(matches!(&e, RayembError::Input { reason } if reason.contains("bone multiplier")), "{e}");
+    assert!(matches!(&e, RayembError::Config { what: "bone_multiplier", .. }), "{e}");
+    let tiny = RegistrationConfig::default().with_working_size(8);
+    let e = Registration::new(w.clone(), ct, &phantom.bone_mask(), &det, tiny).unwrap_err();
+    assert!(matches!(&e, RayembError::Config { what: "working_size", .. }), "{e}");
     let bad_pnp = RegistrationConfig::default().with_pnp(rayemb::pnp::PnpConfig::default().with_confidence(1.5));
     let e = Registration::new(w.clone(), ct, &phantom.bone_mask(), &det, bad_pnp).unwrap_err();
     assert!(matches!(e, RayembError::Pnp(_)), "{e}");

@@ -329,7 +329,7 @@ fn fmt3(v: &Vector3<f64>) -> String {
 fn check_same_grid(reference: &SliceHeader, s: &SliceHeader) -> Result<(), DrrError> {
     let differ = |what: &'static str, expected: String, got: String| DrrError::InconsistentSlices {
         file: s.path.clone(),
-        reference: reference.path.clone(),
+        reference: Box::new(reference.path.clone()),
         what,
         expected,
         got,
@@ -413,7 +413,7 @@ fn arrange(dir: &Path, mut slices: Vec<SliceHeader>) -> Result<(Vec<SliceHeader>
             if (s.position - predicted).norm() > tol {
                 return Err(DrrError::InconsistentSlices {
                     file: s.path.clone(),
-                    reference: slices[0].path.clone(),
+                    reference: Box::new(slices[0].path.clone()),
                     what: "ImagePositionPatient (off the line through the first and last slices)",
                     expected: fmt3(&predicted),
                     got: fmt3(&s.position),

@@ -139,12 +139,13 @@ pub enum DrrError {
     },
     /// A slice whose grid differs from the rest of its series (rows, columns, pixel spacing,
     /// orientation, or a position off the line through the others).
-    #[error("{file}: {what} is {got}, but {reference} has {expected}")]
+    #[error("{file}: {what} is {got}, but {} has {expected}", reference.display())]
     InconsistentSlices {
         /// The slice that differs.
         file: PathBuf,
-        /// The slice it was compared with.
-        reference: PathBuf,
+        /// The slice it was compared with (boxed to keep the error, and every `Result` that
+        /// holds it, small).
+        reference: Box<PathBuf>,
         /// Which attribute differs.
         what: &'static str,
         /// The reference's value.

@@ -7,7 +7,24 @@
 /// assert!(e.to_string().contains("empty image"));
 /// ```
 #[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
 pub enum RayembError {
+    /// A setting of [`RegistrationConfig`](crate::RegistrationConfig) that cannot work.
+    #[error("invalid setting {what}: {reason}")]
+    Config {
+        /// The setting.
+        what: &'static str,
+        /// Why.
+        reason: String,
+    },
+    /// An X-ray whose size is not its detector's.
+    #[error("the X-ray is {} x {} px, its detector {} x {}", got[0], got[1], expected[0], expected[1])]
+    XraySize {
+        /// The detector's rows and columns.
+        expected: [usize; 2],
+        /// The X-ray's.
+        got: [usize; 2],
+    },
     /// An input the pipeline cannot use.
     #[error("invalid input: {reason}")]
     Input {
@@ -17,12 +34,13 @@ pub enum RayembError {
     /// From `rayemb-geom`.
     #[error(transparent)]
     Geom(#[from] rayemb_geom::GeomError),
-    /// An image error (size, pixels, PNG export).
+    /// An image error (size, pixels, files; boxed like [`Drr`](Self::Drr)).
     #[error(transparent)]
-    Image(#[from] rayemb_image::ImageError),
-    /// From `rayemb-drr`.
+    Image(Box<rayemb_image::ImageError>),
+    /// From `rayemb-drr` (boxed: its DICOM errors carry several paths, and a small error keeps
+    /// every `Result` of the facade small).
     #[error(transparent)]
-    Drr(#[from] rayemb_drr::DrrError),
+    Drr(Box<rayemb_drr::DrrError>),
     /// From `rayemb-embed`.
     #[error(transparent)]
     Embed(#[from] rayemb_embed::EmbedError),
@@ -35,4 +53,16 @@ pub enum RayembError {
     /// From `rayemb-refine`.
     #[error(transparent)]
     Refine(#[from] rayemb_refine::RefineError),
+}
+
+impl From<rayemb_drr::DrrError> for RayembError {
+    fn from(e: rayemb_drr::DrrError) -> Self {
+        RayembError::Drr(Box::new(e))
+    }
+}
+
+impl From<rayemb_image::ImageError> for RayembError {
+    fn from(e: rayemb_image::ImageError) -> Self {
+        RayembError::Image(Box::new(e))
+    }
 }

@@ -14,7 +14,8 @@
 //! | [`refine`] | `rayemb-refine` | NCC similarities, exact pose gradients of trilinear DRRs, Adam refinement |
 //!
 //! and [`landmarks`] joins them into the paper's landmark detection (templates, subspaces, TTA),
-//! [`registration`] into the whole pipeline: landmarks, PnP, refinement ([`Registration`]).
+//! [`registration`] into the whole pipeline: landmarks, PnP, refinement ([`Registration`]), and
+//! [`xray`] holds the X-ray as a C-arm delivers it (any size, intensity model, field of view).
 //!
 //! The frames and units every module uses are written once, in [`geom`]'s crate docs.
 //!
@@ -37,6 +38,7 @@ mod error;
 pub mod eval;
 pub mod landmarks;
 pub mod registration;
+pub mod xray;
 
 pub use error::RayembError;
 pub use rayemb_drr as drr;
@@ -46,4 +48,5 @@ pub use rayemb_image as image;
 pub use rayemb_pnp as pnp;
 pub use rayemb_refine as refine;
 pub use rayemb_subspace as subspace;
-pub use registration::{Registration, RegistrationConfig, RegistrationResult};
+pub use registration::{Registration, RegistrationConfig, RegistrationResult, Warning};
+pub use xray::Xray;

@@ -8,23 +8,24 @@
 
 use std::time::Instant;
 
-use nalgebra::Point3;
+use nalgebra::{Point2, Point3};
 
-use crate::drr::{HuConversion, Mask, Volume};
+use crate::drr::{HuConversion, Mask, Renderer, Siddon, Volume};
 use crate::embed::Weights;
 use crate::error::RayembError;
 use crate::geom::{Camera, Detector, Pose, TemplateGrid};
 use crate::image::Image;
 use crate::landmarks::{Landmark, Templates, detect, sample_points};
 use crate::pnp::{Correspondences, Intrinsics, PnpConfig, PnpResult, PnpSolver};
-use crate::refine::{RefineConfig, Refinement, Refiner};
+use crate::refine::{RefineConfig, Refinement, Refiner, global_ncc};
 use crate::subspace::{TemplateBank, TtaConfig};
+use crate::xray::{WorkingXray, Xray};
 
 /// Settings of [`Registration`]. The defaults are the paper's: the 18 x 18 template grid, 3000
 /// points in the bone mask, the top 600 by similarity over 10 test-time-augmentation rounds of 4
 /// templates, MAGSAC++ with a 10 px threshold, 10000 iterations and confidence 0.9999; then the
 /// paper's multi-scale NCC refinement on a schedule of ours, [`RefineConfig::precise`] (32, 64
-/// and 128 px levels of a 256 px X-ray).
+/// and 128 px levels of the 256 px working image every X-ray is resampled to).
 ///
 /// ```
 /// use rayemb::registration::RegistrationConfig;
@@ -60,6 +61,10 @@ pub struct RegistrationConfig {
     /// ([`HuConversion::with_bone_multiplier`]): one value for every X-ray, since a real X-ray's
     /// bone contrast is unknown. 2 is the middle of the range DiffDRR's users draw from.
     pub bone_multiplier: f32,
+    /// The long side (px) of the working image every X-ray is resampled to (area weights,
+    /// aspect ratio kept; a smaller X-ray is used as it is). The refinement's levels bin the
+    /// working image, so they are the same in pixels whatever the C-arm's resolution.
+    pub working_size: usize,
     /// Seed of every random choice: points, template subsets, minimal samples.
     pub seed: u64,
 }
@@ -74,6 +79,7 @@ impl Default for RegistrationConfig {
             pnp: PnpConfig::default(),
             refine: Some(RefineConfig::precise()),
             bone_multiplier: 2.0,
+            working_size: 256,
             seed: 0,
         }
     }
@@ -149,6 +155,12 @@ impl RegistrationConfig {
         self
     }
 
+    /// Sets [`working_size`](Self::working_size) (default `256`).
+    pub fn with_working_size(mut self, working_size: usize) -> Self {
+        self.working_size = working_size;
+        self
+    }
+
     /// Sets [`seed`](Self::seed) (default `0`).
     pub fn with_seed(mut self, seed: u64) -> Self {
         self.seed = seed;
@@ -159,17 +171,21 @@ impl RegistrationConfig {
 /// Wall time of each stage of one [`Registration::register`] call, in milliseconds.
 ///
 /// ```
-/// let t = rayemb::registration::Timings { landmarks_ms: 300.0, pnp_ms: 2.0, refine_ms: 400.0 };
-/// assert_eq!(t.total_ms(), 702.0);
+/// let t = rayemb::registration::Timings { input_ms: 5.0, landmarks_ms: 300.0, pnp_ms: 2.0, refine_ms: 400.0, check_ms: 3.0 };
+/// assert_eq!(t.total_ms(), 710.0);
 /// ```
-#[derive(Debug, Clone, Copy, PartialEq, Default)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, serde::Serialize)]
 pub struct Timings {
+    /// The intensity conversion, the field of view and the resampling to the working image.
+    pub input_ms: f64,
     /// Preprocessing, the encoder, the similarity search and TTA.
     pub landmarks_ms: f64,
     /// The robust PnP solve.
     pub pnp_ms: f64,
     /// Refinement (0 without it).
     pub refine_ms: f64,
+    /// The agreement check of the found pose ([`RegistrationResult::agreement`]).
+    pub check_ms: f64,
 }
 
 impl Timings {
@@ -177,7 +193,7 @@ impl Timings {
     ///
     /// See [`Timings`] for an example.
     pub fn total_ms(&self) -> f64 {
-        self.landmarks_ms + self.pnp_ms + self.refine_ms
+        self.input_ms + self.landmarks_ms + self.pnp_ms + self.refine_ms + self.check_ms
     }
 }
 
@@ -195,16 +211,68 @@ pub struct RegistrationResult {
     /// the PnP pose without refinement.
     pub pose: Pose,
     /// The landmarks the pose was solved from, best first (the top `tta.top_k` of the points
-    /// the X-ray's view holds, fewer when it holds fewer); `landmarks[i]` is correspondence `i`
-    /// of [`pnp`](Self::pnp)'s weights, and its `point` indexes [`Registration::points`].
+    /// the X-ray's view holds, fewer when it holds fewer, none outside its field of view), in
+    /// the pixel frame of the X-ray as given; `landmarks[i]` is correspondence `i` of
+    /// [`pnp`](Self::pnp)'s weights, and its `point` indexes [`Registration::points`].
     pub landmarks: Vec<Landmark>,
     /// The PnP solve (its pose is the refinement's start).
     pub pnp: PnpResult,
     /// The refinement, when configured.
     pub refinement: Option<Refinement>,
+    /// How well the X-ray agrees with a DRR of the CT at the found pose: their NCC inside the
+    /// field of view, at a quarter of the working resolution, in `[-1, 1]`. A correct pose
+    /// of a correctly converted X-ray correlates clearly positively; a negative value means the
+    /// X-ray is likely not line integrals (see [`warnings`](Self::warnings)).
+    pub agreement: f64,
+    /// What looks wrong with this registration, in words a user can act on.
+    pub warnings: Vec<Warning>,
     /// Time per stage.
     pub timings: Timings,
 }
+
+/// Something a registration found suspicious: the pose is returned, but should not be trusted
+/// without a look.
+///
+/// ```
+/// let w = rayemb::registration::Warning::NegativeAgreement { ncc: -0.4 };
+/// assert!(w.to_string().contains("intensity model"));
+/// ```
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[non_exhaustive]
+pub enum Warning {
+    /// The X-ray anti-correlates with the DRR at the found pose.
+    #[error(
+        "the X-ray anti-correlates with the CT's DRR at the found pose (NCC {ncc:.2}): its intensity model is \
+         likely wrong, e.g. raw detector intensities or a display-inverted image given as line integrals \
+         (try --intensity raw or --intensity inverted)"
+    )]
+    NegativeAgreement {
+        /// The agreement found.
+        ncc: f64,
+    },
+    /// Few of the landmarks agree with the PnP pose.
+    #[error(
+        "only {inliers} of {landmarks} landmarks agree with the PnP pose: the X-ray's intensity model may be \
+         wrong (raw intensities or a display-inverted image given as line integrals: try --intensity raw or \
+         --intensity inverted), it may show another part of the body than the CT, or the detector geometry \
+         (pixel spacing, source-to-detector distance) may be wrong"
+    )]
+    FewInliers {
+        /// PnP inliers.
+        inliers: usize,
+        /// Landmarks found.
+        landmarks: usize,
+    },
+}
+
+/// Agreement below this is a [`Warning::NegativeAgreement`].
+const AGREEMENT_WARNING: f64 = 0.0;
+
+/// Fewer PnP inliers than this fraction of the landmarks is a [`Warning::FewInliers`].
+const INLIER_WARNING: f64 = 0.2;
+
+/// The agreement check renders at this fraction of the working resolution.
+const CHECK_SCALE: usize = 4;
 
 /// Registration against one CT: the templates, the bone points' template embeddings and the
 /// refinement volumes, prepared once; then one pose per X-ray.
@@ -258,8 +326,13 @@ pub struct RegistrationResult {
 #[derive(Debug)]
 pub struct Registration {
     weights: Weights,
+    /// The X-rays' detector, as given.
     detector: Detector,
+    /// The same detector at the working resolution.
+    working: Detector,
     templates: Templates,
+    /// The templates' physical attenuation: the agreement check's DRRs.
+    attenuation: Volume<f32>,
     points: Vec<Point3<f64>>,
     bank: TemplateBank,
     /// The config's search and solver with its seed, built once.
@@ -270,7 +343,8 @@ pub struct Registration {
 }
 
 impl Registration {
-    /// Prepares registration of X-rays taken with `detector` to `ct` (HU, CT-world affine):
+    /// Prepares registration of X-rays taken with `detector` (the C-arm's: any size; X-rays are
+    /// resampled to [`RegistrationConfig::working_size`]) to `ct` (HU, CT-world affine):
     /// renders and embeds the template grid with `weights` (the CT block-averaged as
     /// [`RegistrationConfig::template_downsample`] says, physical attenuation), samples the
     /// bone points in `bone` (a mask on any grid; points in CT world) and reads their template
@@ -286,13 +360,21 @@ impl Registration {
         config: RegistrationConfig,
     ) -> Result<Self, RayembError> {
         if config.points < 4 {
-            return Err(RayembError::Input {
+            return Err(RayembError::Config {
+                what: "points",
                 reason: format!("registration needs at least 4 points, the config asks for {}", config.points),
             });
         }
         if !config.bone_multiplier.is_finite() || config.bone_multiplier <= 0.0 {
-            return Err(RayembError::Input {
-                reason: format!("bone multiplier must be positive and finite, got {}", config.bone_multiplier),
+            return Err(RayembError::Config {
+                what: "bone_multiplier",
+                reason: format!("must be positive and finite, got {}", config.bone_multiplier),
+            });
+        }
+        if config.working_size < 16 {
+            return Err(RayembError::Config {
+                what: "working_size",
+                reason: format!("must be at least 16 px, got {}", config.working_size),
             });
         }
         ct.check_same_grid(bone)
@@ -304,7 +386,9 @@ impl Registration {
         let factors = config.template_downsample_for(&weights, ct.spacing());
         let coarse = if factors == [1, 1, 1] { ct.clone() } else { ct.downsample(factors)? };
         let attenuation = HuConversion::physical().apply(&coarse)?;
-        let templates = Templates::render(&weights, &attenuation, &config.templates, detector)?;
+        let (wh, ww) = crate::xray::working_dims(detector.height(), detector.width(), config.working_size);
+        let working = detector.rescaled(wh, ww)?;
+        let templates = Templates::render(&weights, &attenuation, &config.templates, &working)?;
         let bank = templates.bank(&points)?;
         let refiner = match &config.refine {
             Some(rc) => {
@@ -313,54 +397,121 @@ impl Registration {
             }
             None => None,
         };
-        Ok(Self { weights, detector: *detector, templates, points, bank, tta, solver, refiner, config })
+        Ok(Self {
+            weights,
+            detector: *detector,
+            working,
+            templates,
+            attenuation,
+            points,
+            bank,
+            tta,
+            solver,
+            refiner,
+            config,
+        })
     }
 
-    /// Finds the pose of `xray`, an image of the detector given to [`new`](Self::new) (row 0 at
-    /// the top, brighter where more attenuating: line integrals or log-converted intensities).
+    /// Finds the pose of `xray`, line integrals of the whole detector given to
+    /// [`new`](Self::new) (row 0 at the top, brighter where more attenuating); for raw or
+    /// inverted intensities and collimated images use [`register_xray`](Self::register_xray).
     ///
     /// Errors name the stage: an image of the wrong size or with non-finite pixels, too few
     /// landmarks for PnP, a solve that finds no pose, a refinement that cannot run.
     ///
     /// See [`Registration`] for an example.
     pub fn register(&self, xray: &Image) -> Result<RegistrationResult, RayembError> {
-        let (h, w) = (self.detector.height(), self.detector.width());
-        if xray.height() != h || xray.width() != w {
-            return Err(RayembError::Input {
-                reason: format!("the X-ray is {} x {} px, the detector {h} x {w}", xray.height(), xray.width()),
-            });
-        }
-        if let Some(i) = xray.data().iter().position(|v| !v.is_finite()) {
-            return Err(RayembError::Input {
-                reason: format!("X-ray pixel {i} (row {}, column {}) is not finite", i / w, i % w),
-            });
-        }
-        let t0 = Instant::now();
-        let landmarks = detect(&self.weights, &self.bank, xray, &self.detector, &self.tta)?;
-        let landmarks_ms = ms_since(t0);
+        self.register_xray(&Xray::new(xray.clone()))
+    }
 
-        let t1 = Instant::now();
+    /// Finds the pose of `xray`, an image of the detector given to [`new`](Self::new) with its
+    /// intensity model and field of view: converted to line integrals once, resampled to the
+    /// working resolution, then landmarks (none outside the field of view), PnP, refinement
+    /// (NCC inside the field of view) and the agreement check, which warns when the X-ray
+    /// anti-correlates with the CT at the found pose.
+    ///
+    /// See [`Registration`] for an example.
+    pub fn register_xray(&self, xray: &Xray) -> Result<RegistrationResult, RayembError> {
+        let t = Instant::now();
+        let working = self.working_xray(xray)?;
+        let input_ms = ms_since(t);
+
+        let t = Instant::now();
+        let mut landmarks = detect(&self.weights, &self.bank, &working.image, &working.detector, &self.tta)?;
+        landmarks.retain(|l| working.sees(l.pixel.x, l.pixel.y));
+        let landmarks_ms = ms_since(t);
+
+        let t = Instant::now();
         let points: Vec<Point3<f64>> = landmarks.iter().map(|l| self.points[l.point]).collect();
         let pixels: Vec<_> = landmarks.iter().map(|l| l.pixel).collect();
         let scores: Vec<f64> = landmarks.iter().map(|l| f64::from(l.similarity)).collect();
         let correspondences = Correspondences::new(&points, &pixels)?.with_scores(&scores)?;
-        let pnp = self.solver.solve(&correspondences, &Intrinsics::from_detector(&self.detector))?;
-        let pnp_ms = ms_since(t1);
+        let pnp = self.solver.solve(&correspondences, &Intrinsics::from_detector(&working.detector))?;
+        let pnp_ms = ms_since(t);
 
-        let t2 = Instant::now();
+        let t = Instant::now();
         let refinement = match &self.refiner {
-            Some(r) => Some(r.refine(xray, &Camera::new(self.detector, pnp.pose))?),
+            Some(r) => {
+                Some(r.refine_masked(&working.image, working.fov.as_ref(), &Camera::new(working.detector, pnp.pose))?)
+            }
             None => None,
         };
-        let refine_ms = if refinement.is_some() { ms_since(t2) } else { 0.0 };
+        let refine_ms = if refinement.is_some() { ms_since(t) } else { 0.0 };
         let pose = refinement.as_ref().map_or(pnp.pose, |r| r.pose);
+
+        let t = Instant::now();
+        let agreement = self.agreement(&working, &pose)?;
+        let check_ms = ms_since(t);
+        let mut warnings = Vec::new();
+        if agreement < AGREEMENT_WARNING {
+            warnings.push(Warning::NegativeAgreement { ncc: agreement });
+        }
+        if (pnp.num_inliers as f64) < INLIER_WARNING * landmarks.len() as f64 {
+            warnings.push(Warning::FewInliers { inliers: pnp.num_inliers, landmarks: landmarks.len() });
+        }
+        // Landmarks are reported in the pixels of the X-ray as given.
+        let (sx, sy) = (
+            self.detector.width() as f64 / working.detector.width() as f64,
+            self.detector.height() as f64 / working.detector.height() as f64,
+        );
+        for l in &mut landmarks {
+            l.pixel = Point2::new(l.pixel.x * sx, l.pixel.y * sy);
+        }
         Ok(RegistrationResult {
             pose,
             landmarks,
             pnp,
             refinement,
-            timings: Timings { landmarks_ms, pnp_ms, refine_ms },
+            agreement,
+            warnings,
+            timings: Timings { input_ms, landmarks_ms, pnp_ms, refine_ms, check_ms },
         })
+    }
+
+    /// `xray` as registration sees it: line integrals at the working resolution, with its
+    /// field of view and detector there.
+    ///
+    /// See [`Registration`] for an example.
+    pub fn working_xray(&self, xray: &Xray) -> Result<WorkingXray, RayembError> {
+        WorkingXray::new(xray, &self.detector, self.config.working_size)
+    }
+
+    /// The NCC of the working X-ray and a DRR of the templates' attenuation at `pose`, inside the
+    /// field of view, at a quarter of the working resolution.
+    fn agreement(&self, working: &WorkingXray, pose: &crate::geom::Pose) -> Result<f64, RayembError> {
+        let (h, w) = (working.detector.height(), working.detector.width());
+        let (ch, cw) = ((h / CHECK_SCALE).max(8), (w / CHECK_SCALE).max(8));
+        let detector = working.detector.rescaled(ch, cw)?;
+        let drr = Siddon::default().render(&self.attenuation, &Camera::new(detector, *pose))?;
+        let xray = working.image.resampled(ch, cw)?;
+        let fov = match &working.fov {
+            Some(f) => Some(f.resampled(ch, cw)?),
+            None => None,
+        };
+        let inside = |i: usize| fov.as_ref().is_none_or(|f| f.data()[i] >= 0.5);
+        let (a, b): (Vec<f32>, Vec<f32>) =
+            (0..ch * cw).filter(|i| inside(*i)).map(|i| (drr.data()[i], xray.data()[i])).unzip();
+        Ok(global_ncc(&a, &b, None)?)
     }
 
     /// The bone points (CT world, mm) landmarks index.
@@ -382,6 +533,13 @@ impl Registration {
     /// See [`Registration`] for an example.
     pub fn detector(&self) -> &Detector {
         &self.detector
+    }
+
+    /// The detector at the working resolution (what landmarks, PnP and refinement use).
+    ///
+    /// See [`Registration`] for an example.
+    pub fn working_detector(&self) -> &Detector {
+        &self.working
     }
 
     /// The settings.

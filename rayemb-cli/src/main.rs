@@ -1,0 +1,383 @@
+//! The `rayemb` command: from a CT and a C-arm's X-ray file to the C-arm pose, as JSON.
+//!
+//! ```text
+//! rayemb register --ct CT.nii.gz --mask MASK.nii.gz --xray FILE --sdd 1020 --pixel-spacing 0.1953125 \
+//!     --intensity raw [--weights W.safetensors] [--overlay out.png]
+//! rayemb render --ct CT.nii.gz --view 20,-10,0,850 --out drr.png
+//! ```
+//!
+//! JSON goes to stdout (one object), messages and progress to stderr. Exit codes: 0 a pose was
+//! found (read its `warnings`), 2 bad arguments, 3 an input that cannot be read or used (a file,
+//! a geometry, a mask on another grid), 4 the registration found no pose.
+
+mod overlay;
+
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+use std::time::Instant;
+
+use clap::{Parser, Subcommand};
+use rayemb::drr::{BoneSource, HuConversion, Renderer, Siddon, Volume};
+use rayemb::embed::Weights;
+use rayemb::geom::{CArmPose, Camera, Detector, Pose};
+use rayemb::image::{Circle, FieldOfView, Image, IntensityModel, PngOptions, Window, XrayFile, XrayMeta};
+use rayemb::{RayembError, Registration, RegistrationConfig, Xray};
+
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
+/// The shipped patient-wide encoder, embedded so that the command needs no weights file.
+static DEFAULT_WEIGHTS: &[u8] = include_bytes!("../../weights/patient-wide-without-vhf.safetensors");
+
+/// 2D/3D registration of C-arm X-rays to a CT with ray embeddings (RayEmb, ACCV 2024).
+#[derive(Parser)]
+#[command(name = "rayemb", version, about)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Find the C-arm pose of an X-ray (PNG, TIFF, npy or DICOM) relative to a CT; prints JSON.
+    Register(Box<RegisterArgs>),
+    /// Render a DRR of a CT at a C-arm view as a PNG.
+    Render(RenderArgs),
+}
+
+/// The CT and its bone.
+#[derive(clap::Args)]
+struct CtArgs {
+    /// The CT: a NIfTI file (HU) or a directory holding one DICOM series.
+    #[arg(long)]
+    ct: PathBuf,
+    /// The bone mask on the CT's grid: a binary 0/1 NIfTI (every 1 is bone), a TotalSegmentator
+    /// label map (any other labels), or `hu:T` (voxels at or above T HU).
+    #[arg(long)]
+    mask: Option<String>,
+    /// Bone = voxels at or above this HU (instead of --mask).
+    #[arg(long, conflicts_with = "mask")]
+    bone_hu: Option<f32>,
+}
+
+/// The detector's geometry where the X-ray file does not say it.
+#[derive(clap::Args)]
+struct GeometryArgs {
+    /// Source-to-detector distance (mm); default: the DICOM's DistanceSourceToDetector.
+    #[arg(long)]
+    sdd: Option<f64>,
+    /// Pixel spacing on the detector (mm): one value, or `column,row` spacings; default: the
+    /// DICOM's ImagerPixelSpacing.
+    #[arg(long, value_delimiter = ',', num_args = 1..=2)]
+    pixel_spacing: Option<Vec<f64>>,
+    /// Principal point `u,v` (px, pixel frame: (0, 0) the top-left corner); default: the image
+    /// centre.
+    #[arg(long, value_delimiter = ',', num_args = 2)]
+    principal_point: Option<Vec<f64>>,
+}
+
+#[derive(clap::Args)]
+struct RegisterArgs {
+    #[command(flatten)]
+    ct: CtArgs,
+    /// The X-ray: PNG or TIFF (8/16 bit grey), .npy (2-D) or DICOM.
+    #[arg(long)]
+    xray: PathBuf,
+    #[command(flatten)]
+    geometry: GeometryArgs,
+    /// What the X-ray's values are: `line-integral` (brighter where more attenuating),
+    /// `raw` (detector intensities, converted with -ln(I / I0), I0 estimated), `raw:I0`, or
+    /// `inverted` (display image, bone dark); `auto`: from the DICOM's
+    /// PixelIntensityRelationship, else line-integral.
+    #[arg(long, default_value = "auto")]
+    intensity: String,
+    /// Field of view: a circle `u,v,r` (px).
+    #[arg(long, value_delimiter = ',', num_args = 3)]
+    fov_circle: Option<Vec<f64>>,
+    /// Field of view: pixels cut off each edge.
+    #[arg(long, default_value_t = 0)]
+    fov_border: usize,
+    /// Field of view: a mask image of the X-ray's size (non-zero inside).
+    #[arg(long)]
+    fov_mask: Option<PathBuf>,
+    /// Encoder weights (default: the embedded patient-wide encoder).
+    #[arg(long)]
+    weights: Option<PathBuf>,
+    /// Settings as JSON (`RegistrationConfig`; missing fields are the paper's defaults).
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Seed of every random choice (overrides the config's).
+    #[arg(long)]
+    seed: Option<u64>,
+    /// Stop at the PnP pose.
+    #[arg(long)]
+    no_refine: bool,
+    /// Write the X-ray with the registered DRR's bone edges and the landmarks over it (PNG).
+    #[arg(long)]
+    overlay: Option<PathBuf>,
+}
+
+#[derive(clap::Args)]
+struct RenderArgs {
+    /// The CT: a NIfTI file (HU) or a directory holding one DICOM series.
+    #[arg(long)]
+    ct: PathBuf,
+    /// The view: LAO (+) / RAO (-), CRA (+) / CAU (-), in-plane rotation (degrees) and
+    /// source-to-isocentre distance (mm); the isocentre is the CT's centre.
+    #[arg(long, value_delimiter = ',', num_args = 4, allow_hyphen_values = true, default_value = "0,0,0,850")]
+    view: Vec<f64>,
+    /// Detector side (px, square).
+    #[arg(long, default_value_t = 256)]
+    size: usize,
+    /// Detector field of view (mm, square).
+    #[arg(long, default_value_t = 300.0)]
+    field: f64,
+    /// Source-to-detector distance (mm).
+    #[arg(long, default_value_t = 1020.0)]
+    sdd: f64,
+    /// The PNG to write (8-bit, bone bright).
+    #[arg(long)]
+    out: PathBuf,
+}
+
+/// Why the command failed, with the exit code scripts see.
+#[derive(Debug, thiserror::Error)]
+enum CliError {
+    /// An input that cannot be read or used.
+    #[error("{0}")]
+    Input(String),
+    /// The registration ran and found no pose.
+    #[error("registration failed: {0}")]
+    Failed(String),
+}
+
+impl CliError {
+    fn code(&self) -> u8 {
+        match self {
+            CliError::Input(_) => 3,
+            CliError::Failed(_) => 4,
+        }
+    }
+}
+
+fn input<E: std::fmt::Display>(context: impl std::fmt::Display) -> impl FnOnce(E) -> CliError {
+    move |e| CliError::Input(format!("{context}: {e}"))
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    let result = match cli.command {
+        Command::Register(args) => register(*args),
+        Command::Render(args) => render(args),
+    };
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("rayemb: {e}");
+            ExitCode::from(e.code())
+        }
+    }
+}
+
+fn load_ct(args: &CtArgs) -> Result<(Volume<f32>, BoneSource), CliError> {
+    let ct = Volume::open(&args.ct).map_err(input(format!("CT {}", args.ct.display())))?;
+    let bone = match (&args.mask, args.bone_hu) {
+        (Some(m), _) => m.parse::<BoneSource>().map_err(input("--mask"))?,
+        (None, Some(t)) => BoneSource::HuThreshold(t),
+        (None, None) => {
+            return Err(CliError::Input("give the CT's bone: --mask FILE, --mask hu:T or --bone-hu T".into()));
+        }
+    };
+    Ok((ct, bone))
+}
+
+/// The detector of an X-ray of `height` x `width` px: flags first, then the file's tags.
+fn detector_for(height: usize, width: usize, meta: &XrayMeta, g: &GeometryArgs) -> Result<Detector, CliError> {
+    let sdd = g.sdd.or(meta.source_to_detector_mm).ok_or_else(|| {
+        CliError::Input("no source-to-detector distance: the X-ray file does not give one, pass --sdd MM".into())
+    })?;
+    let [delx, dely] = match g.pixel_spacing.as_deref() {
+        Some([s]) => [*s, *s],
+        Some([x, y]) => [*x, *y],
+        _ => match meta.pixel_spacing_mm {
+            // DICOM's order: between rows, then between columns.
+            Some([row, col]) => [col, row],
+            None => {
+                return Err(CliError::Input(
+                    "no pixel spacing: the X-ray file does not give one, pass --pixel-spacing MM".into(),
+                ));
+            }
+        },
+    };
+    let det = Detector::new(height, width, sdd, delx, dely).map_err(input("detector"))?;
+    match g.principal_point.as_deref() {
+        Some([u, v]) => det.with_principal_point(*u, *v).map_err(input("--principal-point")),
+        _ => Ok(det),
+    }
+}
+
+/// The intensity model of `--intensity`; `auto` reads the file's tags.
+fn intensity_for(flag: &str, meta: &XrayMeta) -> Result<IntensityModel, CliError> {
+    if flag != "auto" {
+        return flag.parse().map_err(input("--intensity"));
+    }
+    Ok(match IntensityModel::from_meta(meta) {
+        Some(m) => {
+            eprintln!("rayemb: intensity model {} (from the file's tags)", m.name());
+            m
+        }
+        None => {
+            eprintln!(
+                "rayemb: the file does not say what its values are; reading them as line integrals (bone bright). \
+                 Pass --intensity raw or --intensity inverted otherwise."
+            );
+            IntensityModel::LineIntegral
+        }
+    })
+}
+
+fn fov_for(args: &RegisterArgs, height: usize, width: usize) -> Result<FieldOfView, CliError> {
+    let mut fov = FieldOfView::full().with_border(args.fov_border);
+    if let Some([u, v, radius]) = args.fov_circle.as_deref() {
+        fov = fov.with_circle(Some(Circle { u: *u, v: *v, radius: *radius }));
+    }
+    if let Some(path) = &args.fov_mask {
+        let mask = XrayFile::read(path).map_err(input(format!("--fov-mask {}", path.display())))?.image;
+        if (mask.height(), mask.width()) != (height, width) {
+            return Err(CliError::Input(format!(
+                "--fov-mask {} is {} x {} px, the X-ray {height} x {width}",
+                path.display(),
+                mask.height(),
+                mask.width()
+            )));
+        }
+        let data = mask.data().iter().map(|v| if *v > 0.0 { 1.0 } else { 0.0 }).collect();
+        fov = fov.with_mask(Some(Image::new(height, width, data).map_err(input("--fov-mask"))?));
+    }
+    Ok(fov)
+}
+
+fn load_weights(path: Option<&Path>) -> Result<Weights, CliError> {
+    let device = candle_core::Device::Cpu;
+    match path {
+        Some(p) => Weights::load(p, &device).map_err(input(format!("weights {}", p.display()))),
+        None => Weights::from_bytes(DEFAULT_WEIGHTS, Path::new("<embedded patient-wide weights>"), &device)
+            .map_err(input("embedded weights")),
+    }
+}
+
+fn rows(pose: &Pose) -> [[f64; 4]; 4] {
+    let m = pose.to_matrix4();
+    std::array::from_fn(|r| std::array::from_fn(|c| m[(r, c)]))
+}
+
+fn spinner(message: &str) -> indicatif::ProgressBar {
+    let bar = indicatif::ProgressBar::new_spinner().with_message(message.to_string());
+    bar.enable_steady_tick(std::time::Duration::from_millis(200));
+    bar
+}
+
+fn register(args: RegisterArgs) -> Result<(), CliError> {
+    let start = Instant::now();
+    let file = XrayFile::read(&args.xray).map_err(input(format!("X-ray {}", args.xray.display())))?;
+    // Checked before the CT is prepared, which takes the time.
+    file.image.check_finite().map_err(input(format!("X-ray {}", args.xray.display())))?;
+    let (h, w) = (file.image.height(), file.image.width());
+    let detector = detector_for(h, w, &file.meta, &args.geometry)?;
+    let intensity = intensity_for(&args.intensity, &file.meta)?;
+    let fov = fov_for(&args, h, w)?;
+    let (ct, bone_source) = load_ct(&args.ct)?;
+    let bone = bone_source.mask_for(&ct).map_err(input("bone mask"))?;
+    let weights = load_weights(args.weights.as_deref())?;
+    let mut config = match &args.config {
+        Some(p) => {
+            let text = std::fs::read_to_string(p).map_err(input(format!("--config {}", p.display())))?;
+            serde_json::from_str::<RegistrationConfig>(&text).map_err(input(format!("--config {}", p.display())))?
+        }
+        None => RegistrationConfig::default(),
+    };
+    if let Some(seed) = args.seed {
+        config = config.with_seed(seed);
+    }
+    if args.no_refine {
+        config = config.without_refinement();
+    }
+    let read_ms = ms(start);
+
+    let t = Instant::now();
+    let bar = spinner("preparing the CT (templates, bone points, refinement volumes)");
+    let prepared = Registration::new(weights, &ct, &bone, &detector, config);
+    bar.finish_and_clear();
+    let registration = prepared.map_err(input("preparing the CT"))?;
+    let prepare_ms = ms(t);
+
+    let xray = Xray::new(file.image.clone()).with_intensity(intensity).with_fov(fov);
+    let result = registration.register_xray(&xray).map_err(|e| match e {
+        RayembError::Image(_) | RayembError::XraySize { .. } => CliError::Input(format!("X-ray: {e}")),
+        other => CliError::Failed(other.to_string()),
+    })?;
+    for warning in &result.warnings {
+        eprintln!("rayemb: warning: {warning}");
+    }
+    if let Some(path) = &args.overlay {
+        overlay::write(path, &registration, &xray, &bone, &result)
+            .map_err(input(format!("--overlay {}", path.display())))?;
+    }
+    let sid = (result.pose.inverse().translation() - ct.center().coords).norm();
+    let carm = CArmPose::from_pose(&result.pose, sid);
+    let json = serde_json::json!({
+        "world_to_camera": rows(&result.pose),
+        "pnp_world_to_camera": rows(&result.pnp.pose),
+        "carm": {
+            "lao_rao_deg": carm.lao_rao.to_degrees(),
+            "cra_cau_deg": carm.cra_cau.to_degrees(),
+            "in_plane_deg": carm.in_plane.to_degrees(),
+            "source_to_isocenter_mm": sid,
+            "isocenter_mm": [carm.isocenter.x, carm.isocenter.y, carm.isocenter.z],
+        },
+        "landmarks": result.landmarks.len(),
+        "pnp_inliers": result.pnp.num_inliers,
+        "pnp_rmse_px": result.pnp.rmse_px,
+        "refined": result.refinement.is_some(),
+        "agreement": result.agreement,
+        "warnings": result.warnings.iter().map(|w| w.to_string()).collect::<Vec<_>>(),
+        "intensity": intensity.name(),
+        "detector": {
+            "height": h,
+            "width": w,
+            "sdd_mm": detector.sdd(),
+            "pixel_spacing_mm": detector.pixel_spacing(),
+            "principal_point_px": detector.principal_point(),
+        },
+        "timings_ms": {
+            "read": read_ms,
+            "prepare": prepare_ms,
+            "register": result.timings,
+            "total": ms(start),
+        },
+    });
+    println!("{json}");
+    Ok(())
+}
+
+fn render(args: RenderArgs) -> Result<(), CliError> {
+    let ct = Volume::open(&args.ct).map_err(input(format!("CT {}", args.ct.display())))?;
+    let [lao, cra, inplane, sid] = args.view[..] else {
+        return Err(CliError::Input("--view needs 4 values: LAO/RAO, CRA/CAU, in-plane (deg), SID (mm)".into()));
+    };
+    let mu = HuConversion::physical().apply(&ct).map_err(input("CT"))?;
+    let view = CArmPose::new(lao.to_radians(), cra.to_radians(), inplane.to_radians(), sid, mu.center());
+    view.validate().map_err(input("--view"))?;
+    let detector = Detector::square(args.size, args.field, args.sdd).map_err(input("detector"))?;
+    let drr = Siddon::default().render(&mu, &Camera::new(detector, view.world_to_camera())).map_err(input("DRR"))?;
+    drr.save_png(&args.out, &PngOptions::default().with_window(Window::MinMax)).map_err(input(args.out.display()))?;
+    println!(
+        "{}",
+        serde_json::json!({"out": args.out, "world_to_camera": rows(&view.world_to_camera()), "height": args.size, "width": args.size})
+    );
+    Ok(())
+}
+
+fn ms(t: Instant) -> f64 {
+    t.elapsed().as_secs_f64() * 1e3
+}

@@ -1,0 +1,156 @@
+//! The `rayemb` command end to end: a DICOM X-ray of the phantom registered to its CT (JSON on
+//! stdout, the pose near the truth), and every bad input a typed message with exit code 3.
+
+// Test helpers outside #[test] functions panic on a broken fixture, as the tests do.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+use npyz::WriterBuilder;
+
+use rayemb::drr::{HuConversion, Phantom, Renderer, Siddon, nifti_bytes};
+use rayemb::geom::{CArmPose, Camera, Detector, Pose, mtre};
+use rayemb::image::{DicomXrayOptions, Image, IntensityRelationship};
+
+fn rayemb(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_rayemb")).args(args).output().expect("the rayemb binary runs")
+}
+
+fn weights() -> String {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../weights/phantoms.safetensors").display().to_string()
+}
+
+/// The phantom's CT and binary bone mask as NIfTI files, and a raw-intensity DICOM X-ray of it
+/// at a known view (512 px, 0.5859375 mm pixels, 1020 mm source-to-detector in the tags).
+struct Scene {
+    dir: tempfile::TempDir,
+    truth: Pose,
+    check: Vec<rayemb::geom::nalgebra::Point3<f64>>,
+}
+
+impl Scene {
+    fn new() -> Scene {
+        let dir = tempfile::tempdir().unwrap();
+        let phantom = Phantom::builder().build().unwrap();
+        std::fs::write(dir.path().join("ct.nii"), nifti_bytes(phantom.hu())).unwrap();
+        let mask = phantom.bone_mask().map(|b| if b { 1.0f32 } else { 0.0 });
+        std::fs::write(dir.path().join("bone.nii"), nifti_bytes(&mask)).unwrap();
+        let density = HuConversion::diffdrr().with_bone_multiplier(2.0).apply(phantom.hu()).unwrap();
+        let det = Detector::square(512, 300.0, 1020.0).unwrap();
+        let truth = CArmPose::new(0.25, -0.12, 0.03, 860.0, density.center()).world_to_camera();
+        let lines = Siddon::default().render(&density, &Camera::new(det, truth)).unwrap();
+        let scale = 4.0 / lines.max();
+        let raw = Image::new(512, 512, lines.data().iter().map(|x| 40000.0 * (-x * scale).exp()).collect()).unwrap();
+        let options = DicomXrayOptions::default()
+            .with_pixel_spacing_mm([300.0 / 512.0, 300.0 / 512.0])
+            .with_source_to_detector_mm(1020.0)
+            .with_intensity_relationship(IntensityRelationship::Lin, 1);
+        raw.save_dicom(dir.path().join("xray.dcm"), &options).unwrap();
+        let check = rayemb::landmarks::sample_points(&phantom.bone_mask(), 100, 3).unwrap();
+        Scene { dir, truth, check }
+    }
+
+    fn path(&self, name: &str) -> String {
+        self.dir.path().join(name).display().to_string()
+    }
+}
+
+fn pose_of(json: &serde_json::Value, key: &str) -> Pose {
+    let rows: [[f64; 4]; 4] = serde_json::from_value(json[key].clone()).unwrap_or_else(|e| panic!("{key}: {e}"));
+    Pose::from_rows(&rows).unwrap()
+}
+
+#[test]
+fn a_dicom_xray_registers_from_the_command_line() {
+    let s = Scene::new();
+    let config = s.path("config.json");
+    // A coarse template grid keeps the test quick; the rest are the defaults.
+    std::fs::write(&config, r#"{"templates": {"lao_rao": [-0.7853981633974483, 0.7853981633974483], "cra_cau": [-0.39269908169872414, 0.39269908169872414], "lao_rao_steps": 6, "cra_cau_steps": 6, "source_to_isocenter": 850.0}, "points": 1000}"#).unwrap();
+    let out = rayemb(&[
+        "register",
+        "--ct",
+        &s.path("ct.nii"),
+        "--mask",
+        &s.path("bone.nii"),
+        "--weights",
+        &weights(),
+        "--xray",
+        &s.path("xray.dcm"),
+        "--config",
+        &config,
+        "--overlay",
+        &s.path("overlay.png"),
+    ]);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{stderr}");
+    assert!(stderr.contains("raw"), "the intensity model comes from the tags: {stderr}");
+    let json: serde_json::Value = serde_json::from_slice(&out.stdout).expect("one JSON object on stdout");
+    let (found, pnp) = (pose_of(&json, "world_to_camera"), pose_of(&json, "pnp_world_to_camera"));
+    let err = mtre(&s.check, &s.truth, &found).unwrap();
+    let err_pnp = mtre(&s.check, &s.truth, &pnp).unwrap();
+    eprintln!("CLI: mTRE {err:.2} mm (PnP {err_pnp:.2} mm), {json}");
+    assert!(err < 1.0, "mTRE {err:.2} mm");
+    assert_eq!(json["intensity"], "raw");
+    assert!(json["agreement"].as_f64().unwrap() > 0.5);
+    assert!(json["timings_ms"]["total"].as_f64().unwrap() > 0.0);
+    let overlay = image::open(s.path("overlay.png")).unwrap();
+    assert_eq!((overlay.width(), overlay.height()), (256, 256));
+}
+
+fn fails_with_input_error(args: &[&str], says: &str) {
+    let out = rayemb(args);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(3), "{args:?}: {stderr}");
+    assert!(stderr.contains(says), "{args:?}: expected '{says}' in: {stderr}");
+    assert!(out.stdout.is_empty(), "nothing on stdout on failure");
+}
+
+#[test]
+fn bad_inputs_are_named_with_exit_code_3() {
+    let s = Scene::new();
+    let (ct, bone, xray, w) = (s.path("ct.nii"), s.path("bone.nii"), s.path("xray.dcm"), weights());
+    let base = |x: &str| -> Vec<String> {
+        ["register", "--ct", &ct, "--mask", &bone, "--weights", &w, "--xray", x].iter().map(|a| a.to_string()).collect()
+    };
+    let run = |args: Vec<String>, says: &str| {
+        let refs: Vec<&str> = args.iter().map(String::as_str).collect();
+        fails_with_input_error(&refs, says)
+    };
+    // A missing file; a truncated DICOM; a DICOM without pixel data is covered in rayemb-image.
+    run(base(&s.path("missing.dcm")), "missing.dcm");
+    let bytes = std::fs::read(&xray).unwrap();
+    std::fs::write(s.path("cut.dcm"), &bytes[..bytes.len() / 2]).unwrap();
+    run(base(&s.path("cut.dcm")), "cut.dcm");
+    // An X-ray with NaN pixels.
+    let nan = PathBuf::from(s.path("nan.npy"));
+    let mut data = vec![1.0f32; 64 * 64];
+    data[100] = f32::NAN;
+    let mut bytes = Vec::new();
+    let mut writer = npyz::WriteOptions::new().default_dtype().shape(&[64, 64]).writer(&mut bytes).begin_nd().unwrap();
+    writer.extend(data).unwrap();
+    writer.finish().unwrap();
+    std::fs::write(&nan, bytes).unwrap();
+    let mut args = base(&s.path("nan.npy"));
+    args.extend(["--sdd", "1020", "--pixel-spacing", "1"].map(String::from));
+    run(args, "non-finite");
+    // A PNG without geometry.
+    Image::new(64, 64, vec![1.0; 64 * 64]).unwrap().save_png(s.path("plain.png"), &Default::default()).unwrap();
+    run(base(&s.path("plain.png")), "--sdd");
+    // Other weights that are not weights.
+    let mut args = base(&xray);
+    args[6] = ct.clone();
+    run(args, "weights");
+    // A mask on another grid.
+    let small = Phantom::builder().dims([32, 32, 32]).build().unwrap();
+    std::fs::write(s.path("other.nii"), nifti_bytes(&small.bone_mask().map(|b| if b { 1.0f32 } else { 0.0 }))).unwrap();
+    let mut args = base(&xray);
+    args[4] = s.path("other.nii");
+    run(args, "dimensions");
+    // An unknown intensity model.
+    let mut args = base(&xray);
+    args.extend(["--intensity", "log"].map(String::from));
+    run(args, "intensity model");
+    // Bad arguments are clap's exit code 2.
+    assert_eq!(rayemb(&["register", "--ct"]).status.code(), Some(2));
+}

@@ -1,0 +1,144 @@
+//! An X-ray as a C-arm delivers it: pixels of any size, what they mean (the intensity model)
+//! and which of them saw the patient (the field of view), and the working image registration
+//! turns it into.
+
+use crate::error::RayembError;
+use crate::geom::Detector;
+use crate::image::{FieldOfView, Image, IntensityModel};
+
+/// One intra-operative X-ray: its pixels as they come (row 0 at the top, any size), the
+/// [`IntensityModel`] that says how they relate to attenuation, and its [`FieldOfView`].
+/// [`Registration::register_xray`](crate::Registration::register_xray) takes it.
+///
+/// ```
+/// use rayemb::image::{FieldOfView, Image, IntensityModel};
+/// use rayemb::Xray;
+/// let image = Image::new(512, 512, vec![1000.0; 512 * 512])?;
+/// let xray = Xray::new(image)
+///     .with_intensity(IntensityModel::Raw { air_level: None })
+///     .with_fov(FieldOfView::circle(256.0, 256.0, 240.0));
+/// assert_eq!(xray.image().width(), 512);
+/// # Ok::<(), rayemb::image::ImageError>(())
+/// ```
+#[derive(Debug, Clone, PartialEq)]
+pub struct Xray {
+    image: Image,
+    intensity: IntensityModel,
+    fov: FieldOfView,
+}
+
+impl Xray {
+    /// An X-ray of line integrals with nothing collimated (change with the setters).
+    pub fn new(image: Image) -> Self {
+        Self { image, intensity: IntensityModel::LineIntegral, fov: FieldOfView::full() }
+    }
+
+    /// Sets the intensity model (default [`IntensityModel::LineIntegral`]).
+    pub fn with_intensity(mut self, intensity: IntensityModel) -> Self {
+        self.intensity = intensity;
+        self
+    }
+
+    /// Sets the field of view (default the whole image).
+    pub fn with_fov(mut self, fov: FieldOfView) -> Self {
+        self.fov = fov;
+        self
+    }
+
+    /// The pixels as given.
+    pub fn image(&self) -> &Image {
+        &self.image
+    }
+
+    /// The intensity model.
+    pub fn intensity(&self) -> IntensityModel {
+        self.intensity
+    }
+
+    /// The field of view.
+    pub fn fov(&self) -> &FieldOfView {
+        &self.fov
+    }
+}
+
+/// The size of the working image of an X-ray of `height` x `width` pixels: its long side
+/// `working_size`, the aspect ratio kept, never larger than the X-ray (enlarging adds nothing).
+///
+/// ```
+/// use rayemb::xray::working_dims;
+/// assert_eq!(working_dims(1536, 1536, 256), (256, 256));
+/// assert_eq!(working_dims(1000, 1500, 256), (171, 256));
+/// assert_eq!(working_dims(128, 128, 256), (128, 128));
+/// ```
+pub fn working_dims(height: usize, width: usize, working_size: usize) -> (usize, usize) {
+    let long = height.max(width);
+    if long <= working_size {
+        return (height, width);
+    }
+    let s = working_size as f64 / long as f64;
+    let scale = |n: usize| ((n as f64 * s).round() as usize).max(1);
+    (scale(height), scale(width))
+}
+
+/// An X-ray brought to the working resolution, what landmarks, PnP and refinement see
+/// ([`Registration::working_xray`](crate::Registration::working_xray)).
+#[derive(Debug, Clone)]
+pub struct WorkingXray {
+    /// Line integrals at the working resolution; pixels outside the field of view are filled
+    /// with the lowest value inside (air where air is in view).
+    pub image: Image,
+    /// The field of view's weights at the working resolution (`None`: all inside).
+    pub fov: Option<Image>,
+    /// The detector at the working resolution.
+    pub detector: Detector,
+}
+
+impl WorkingXray {
+    /// Converts `xray` (taken with `detector`) to line integrals at the working size (the long
+    /// side `working_size` px, see [`working_dims`]).
+    pub fn new(xray: &Xray, detector: &Detector, working_size: usize) -> Result<Self, RayembError> {
+        let image = xray.image();
+        let (h, w) = (detector.height(), detector.width());
+        if image.height() != h || image.width() != w {
+            return Err(RayembError::XraySize { expected: [h, w], got: [image.height(), image.width()] });
+        }
+        image.check_finite()?;
+        let fov = if xray.fov().is_full() { None } else { Some(xray.fov().weights(h, w)?) };
+        let mut lines = xray.intensity().to_line_integrals(image, fov.as_ref())?;
+        if let Some(f) = &fov {
+            // The encoder never saw a collimator: outside the field of view the image is made
+            // flat at the lowest value inside, which leaves its normalised range unchanged.
+            let low = lines
+                .data()
+                .iter()
+                .zip(f.data())
+                .filter(|(_, w)| **w >= 0.5)
+                .map(|(v, _)| *v)
+                .fold(f32::INFINITY, f32::min);
+            for (v, w) in lines.data_mut().iter_mut().zip(f.data()) {
+                if *w < 0.5 {
+                    *v = low;
+                }
+            }
+        }
+        let (wh, ww) = working_dims(h, w, working_size);
+        let working = detector.rescaled(wh, ww)?;
+        let image = lines.resampled(wh, ww)?;
+        let fov = match fov {
+            Some(f) => Some(f.resampled(wh, ww)?),
+            None => None,
+        };
+        Ok(Self { image, fov, detector: working })
+    }
+
+    /// Whether the point `(u, v)` (pixel frame of the working image) is inside the field of
+    /// view.
+    pub fn sees(&self, u: f64, v: f64) -> bool {
+        let Some(f) = &self.fov else { return true };
+        if !(u >= 0.0 && v >= 0.0) {
+            return false;
+        }
+        let (c, r) = (u as usize, v as usize);
+        r < f.height() && c < f.width() && f.get(r, c) >= 0.5
+    }
+}
