@@ -51,14 +51,9 @@ pub fn write(
             rgb.put_pixel(u as u32, v as u32, colour);
         }
     }
-    let name = path.file_name().ok_or("the overlay path has no file name")?;
-    let tmp = path.with_file_name(format!(".{}.tmp{}", name.to_string_lossy(), std::process::id()));
-    if let Err(e) = rgb.save_with_format(&tmp, image::ImageFormat::Png) {
-        let _ = std::fs::remove_file(&tmp);
-        return Err(e.into());
-    }
-    std::fs::rename(&tmp, path).map_err(|e| {
-        let _ = std::fs::remove_file(&tmp);
-        e.into()
-    })
+    // Written whole or not at all, as every file rayemb writes.
+    rayemb::image::write_atomically(path, "overlay path", |tmp| {
+        Ok(rgb.save_with_format(tmp, image::ImageFormat::Png)?)
+    })?;
+    Ok(())
 }

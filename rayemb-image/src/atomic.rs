@@ -8,7 +8,16 @@ use crate::error::ImageError;
 /// Runs `write` on a temporary path in the directory of `path`, then renames the result to
 /// `path`; on any error the temporary file is removed and `path` is left as it was. `what`
 /// names the path in the error for a path without a file name (e.g. `"PNG path"`).
-pub(crate) fn write_atomically(
+///
+/// ```
+/// let path = std::env::temp_dir().join("rayemb-doc-atomic.txt");
+/// rayemb_image::write_atomically(&path, "text path", |tmp| {
+///     std::fs::write(tmp, "whole").map_err(|e| rayemb_image::ImageError::Io { path: tmp.into(), source: e })
+/// })?;
+/// assert_eq!(std::fs::read_to_string(&path)?, "whole");
+/// # Ok::<(), Box<dyn std::error::Error>>(())
+/// ```
+pub fn write_atomically(
     path: &Path,
     what: &'static str,
     write: impl FnOnce(&Path) -> Result<(), ImageError>,

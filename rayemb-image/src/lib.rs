@@ -40,6 +40,7 @@ mod png;
 mod read;
 mod resample;
 
+pub use atomic::write_atomically;
 pub use dicom::DicomXrayOptions;
 pub use error::ImageError;
 pub use fov::{Circle, FieldOfView};

@@ -102,8 +102,8 @@ impl WorkingXray {
         if image.height() != h || image.width() != w {
             return Err(RayembError::XraySize { expected: [h, w], got: [image.height(), image.width()] });
         }
-        image.check_finite()?;
         let fov = if xray.fov().is_full() { None } else { Some(xray.fov().weights(h, w)?) };
+        // The conversion checks that every pixel is finite.
         let mut lines = xray.intensity().to_line_integrals(image, fov.as_ref())?;
         if let Some(f) = &fov {
             // The encoder never saw a collimator: outside the field of view the image is made
