@@ -46,6 +46,11 @@ pub struct Weights {
     pub training: serde_json::Value,
 }
 
+/// Lower-case hex of `bytes`.
+fn hex(bytes: &[u8]) -> String {
+    bytes.iter().map(|b| format!("{b:02x}")).collect()
+}
+
 fn weights_err(path: &Path, reason: impl Into<String>) -> EmbedError {
     EmbedError::Weights { path: path.to_path_buf(), reason: reason.into() }
 }
@@ -100,6 +105,44 @@ impl Weights {
     /// ```
     pub fn to_bytes(&self) -> Result<Vec<u8>, EmbedError> {
         self.to_bytes_with(&[])
+    }
+
+    /// A SHA-256 (hex) of what the encoder computes: its configuration, its preprocessing and
+    /// every parameter (by name, shape and value), not the training record. Two loads of one
+    /// file, or a file and its re-save, have the same fingerprint; a prepared CT records the
+    /// fingerprint of the weights its templates were embedded with.
+    ///
+    /// ```
+    /// # use candle_core::Device; use rayemb_embed::{Encoder, EncoderConfig, Preprocess, Weights};
+    /// let small = EncoderConfig::default().with_input_size(16).with_widths([4, 4, 4, 4], 4);
+    /// let w = |seed| -> Result<Weights, rayemb_embed::EmbedError> {
+    ///     Ok(Weights { encoder: Encoder::new(small.clone(), seed, &Device::Cpu)?, preprocess: Preprocess::default(),
+    ///                  training: serde_json::json!({"seed": seed}) })
+    /// };
+    /// let a = w(1)?.fingerprint()?;
+    /// assert_eq!(a.len(), 64);
+    /// assert_eq!(a, w(1)?.fingerprint()?);
+    /// assert_ne!(a, w(2)?.fingerprint()?);
+    /// # Ok::<(), rayemb_embed::EmbedError>(())
+    /// ```
+    pub fn fingerprint(&self) -> Result<String, EmbedError> {
+        use sha2::Digest;
+        let json =
+            |r: serde_json::Result<String>| r.map_err(|e| EmbedError::Training { reason: format!("fingerprint: {e}") });
+        let mut hash = sha2::Sha256::new();
+        hash.update(json(serde_json::to_string(self.encoder.config()))?.as_bytes());
+        hash.update(json(serde_json::to_string(&self.preprocess))?.as_bytes());
+        // The parameters are kept sorted by name.
+        for (name, var) in &self.encoder.params.vars {
+            let t = var.as_tensor();
+            hash.update(name.as_bytes());
+            for d in t.dims() {
+                hash.update((*d as u64).to_le_bytes());
+            }
+            let bytes: Vec<u8> = t.flatten_all()?.to_vec1::<f32>()?.iter().flat_map(|v| v.to_le_bytes()).collect();
+            hash.update(&bytes);
+        }
+        Ok(hex(&hash.finalize()))
     }
 
     /// The safetensors bytes with `extra` tensors (names under [`EXTRA_PREFIX`], such as an

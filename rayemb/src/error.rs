@@ -31,6 +31,25 @@ pub enum RayembError {
         /// What is wrong.
         reason: String,
     },
+    /// A prepared-CT file that cannot be read: not one, another format version, a missing or
+    /// misshapen tensor.
+    #[error("prepared CT {}: {reason}", path.display())]
+    PreparedFile {
+        /// The file.
+        path: std::path::PathBuf,
+        /// What is wrong.
+        reason: String,
+    },
+    /// A prepared CT used with something it was not prepared for.
+    #[error("the prepared CT was made for other {what} (prepared {prepared}, given {given})")]
+    PreparedMismatch {
+        /// What differs: weights, detector, config, CT, bone mask.
+        what: &'static str,
+        /// What the file records.
+        prepared: String,
+        /// What it was used with.
+        given: String,
+    },
     /// From `rayemb-geom`.
     #[error(transparent)]
     Geom(#[from] rayemb_geom::GeomError),

@@ -39,6 +39,38 @@ pub fn sample_points(mask: &Mask, n: usize, seed: u64) -> Result<Vec<Point3<f64>
     Ok(mask.sample_points(n, seed)?)
 }
 
+/// Where the templates of a grid are and how their embeddings are laid out, which the weights
+/// and the detector decide.
+struct Layout {
+    cameras: Vec<Camera>,
+    size: usize,
+    cells: usize,
+    dim: usize,
+    stride: usize,
+    shifts: Vec<(isize, isize)>,
+}
+
+impl Layout {
+    fn new(
+        weights: &Weights,
+        center: Point3<f64>,
+        grid: &TemplateGrid,
+        detector: &Detector,
+    ) -> Result<Self, RayembError> {
+        let config = weights.encoder.config();
+        let size = weights.preprocess.image_size(config.input_size);
+        let det = detector.rescaled(size, size)?;
+        let cameras: Vec<Camera> = grid.views(center)?.iter().map(|v| Camera::new(det, v.world_to_camera())).collect();
+        if cameras.is_empty() {
+            return Err(RayembError::Config { what: "templates", reason: "the template grid has no views".into() });
+        }
+        let (stride, dim) = (config.output_stride(), config.embedding_dim);
+        let ensemble = weights.preprocess.shift_ensemble;
+        let shifts = if ensemble.folds(stride) { vec![(0, 0)] } else { ensemble.shifts() };
+        Ok(Self { cameras, size, cells: size / stride, dim, stride, shifts })
+    }
+}
+
 /// The template grid of one CT, rendered (Siddon) at the encoder's input size and embedded.
 ///
 /// ```
@@ -80,11 +112,9 @@ impl Templates {
         grid: &TemplateGrid,
         detector: &Detector,
     ) -> Result<Self, RayembError> {
-        let config = weights.encoder.config();
-        let size = weights.preprocess.image_size(config.input_size);
-        let det = detector.rescaled(size, size)?;
-        let views = grid.views(attenuation.center())?;
-        let cameras: Vec<Camera> = views.iter().map(|v| Camera::new(det, v.world_to_camera())).collect();
+        let Layout { cameras, size, cells, dim: d, stride, shifts } =
+            Layout::new(weights, attenuation.center(), grid, detector)?;
+        let det = *cameras[0].detector();
         let images = cameras
             .par_iter()
             .map(|cam| {
@@ -94,8 +124,6 @@ impl Templates {
             .collect::<Result<Vec<Vec<f32>>, RayembError>>()?;
         let refs: Vec<&[f32]> = images.iter().map(Vec::as_slice).collect();
         let ensemble = weights.preprocess.shift_ensemble;
-        let (stride, d) = (config.output_stride(), config.embedding_dim);
-        let cells = size / stride;
         let per_template = cells * cells * d * ensemble.passes();
         // Shifts by whole cells fold into one grid per template (a few templates at a time):
         // the default ensemble's templates then take the memory of the encoder alone's.
@@ -109,8 +137,38 @@ impl Templates {
                 None => raw.extend(copies),
             }
         }
-        let shifts = if ensemble.folds(stride) { vec![(0, 0)] } else { ensemble.shifts() };
         Ok(Self { cameras, raw, cells, dim: d, stride: stride as f64, size, shifts })
+    }
+
+    /// The templates whose embeddings [`raw`](Self::raw) returned, for the same `weights`,
+    /// `grid` and `detector`, with the attenuation volume centred at `center` (a prepared CT's
+    /// file): the cameras are recomputed, the embeddings checked for their count.
+    pub(crate) fn from_raw(
+        weights: &Weights,
+        center: Point3<f64>,
+        grid: &TemplateGrid,
+        detector: &Detector,
+        raw: Vec<f32>,
+    ) -> Result<Self, RayembError> {
+        let Layout { cameras, size, cells, dim, stride, shifts } = Layout::new(weights, center, grid, detector)?;
+        let expected = cameras.len() * shifts.len() * cells * cells * dim;
+        if raw.len() != expected || raw.iter().any(|v| !v.is_finite()) {
+            return Err(RayembError::Input {
+                reason: format!(
+                    "template embeddings: {} finite values expected ({} templates of {cells} x {cells} x {dim}), got {}",
+                    expected,
+                    cameras.len(),
+                    raw.len()
+                ),
+            });
+        }
+        Ok(Self { cameras, raw, cells, dim, stride: stride as f64, size, shifts })
+    }
+
+    /// The embeddings as they are kept: per template (and shift of the ensemble, where the
+    /// shifts do not fold into one grid) a cells x cells x D grid.
+    pub(crate) fn raw(&self) -> &[f32] {
+        &self.raw
     }
 
     /// The number of templates `K`.

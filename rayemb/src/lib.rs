@@ -37,6 +37,7 @@
 mod error;
 pub mod eval;
 pub mod landmarks;
+pub mod prepared;
 pub mod registration;
 pub mod xray;
 

@@ -10,13 +10,14 @@ use std::time::Instant;
 
 use nalgebra::{Point2, Point3};
 
-use crate::drr::{HuConversion, Mask, Renderer, Siddon, Volume};
+use crate::drr::{Mask, Renderer, Siddon, Volume};
 use crate::embed::Weights;
 use crate::error::RayembError;
 use crate::geom::{Camera, Detector, Pose, TemplateGrid};
 use crate::image::Image;
-use crate::landmarks::{Landmark, Templates, detect, sample_points};
+use crate::landmarks::{Landmark, Templates, detect};
 use crate::pnp::{Correspondences, Intrinsics, PnpConfig, PnpResult, PnpSolver};
+use crate::prepared::PreparedCt;
 use crate::refine::{RefineConfig, Refinement, Refiner, global_ncc};
 use crate::subspace::{TemplateBank, TtaConfig};
 use crate::xray::{WorkingXray, Xray};
@@ -58,7 +59,7 @@ pub struct RegistrationConfig {
     /// Refinement of the PnP pose; `None` stops at PnP.
     pub refine: Option<RefineConfig>,
     /// The bone multiplier of the DiffDRR-style density that refinement's DRRs integrate
-    /// ([`HuConversion::with_bone_multiplier`]): one value for every X-ray, since a real X-ray's
+    /// ([`HuConversion::with_bone_multiplier`](crate::drr::HuConversion::with_bone_multiplier)): one value for every X-ray, since a real X-ray's
     /// bone contrast is unknown. 2 is the middle of the range DiffDRR's users draw from.
     pub bone_multiplier: f32,
     /// The long side (px) of the working image every X-ray is resampled to (area weights,
@@ -86,6 +87,38 @@ impl Default for RegistrationConfig {
 }
 
 impl RegistrationConfig {
+    /// Checks the settings that can be checked without a CT: at least 4 points, a positive
+    /// finite bone multiplier, a working size of at least 16 px. [`Registration::new`] and
+    /// [`Registration::from_prepared`] call it; the setters do not.
+    ///
+    /// ```
+    /// use rayemb::RegistrationConfig;
+    /// assert!(RegistrationConfig::default().validate().is_ok());
+    /// assert!(RegistrationConfig::default().with_points(3).validate().is_err());
+    /// assert!(RegistrationConfig::default().with_working_size(8).validate().is_err());
+    /// ```
+    pub fn validate(&self) -> Result<(), RayembError> {
+        if self.points < 4 {
+            return Err(RayembError::Config {
+                what: "points",
+                reason: format!("registration needs at least 4 points, the config asks for {}", self.points),
+            });
+        }
+        if !self.bone_multiplier.is_finite() || self.bone_multiplier <= 0.0 {
+            return Err(RayembError::Config {
+                what: "bone_multiplier",
+                reason: format!("must be positive and finite, got {}", self.bone_multiplier),
+            });
+        }
+        if self.working_size < 16 {
+            return Err(RayembError::Config {
+                what: "working_size",
+                reason: format!("must be at least 16 px, got {}", self.working_size),
+            });
+        }
+        Ok(())
+    }
+
     /// Sets [`templates`](Self::templates) (default `TemplateGrid::default()`).
     pub fn with_templates(mut self, templates: TemplateGrid) -> Self {
         self.templates = templates;
@@ -333,6 +366,8 @@ pub struct Registration {
     templates: Templates,
     /// The templates' physical attenuation: the agreement check's DRRs.
     attenuation: Volume<f32>,
+    /// The bone fraction of each voxel of `attenuation`'s grid.
+    bone: Volume<f32>,
     points: Vec<Point3<f64>>,
     bank: TemplateBank,
     /// The config's search and solver with its seed, built once.
@@ -359,42 +394,39 @@ impl Registration {
         detector: &Detector,
         config: RegistrationConfig,
     ) -> Result<Self, RayembError> {
-        if config.points < 4 {
-            return Err(RayembError::Config {
-                what: "points",
-                reason: format!("registration needs at least 4 points, the config asks for {}", config.points),
-            });
-        }
-        if !config.bone_multiplier.is_finite() || config.bone_multiplier <= 0.0 {
-            return Err(RayembError::Config {
-                what: "bone_multiplier",
-                reason: format!("must be positive and finite, got {}", config.bone_multiplier),
-            });
-        }
-        if config.working_size < 16 {
-            return Err(RayembError::Config {
-                what: "working_size",
-                reason: format!("must be at least 16 px, got {}", config.working_size),
-            });
-        }
-        ct.check_same_grid(bone)
-            .map_err(|e| RayembError::Input { reason: format!("the bone mask must lie on the CT's grid: {e}") })?;
+        let prepared = PreparedCt::new(&weights, ct, bone, detector, &config)?;
+        Self::from_prepared(weights, prepared, detector, config)
+    }
+
+    /// Registration from a prepared CT ([`PreparedCt`], from [`PreparedCt::load`] in a second or
+    /// so, or [`PreparedCt::new`]) for X-rays of `detector`: any detector whose working
+    /// resolution is the one prepared (the same C-arm at another binning), with the weights
+    /// and the preparation settings it was made with ([`PreparedCt::check`]); the search, the
+    /// solver and refinement follow `config`.
+    ///
+    /// See [`crate::prepared`] for an example.
+    pub fn from_prepared(
+        weights: Weights,
+        prepared: PreparedCt,
+        detector: &Detector,
+        config: RegistrationConfig,
+    ) -> Result<Self, RayembError> {
+        config.validate()?;
+        prepared.check(&weights, detector, &config)?;
         // A bad solver config fails here, not at the first X-ray.
         let solver = PnpSolver::new(config.pnp.with_seed(config.seed))?;
         let tta = config.tta.clone().with_seed(config.seed);
-        let points = sample_points(bone, config.points, config.seed)?;
-        let factors = config.template_downsample_for(&weights, ct.spacing());
-        let coarse = if factors == [1, 1, 1] { ct.clone() } else { ct.downsample(factors)? };
-        let attenuation = HuConversion::physical().apply(&coarse)?;
-        let (wh, ww) = crate::xray::working_dims(detector.height(), detector.width(), config.working_size);
-        let working = detector.rescaled(wh, ww)?;
-        let templates = Templates::render(&weights, &attenuation, &config.templates, &working)?;
-        let bank = templates.bank(&points)?;
+        let working = prepared.info.working_detector;
+        let templates = Templates::from_raw(
+            &weights,
+            prepared.attenuation.center(),
+            &config.templates,
+            &working,
+            prepared.templates,
+        )?;
+        let bank = templates.bank(&prepared.points)?;
         let refiner = match &config.refine {
-            Some(rc) => {
-                let density = HuConversion::diffdrr().with_bone_multiplier(config.bone_multiplier).apply(ct)?;
-                Some(Refiner::new(&density, rc.clone())?)
-            }
+            Some(rc) => Some(Refiner::new(&prepared.density, rc.clone())?),
             None => None,
         };
         Ok(Self {
@@ -402,8 +434,9 @@ impl Registration {
             detector: *detector,
             working,
             templates,
-            attenuation,
-            points,
+            attenuation: prepared.attenuation,
+            bone: prepared.bone,
+            points: prepared.points,
             bank,
             tta,
             solver,
@@ -526,6 +559,22 @@ impl Registration {
     /// See [`Registration`] for an example.
     pub fn templates(&self) -> &Templates {
         &self.templates
+    }
+
+    /// The templates' attenuation volume (the CT block-averaged for the templates, physical
+    /// attenuation per mm; CT world affine).
+    ///
+    /// See [`Registration`] for an example.
+    pub fn attenuation(&self) -> &Volume<f32> {
+        &self.attenuation
+    }
+
+    /// The bone fraction (0 to 1) of each voxel of [`attenuation`](Self::attenuation)'s grid:
+    /// a DRR of it is the bone's thickness along each ray in voxels of that grid.
+    ///
+    /// See [`Registration`] for an example.
+    pub fn bone_fraction(&self) -> &Volume<f32> {
+        &self.bone
     }
 
     /// The detector X-rays must come from.

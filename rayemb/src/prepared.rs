@@ -1,0 +1,493 @@
+//! The prepared CT: what [`Registration::new`](crate::Registration::new) computes once per CT
+//! (the templates' ray embeddings, the bone points, the volumes of the agreement check and of
+//! refinement), kept in one file so that a later run starts from it instead of spending the
+//! 40-60 s again.
+//!
+//! The file is safetensors. Its tensors: `templates` (f32, templates x embeddings of each),
+//! `points` (f64, N x 3, CT world mm), `attenuation` and `bone` (f32, the templates' grid: the
+//! CT block-averaged, physical attenuation and bone fraction), `density` (f32, the CT's grid:
+//! refinement's DiffDRR density). Its metadata: `rayemb.format` ([`PREPARED_FORMAT`]) and
+//! `rayemb.prepared` (the [`PreparedInfo`] as JSON: SHA-256 digests of the CT, the mask and
+//! the weights, the config, the detectors, the volumes' grids). Loading checks the format,
+//! every shape, and, when it is used, that the weights, the detector and the config are those
+//! it was prepared with ([`RayembError::PreparedMismatch`]).
+//!
+//! ```
+//! use rayemb::drr::Phantom;
+//! use rayemb::embed::{Encoder, EncoderConfig, Preprocess, Weights};
+//! use rayemb::geom::{Detector, TemplateGrid};
+//! use rayemb::prepared::PreparedCt;
+//! use rayemb::{Registration, RegistrationConfig};
+//! let p = Phantom::builder().dims([32, 32, 32]).build()?;
+//! let enc = Encoder::new(EncoderConfig::default().with_input_size(32), 0, &candle_core::Device::Cpu)?;
+//! let weights = Weights { encoder: enc, preprocess: Preprocess::default(), training: serde_json::Value::Null };
+//! let detector = Detector::square(64, 300.0, 1020.0)?;
+//! let config = RegistrationConfig::default().with_templates(TemplateGrid::default().with_steps(2, 2)).with_points(50);
+//! let prepared = PreparedCt::new(&weights, p.hu(), &p.bone_mask(), &detector, &config)?;
+//! let path = std::env::temp_dir().join("rayemb-doc-prepared.safetensors");
+//! prepared.save(&path)?;
+//! let back = PreparedCt::load(&path)?;
+//! assert_eq!(back.info(), prepared.info());
+//! let registration = Registration::from_prepared(weights, back, &detector, config)?;
+//! assert_eq!(registration.points().len(), 50);
+//! # Ok::<(), Box<dyn std::error::Error>>(())
+//! ```
+
+use std::collections::HashMap;
+use std::path::Path;
+
+use nalgebra::{Matrix4, Point3};
+use safetensors::tensor::TensorView;
+use safetensors::{Dtype, SafeTensors};
+use serde::{Deserialize, Serialize};
+use sha2::Digest;
+
+use crate::drr::{HuConversion, Mask, Volume};
+use crate::embed::Weights;
+use crate::error::RayembError;
+use crate::geom::Detector;
+use crate::landmarks::{Templates, sample_points};
+use crate::registration::RegistrationConfig;
+use crate::xray::working_dims;
+
+/// The format of prepared-CT files, in their `rayemb.format` metadata; a file of another
+/// version is refused, not guessed at.
+pub const PREPARED_FORMAT: &str = "rayemb-prepared-ct-1";
+
+/// What a prepared-CT file records about how it was made.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[non_exhaustive]
+pub struct PreparedInfo {
+    /// SHA-256 of the CT (its grid, affine and HU values; [`volume_digest`]).
+    pub ct_sha256: String,
+    /// SHA-256 of the bone mask ([`mask_digest`]).
+    pub mask_sha256: String,
+    /// [`Weights::fingerprint`] of the encoder that embedded the templates.
+    pub weights_sha256: String,
+    /// The settings it was prepared with; of these, the templates, template downsampling,
+    /// points, seed, bone multiplier and working size are fixed by the file.
+    pub config: RegistrationConfig,
+    /// The detector it was prepared for.
+    pub detector: Detector,
+    /// That detector at the working resolution, what the templates were rendered for: any
+    /// detector with this working detector can use the file.
+    pub working_detector: Detector,
+    /// The CT's centre (CT world, mm).
+    pub ct_center_mm: [f64; 3],
+    /// The grid of `attenuation` and `bone`: dims and voxel -> world (row-major 4 x 4).
+    pub template_grid: VolumeGrid,
+    /// The grid of `density` (the CT's).
+    pub density_grid: VolumeGrid,
+}
+
+/// A volume's grid in a prepared-CT file.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct VolumeGrid {
+    /// Voxels along i, j, k.
+    pub dims: [usize; 3],
+    /// Voxel -> CT world (mm), row-major.
+    pub voxel_to_world: [f64; 16],
+}
+
+impl VolumeGrid {
+    fn of<T: Copy>(v: &Volume<T>) -> Self {
+        let m = v.voxel_to_world();
+        Self { dims: v.dims(), voxel_to_world: std::array::from_fn(|i| m[(i / 4, i % 4)]) }
+    }
+
+    fn affine(&self) -> Matrix4<f64> {
+        Matrix4::from_row_slice(&self.voxel_to_world)
+    }
+}
+
+/// Everything [`Registration`](crate::Registration) needs of a CT, computed once
+/// ([`new`](Self::new)), saved ([`save`](Self::save)) and loaded ([`load`](Self::load));
+/// [`Registration::from_prepared`](crate::Registration::from_prepared) uses it. See the
+/// [module](self) for an example.
+#[derive(Debug, Clone)]
+pub struct PreparedCt {
+    pub(crate) info: PreparedInfo,
+    pub(crate) templates: Vec<f32>,
+    pub(crate) points: Vec<Point3<f64>>,
+    pub(crate) attenuation: Volume<f32>,
+    pub(crate) bone: Volume<f32>,
+    pub(crate) density: Volume<f32>,
+}
+
+impl PreparedCt {
+    /// Prepares `ct` (HU, CT-world affine) with its `bone` mask (any grid) for X-rays of
+    /// `detector` with `weights` and `config`: renders and embeds the template grid, samples the
+    /// bone points, converts the CT for the agreement check and refinement. The 40-60 s of a
+    /// registration's set-up; see [`Registration::new`](crate::Registration::new).
+    pub fn new(
+        weights: &Weights,
+        ct: &Volume<f32>,
+        bone: &Mask,
+        detector: &Detector,
+        config: &RegistrationConfig,
+    ) -> Result<Self, RayembError> {
+        config.validate()?;
+        ct.check_same_grid(bone)
+            .map_err(|e| RayembError::Input { reason: format!("the bone mask must lie on the CT's grid: {e}") })?;
+        let points = sample_points(bone, config.points, config.seed)?;
+        let factors = config.template_downsample_for(weights, ct.spacing());
+        let fraction = bone.map(|b| if b { 1.0f32 } else { 0.0 });
+        let (coarse, bone_coarse) = if factors == [1, 1, 1] {
+            (ct.clone(), fraction)
+        } else {
+            (ct.downsample(factors)?, fraction.downsample(factors)?)
+        };
+        let attenuation = HuConversion::physical().apply(&coarse)?;
+        let (wh, ww) = working_dims(detector.height(), detector.width(), config.working_size);
+        let working = detector.rescaled(wh, ww)?;
+        let templates = Templates::render(weights, &attenuation, &config.templates, &working)?;
+        let density = HuConversion::diffdrr().with_bone_multiplier(config.bone_multiplier).apply(ct)?;
+        let info = PreparedInfo {
+            ct_sha256: volume_digest(ct),
+            mask_sha256: mask_digest(bone),
+            weights_sha256: weights.fingerprint()?,
+            config: config.clone(),
+            detector: *detector,
+            working_detector: working,
+            ct_center_mm: ct.center().coords.into(),
+            template_grid: VolumeGrid::of(&attenuation),
+            density_grid: VolumeGrid::of(&density),
+        };
+        Ok(Self { info, templates: templates.raw().to_vec(), points, attenuation, bone: bone_coarse, density })
+    }
+
+    /// How it was made.
+    pub fn info(&self) -> &PreparedInfo {
+        &self.info
+    }
+
+    /// The bone points (CT world, mm).
+    pub fn points(&self) -> &[Point3<f64>] {
+        &self.points
+    }
+
+    /// Writes the file; it appears complete or not at all (written beside it, then renamed).
+    pub fn save(&self, path: impl AsRef<Path>) -> Result<(), RayembError> {
+        let path = path.as_ref();
+        let le32 = |v: &[f32]| -> Vec<u8> { v.iter().flat_map(|x| x.to_le_bytes()).collect() };
+        let points: Vec<u8> = self.points.iter().flat_map(|p| [p.x, p.y, p.z]).flat_map(f64::to_le_bytes).collect();
+        let k = self.info.config.templates.len();
+        let per = self.templates.len() / k.max(1);
+        let tensors: Vec<(&str, Dtype, Vec<usize>, Vec<u8>)> = vec![
+            ("templates", Dtype::F32, vec![k, per], le32(&self.templates)),
+            ("points", Dtype::F64, vec![self.points.len(), 3], points),
+            ("attenuation", Dtype::F32, self.attenuation.dims().to_vec(), le32(self.attenuation.data())),
+            ("bone", Dtype::F32, self.bone.dims().to_vec(), le32(self.bone.data())),
+            ("density", Dtype::F32, self.density.dims().to_vec(), le32(self.density.data())),
+        ];
+        let bad = |reason: String| RayembError::PreparedFile { path: path.to_path_buf(), reason };
+        let mut views = Vec::with_capacity(tensors.len());
+        for (name, dtype, shape, bytes) in &tensors {
+            views
+                .push((*name, TensorView::new(*dtype, shape.clone(), bytes).map_err(|e| bad(format!("{name}: {e}")))?));
+        }
+        let mut meta = HashMap::new();
+        meta.insert("rayemb.format".to_string(), PREPARED_FORMAT.to_string());
+        let info = serde_json::to_string(&self.info).map_err(|e| bad(format!("metadata: {e}")))?;
+        meta.insert("rayemb.prepared".to_string(), info);
+        let bytes = safetensors::serialize(views, Some(meta)).map_err(|e| bad(format!("serialise: {e}")))?;
+        crate::image::write_atomically(path, "prepared-CT path", |tmp| {
+            std::fs::write(tmp, &bytes).map_err(|e| crate::image::ImageError::Io { path: tmp.into(), source: e })
+        })?;
+        Ok(())
+    }
+
+    /// Reads a file [`save`](Self::save) wrote. A file that is not one (another format or
+    /// version, a missing or misshapen tensor, bad metadata) is a
+    /// [`RayembError::PreparedFile`] naming what is wrong.
+    pub fn load(path: impl AsRef<Path>) -> Result<Self, RayembError> {
+        let path = path.as_ref();
+        let bytes = std::fs::read(path)
+            .map_err(|e| RayembError::PreparedFile { path: path.to_path_buf(), reason: e.to_string() })?;
+        Self::from_bytes(&bytes, path)
+    }
+
+    /// [`load`](Self::load) from bytes in memory; `path` names them in errors.
+    pub fn from_bytes(bytes: &[u8], path: &Path) -> Result<Self, RayembError> {
+        let bad = |reason: String| RayembError::PreparedFile { path: path.to_path_buf(), reason };
+        let (_, header) = SafeTensors::read_metadata(bytes).map_err(|e| bad(format!("not a safetensors file: {e}")))?;
+        let meta = header.metadata().clone().unwrap_or_default();
+        match meta.get("rayemb.format").map(String::as_str) {
+            Some(PREPARED_FORMAT) => {}
+            Some(other) => {
+                return Err(bad(format!("format {other}: not a prepared CT this rayemb reads ({PREPARED_FORMAT})")));
+            }
+            None => return Err(bad("no rayemb.format metadata: not a prepared CT (encoder weights?)".into())),
+        }
+        let info: PreparedInfo = serde_json::from_str(meta.get("rayemb.prepared").map_or("", String::as_str))
+            .map_err(|e| bad(format!("rayemb.prepared metadata: {e}")))?;
+        let st = SafeTensors::deserialize(bytes).map_err(|e| bad(e.to_string()))?;
+        let tensor = |name: &str, dtype: Dtype, shape: &[usize]| -> Result<&[u8], RayembError> {
+            let t = st.tensor(name).map_err(|_| bad(format!("no tensor {name}")))?;
+            if t.dtype() != dtype || t.shape() != shape {
+                return Err(bad(format!(
+                    "tensor {name} is {:?} {:?}, expected {dtype:?} {shape:?}",
+                    t.dtype(),
+                    t.shape()
+                )));
+            }
+            Ok(t.data())
+        };
+        let f32s = |b: &[u8]| -> Vec<f32> {
+            b.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect()
+        };
+        let templates_shape = st.tensor("templates").map_err(|_| bad("no tensor templates".into()))?.shape().to_vec();
+        if templates_shape.len() != 2 || templates_shape[0] != info.config.templates.len() {
+            return Err(bad(format!(
+                "tensor templates is {templates_shape:?}, expected {} templates",
+                info.config.templates.len()
+            )));
+        }
+        let templates = f32s(tensor("templates", Dtype::F32, &templates_shape)?);
+        let n = info.config.points;
+        let points: Vec<Point3<f64>> = tensor("points", Dtype::F64, &[n, 3])?
+            .chunks_exact(24)
+            .map(|c| {
+                let f = |i: usize| f64::from_le_bytes(std::array::from_fn(|j| c[8 * i + j]));
+                Point3::new(f(0), f(1), f(2))
+            })
+            .collect();
+        let volume = |name: &str, grid: &VolumeGrid| -> Result<Volume<f32>, RayembError> {
+            let data = f32s(tensor(name, Dtype::F32, &grid.dims)?);
+            Volume::new(grid.dims, data, grid.affine()).map_err(|e| bad(format!("{name}: {e}")))
+        };
+        let attenuation = volume("attenuation", &info.template_grid)?;
+        let bone = volume("bone", &info.template_grid)?;
+        let density = volume("density", &info.density_grid)?;
+        Ok(Self { info, templates, points, attenuation, bone, density })
+    }
+
+    /// Checks that the file can serve `weights`, X-rays of `detector` and `config`: the same
+    /// weights fingerprint, the same working detector, and the same preparation settings
+    /// (templates, template downsampling, points, seed, bone multiplier, working size; the
+    /// search, the solver and refinement may differ).
+    pub fn check(
+        &self,
+        weights: &Weights,
+        detector: &Detector,
+        config: &RegistrationConfig,
+    ) -> Result<(), RayembError> {
+        let given = weights.fingerprint()?;
+        if given != self.info.weights_sha256 {
+            return Err(RayembError::PreparedMismatch {
+                what: "weights",
+                prepared: self.info.weights_sha256.clone(),
+                given,
+            });
+        }
+        let (wh, ww) = working_dims(detector.height(), detector.width(), config.working_size);
+        let working = detector.rescaled(wh, ww)?;
+        if !same_detector(&working, &self.info.working_detector) {
+            return Err(RayembError::PreparedMismatch {
+                what: "detector (at the working resolution)",
+                prepared: format!("{:?}", self.info.working_detector),
+                given: format!("{working:?}"),
+            });
+        }
+        let mut preparation = config.clone();
+        preparation.tta = self.info.config.tta.clone();
+        preparation.pnp = self.info.config.pnp;
+        preparation.refine = self.info.config.refine.clone();
+        if preparation != self.info.config {
+            let json = |c: &RegistrationConfig| serde_json::to_string(c).unwrap_or_default();
+            return Err(RayembError::PreparedMismatch {
+                what: "config (templates, template_downsample, points, seed, bone_multiplier, working_size)",
+                prepared: json(&self.info.config),
+                given: json(&preparation),
+            });
+        }
+        Ok(())
+    }
+
+    /// Checks that `ct` is the CT it was prepared from (its digest).
+    pub fn check_ct(&self, ct: &Volume<f32>) -> Result<(), RayembError> {
+        let given = volume_digest(ct);
+        if given != self.info.ct_sha256 {
+            return Err(RayembError::PreparedMismatch { what: "CT", prepared: self.info.ct_sha256.clone(), given });
+        }
+        Ok(())
+    }
+
+    /// Checks that `bone` is the mask it was prepared with (its digest).
+    pub fn check_mask(&self, bone: &Mask) -> Result<(), RayembError> {
+        let given = mask_digest(bone);
+        if given != self.info.mask_sha256 {
+            return Err(RayembError::PreparedMismatch {
+                what: "bone mask",
+                prepared: self.info.mask_sha256.clone(),
+                given,
+            });
+        }
+        Ok(())
+    }
+}
+
+/// Two detectors that project alike: sizes equal, intrinsics and distance equal to 1e-9 relative.
+fn same_detector(a: &Detector, b: &Detector) -> bool {
+    let close = |x: f64, y: f64| (x - y).abs() <= 1e-9 * x.abs().max(y.abs()).max(1.0);
+    let (ka, kb) = (a.intrinsics(), b.intrinsics());
+    a.height() == b.height()
+        && a.width() == b.width()
+        && a.x_flip() == b.x_flip()
+        && close(a.sdd(), b.sdd())
+        && ka.iter().zip(kb.iter()).all(|(x, y)| close(*x, *y))
+}
+
+/// SHA-256 (hex) of a volume: its dims, its voxel -> world affine and its values.
+///
+/// ```
+/// use rayemb::drr::{Volume, nalgebra::Matrix4};
+/// let a = Volume::filled([2, 2, 2], 1.0f32, Matrix4::identity())?;
+/// let b = Volume::filled([2, 2, 2], 1.0f32, Matrix4::new_scaling(2.0))?;
+/// assert_eq!(rayemb::prepared::volume_digest(&a), rayemb::prepared::volume_digest(&a.clone()));
+/// assert_ne!(rayemb::prepared::volume_digest(&a), rayemb::prepared::volume_digest(&b));
+/// # Ok::<(), rayemb::drr::DrrError>(())
+/// ```
+pub fn volume_digest(v: &Volume<f32>) -> String {
+    let mut hash = grid_hash(v);
+    let bytes: Vec<u8> = v.data().iter().flat_map(|x| x.to_le_bytes()).collect();
+    hash.update(&bytes);
+    hex(&hash.finalize())
+}
+
+/// SHA-256 (hex) of a bone mask: its dims, affine and voxels.
+pub fn mask_digest(m: &Mask) -> String {
+    let mut hash = grid_hash(m);
+    let bytes: Vec<u8> = m.data().iter().map(|b| u8::from(*b)).collect();
+    hash.update(&bytes);
+    hex(&hash.finalize())
+}
+
+fn grid_hash<T: Copy>(v: &Volume<T>) -> sha2::Sha256 {
+    let mut hash = sha2::Sha256::new();
+    for d in v.dims() {
+        hash.update((d as u64).to_le_bytes());
+    }
+    for x in v.voxel_to_world().iter() {
+        hash.update(x.to_le_bytes());
+    }
+    hash
+}
+
+fn hex(bytes: &[u8]) -> String {
+    bytes.iter().map(|b| format!("{b:02x}")).collect()
+}
+
+#[cfg(test)]
+mod tests {
+    #![allow(clippy::unwrap_used, clippy::expect_used)]
+    use super::*;
+    use crate::drr::{Phantom, Renderer, Siddon};
+    use crate::embed::{Encoder, EncoderConfig, Preprocess};
+    use crate::geom::{CArmPose, Camera, TemplateGrid};
+    use crate::{Registration, RegistrationConfig};
+
+    fn weights(seed: u64) -> Weights {
+        let enc = Encoder::new(EncoderConfig::default().with_input_size(32), seed, &candle_core::Device::Cpu).unwrap();
+        Weights { encoder: enc, preprocess: Preprocess::default(), training: serde_json::Value::Null }
+    }
+
+    fn config() -> RegistrationConfig {
+        // The working size is the 64 px detector's, so that the same C-arm at 256 px shares it.
+        RegistrationConfig::default()
+            .with_templates(TemplateGrid::default().with_steps(3, 3))
+            .with_points(60)
+            .with_working_size(64)
+    }
+
+    #[test]
+    fn a_saved_prepared_ct_loads_as_it_was_and_registers_as_new_does() {
+        let p = Phantom::builder().dims([40, 40, 40]).build().unwrap();
+        let det = Detector::square(64, 300.0, 1020.0).unwrap();
+        let prepared = PreparedCt::new(&weights(1), p.hu(), &p.bone_mask(), &det, &config()).unwrap();
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("p.safetensors");
+        prepared.save(&path).unwrap();
+        let back = PreparedCt::load(&path).unwrap();
+        assert_eq!(back.info, prepared.info);
+        assert_eq!(back.templates, prepared.templates);
+        assert_eq!(back.points, prepared.points);
+        assert_eq!(
+            (&back.attenuation, &back.bone, &back.density),
+            (&prepared.attenuation, &prepared.bone, &prepared.density)
+        );
+        back.check_ct(p.hu()).unwrap();
+        back.check_mask(&p.bone_mask()).unwrap();
+
+        let direct = Registration::new(weights(1), p.hu(), &p.bone_mask(), &det, config()).unwrap();
+        let loaded = Registration::from_prepared(weights(1), back.clone(), &det, config()).unwrap();
+        let truth = CArmPose::new(0.2, -0.1, 0.0, 850.0, p.hu().center()).world_to_camera();
+        let density = crate::drr::HuConversion::diffdrr().with_bone_multiplier(2.0).apply(p.hu()).unwrap();
+        let xray = Siddon::default().render(&density, &Camera::new(det, truth)).unwrap();
+        let (a, b) = (direct.register(&xray), loaded.register(&xray));
+        match (a, b) {
+            (Ok(a), Ok(b)) => assert_eq!((a.pose, a.pnp.pose), (b.pose, b.pnp.pose)),
+            (Err(a), Err(b)) => assert_eq!(a.to_string(), b.to_string()),
+            (a, b) => panic!("direct {:?} vs prepared {:?}", a.map(|r| r.pose), b.map(|r| r.pose)),
+        }
+        // The same C-arm at 4x the pixels has the same working detector: the file serves it; a
+        // refinement-free or differently searched config too.
+        let large = det.rescaled(256, 256).unwrap();
+        let c = config().without_refinement();
+        Registration::from_prepared(weights(1), back.clone(), &large, c).unwrap();
+        // What it was not made for.
+        let mismatch = |r: Result<Registration, RayembError>| match r {
+            Err(RayembError::PreparedMismatch { what, .. }) => what,
+            other => panic!("expected a mismatch, got {:?}", other.map(|_| ())),
+        };
+        assert_eq!(mismatch(Registration::from_prepared(weights(2), back.clone(), &det, config())), "weights");
+        let other_det = Detector::square(64, 280.0, 1020.0).unwrap();
+        assert!(
+            mismatch(Registration::from_prepared(weights(1), back.clone(), &other_det, config()))
+                .starts_with("detector")
+        );
+        assert!(
+            mismatch(Registration::from_prepared(weights(1), back.clone(), &det, config().with_points(61)))
+                .starts_with("config")
+        );
+        let other = Phantom::builder().dims([40, 40, 40]).seed(9).build().unwrap();
+        assert!(matches!(back.check_ct(other.hu()), Err(RayembError::PreparedMismatch { what: "CT", .. })));
+        assert!(matches!(
+            back.check_mask(&other.bone_mask()),
+            Err(RayembError::PreparedMismatch { what: "bone mask", .. })
+        ));
+    }
+
+    #[test]
+    fn files_that_are_not_prepared_cts_are_refused_by_name() {
+        let p = Phantom::builder().dims([24, 24, 24]).build().unwrap();
+        let det = Detector::square(32, 300.0, 1020.0).unwrap();
+        let c = RegistrationConfig::default().with_templates(TemplateGrid::default().with_steps(2, 2)).with_points(8);
+        let prepared = PreparedCt::new(&weights(1), p.hu(), &p.bone_mask(), &det, &c).unwrap();
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("p.safetensors");
+        prepared.save(&path).unwrap();
+        let bytes = std::fs::read(&path).unwrap();
+        let refused = |b: &[u8]| match PreparedCt::from_bytes(b, Path::new("x.safetensors")) {
+            Err(RayembError::PreparedFile { reason, .. }) => reason,
+            Err(other) => panic!("wrong error {other}"),
+            Ok(_) => panic!("accepted"),
+        };
+        // Every cut of the file, a stride of prefixes.
+        for n in (0..bytes.len()).step_by(bytes.len() / 97 + 1) {
+            refused(&bytes[..n]);
+        }
+        // Encoder weights.
+        assert!(refused(&weights(1).to_bytes().unwrap()).contains("not a prepared CT"));
+        // Another format version: the header rewritten with the same length.
+        let at = bytes.windows(PREPARED_FORMAT.len()).position(|w| w == PREPARED_FORMAT.as_bytes()).unwrap();
+        let mut older = bytes.clone();
+        older[at + PREPARED_FORMAT.len() - 1] = b'0';
+        assert!(refused(&older).contains("rayemb-prepared-ct-0"));
+        // A save that cannot write leaves nothing behind.
+        let nowhere = dir.path().join("missing").join("p.safetensors");
+        assert!(prepared.save(&nowhere).is_err());
+        assert!(!nowhere.exists());
+        assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 1);
+    }
+}
