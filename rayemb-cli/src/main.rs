@@ -3,6 +3,9 @@
 //! ```text
 //! rayemb register --ct CT.nii.gz --mask MASK.nii.gz --xray FILE --sdd 1020 --pixel-spacing 0.1953125 \
 //!     --intensity raw [--weights W.safetensors] [--overlay out.png]
+//! rayemb prepare --ct CT.nii.gz --mask MASK.nii.gz --xray FILE --sdd 1020 --pixel-spacing 0.1953125 \
+//!     --out CT.prepared.safetensors
+//! rayemb register --prepared CT.prepared.safetensors --xray FILE --sdd 1020 --pixel-spacing 0.1953125
 //! rayemb render --ct CT.nii.gz --view 20,-10,0,850 --out drr.png
 //! ```
 //!
@@ -17,10 +20,11 @@ use std::process::ExitCode;
 use std::time::Instant;
 
 use clap::{Parser, Subcommand};
-use rayemb::drr::{BoneSource, HuConversion, Renderer, Siddon, Volume};
+use rayemb::drr::{BoneSource, HuConversion, Mask, Renderer, Siddon, Volume};
 use rayemb::embed::Weights;
 use rayemb::geom::{CArmPose, Camera, Detector, Pose};
 use rayemb::image::{Circle, FieldOfView, Image, IntensityModel, PngOptions, Window, XrayFile, XrayMeta};
+use rayemb::prepared::PreparedCt;
 use rayemb::{RayembError, Registration, RegistrationConfig, Xray};
 
 #[global_allocator]
@@ -41,6 +45,9 @@ struct Cli {
 enum Command {
     /// Find the C-arm pose of an X-ray (PNG, TIFF, npy or DICOM) relative to a CT; prints JSON.
     Register(Box<RegisterArgs>),
+    /// Prepare a CT once (templates, bone points, refinement volumes) for X-rays of one C-arm and
+    /// save it, so that `register --prepared` starts in a second instead of a minute.
+    Prepare(Box<PrepareArgs>),
     /// Render a DRR of a CT at a C-arm view as a PNG.
     Render(RenderArgs),
 }
@@ -48,9 +55,10 @@ enum Command {
 /// The CT and its bone.
 #[derive(clap::Args)]
 struct CtArgs {
-    /// The CT: a NIfTI file (HU) or a directory holding one DICOM series.
+    /// The CT: a NIfTI file (HU) or a directory holding one DICOM series. With `--prepared`,
+    /// optional: then checked to be the CT the file was prepared from.
     #[arg(long)]
-    ct: PathBuf,
+    ct: Option<PathBuf>,
     /// The bone mask on the CT's grid: a binary 0/1 NIfTI (every 1 is bone), a TotalSegmentator
     /// label map (any other labels), or `hu:T` (voxels at or above T HU).
     #[arg(long)]
@@ -80,6 +88,10 @@ struct GeometryArgs {
 struct RegisterArgs {
     #[command(flatten)]
     ct: CtArgs,
+    /// A prepared CT (`rayemb prepare`) instead of preparing the CT now; its settings are the
+    /// default config.
+    #[arg(long, alias = "cache")]
+    prepared: Option<PathBuf>,
     /// The X-ray: PNG or TIFF (8/16 bit grey), .npy (2-D) or DICOM.
     #[arg(long)]
     xray: PathBuf,
@@ -115,6 +127,32 @@ struct RegisterArgs {
     /// Write the X-ray with the registered DRR's bone edges and the landmarks over it (PNG).
     #[arg(long)]
     overlay: Option<PathBuf>,
+}
+
+#[derive(clap::Args)]
+struct PrepareArgs {
+    #[command(flatten)]
+    ct: CtArgs,
+    /// An X-ray of the C-arm (any reader format): its size and tags give the detector.
+    #[arg(long, required_unless_present = "detector_size")]
+    xray: Option<PathBuf>,
+    /// Or the detector's size `rows,columns` (px), with `--sdd` and `--pixel-spacing`.
+    #[arg(long, value_delimiter = ',', num_args = 2, conflicts_with = "xray")]
+    detector_size: Option<Vec<usize>>,
+    #[command(flatten)]
+    geometry: GeometryArgs,
+    /// Encoder weights (default: the embedded patient-wide encoder).
+    #[arg(long)]
+    weights: Option<PathBuf>,
+    /// Settings as JSON (`RegistrationConfig`; missing fields are the paper's defaults).
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Seed of every random choice (overrides the config's).
+    #[arg(long)]
+    seed: Option<u64>,
+    /// The file to write (safetensors).
+    #[arg(long)]
+    out: PathBuf,
 }
 
 #[derive(clap::Args)]
@@ -168,6 +206,7 @@ fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Register(args) => register(*args),
+        Command::Prepare(args) => prepare(*args),
         Command::Render(args) => render(args),
     };
     match result {
@@ -179,16 +218,26 @@ fn main() -> ExitCode {
     }
 }
 
-fn load_ct(args: &CtArgs) -> Result<(Volume<f32>, BoneSource), CliError> {
-    let ct = Volume::open(&args.ct).map_err(input(format!("CT {}", args.ct.display())))?;
-    let bone = match (&args.mask, args.bone_hu) {
+fn load_ct(args: &CtArgs) -> Result<(Volume<f32>, Mask), CliError> {
+    let ct = load_volume(args)?;
+    let bone = load_bone(args, &ct)?
+        .ok_or_else(|| CliError::Input("give the CT's bone: --mask FILE, --mask hu:T or --bone-hu T".into()))?;
+    Ok((ct, bone))
+}
+
+fn load_volume(args: &CtArgs) -> Result<Volume<f32>, CliError> {
+    let path = args.ct.as_ref().ok_or_else(|| CliError::Input("give the CT: --ct FILE or DIR".into()))?;
+    Volume::open(path).map_err(input(format!("CT {}", path.display())))
+}
+
+/// The bone mask of `--mask` / `--bone-hu` on `ct`'s grid, if one is given.
+fn load_bone(args: &CtArgs, ct: &Volume<f32>) -> Result<Option<Mask>, CliError> {
+    let source = match (&args.mask, args.bone_hu) {
         (Some(m), _) => m.parse::<BoneSource>().map_err(input("--mask"))?,
         (None, Some(t)) => BoneSource::HuThreshold(t),
-        (None, None) => {
-            return Err(CliError::Input("give the CT's bone: --mask FILE, --mask hu:T or --bone-hu T".into()));
-        }
+        (None, None) => return Ok(None),
     };
-    Ok((ct, bone))
+    Ok(Some(source.mask_for(ct).map_err(input("bone mask"))?))
 }
 
 /// The detector of an X-ray of `height` x `width` px: flags first, then the file's tags.
@@ -266,6 +315,25 @@ fn load_weights(path: Option<&Path>) -> Result<Weights, CliError> {
     }
 }
 
+/// `--config` (or `base`), then `--seed` over it.
+fn config_for(
+    path: Option<&Path>,
+    seed: Option<u64>,
+    base: RegistrationConfig,
+) -> Result<RegistrationConfig, CliError> {
+    let config = match path {
+        Some(p) => {
+            let text = std::fs::read_to_string(p).map_err(input(format!("--config {}", p.display())))?;
+            serde_json::from_str::<RegistrationConfig>(&text).map_err(input(format!("--config {}", p.display())))?
+        }
+        None => base,
+    };
+    Ok(match seed {
+        Some(seed) => config.with_seed(seed),
+        None => config,
+    })
+}
+
 fn rows(pose: &Pose) -> [[f64; 4]; 4] {
     let m = pose.to_matrix4();
     std::array::from_fn(|r| std::array::from_fn(|c| m[(r, c)]))
@@ -286,30 +354,43 @@ fn register(args: RegisterArgs) -> Result<(), CliError> {
     let detector = detector_for(h, w, &file.meta, &args.geometry)?;
     let intensity = intensity_for(&args.intensity, &file.meta)?;
     let fov = fov_for(&args, h, w)?;
-    let (ct, bone_source) = load_ct(&args.ct)?;
-    let bone = bone_source.mask_for(&ct).map_err(input("bone mask"))?;
     let weights = load_weights(args.weights.as_deref())?;
-    let mut config = match &args.config {
-        Some(p) => {
-            let text = std::fs::read_to_string(p).map_err(input(format!("--config {}", p.display())))?;
-            serde_json::from_str::<RegistrationConfig>(&text).map_err(input(format!("--config {}", p.display())))?
+    let (registration, ct_center, prepare_ms, read_ms) = match &args.prepared {
+        Some(path) => {
+            let prepared = PreparedCt::load(path).map_err(input("--prepared"))?;
+            if args.ct.ct.is_some() {
+                let ct = load_volume(&args.ct)?;
+                prepared.check_ct(&ct).map_err(input("--ct"))?;
+                if let Some(bone) = load_bone(&args.ct, &ct)? {
+                    prepared.check_mask(&bone).map_err(input("--mask"))?;
+                }
+            }
+            let base = prepared.info().config.clone();
+            let mut config = config_for(args.config.as_deref(), args.seed, base)?;
+            if args.no_refine {
+                config = config.without_refinement();
+            }
+            let center = nalgebra::Point3::from(prepared.info().ct_center_mm);
+            let read_ms = ms(start);
+            let t = Instant::now();
+            let registration =
+                Registration::from_prepared(weights, prepared, &detector, config).map_err(input("--prepared"))?;
+            (registration, center, ms(t), read_ms)
         }
-        None => RegistrationConfig::default(),
+        None => {
+            let (ct, bone) = load_ct(&args.ct)?;
+            let mut config = config_for(args.config.as_deref(), args.seed, RegistrationConfig::default())?;
+            if args.no_refine {
+                config = config.without_refinement();
+            }
+            let read_ms = ms(start);
+            let t = Instant::now();
+            let bar = spinner("preparing the CT (templates, bone points, refinement volumes)");
+            let prepared = Registration::new(weights, &ct, &bone, &detector, config);
+            bar.finish_and_clear();
+            (prepared.map_err(input("preparing the CT"))?, ct.center(), ms(t), read_ms)
+        }
     };
-    if let Some(seed) = args.seed {
-        config = config.with_seed(seed);
-    }
-    if args.no_refine {
-        config = config.without_refinement();
-    }
-    let read_ms = ms(start);
-
-    let t = Instant::now();
-    let bar = spinner("preparing the CT (templates, bone points, refinement volumes)");
-    let prepared = Registration::new(weights, &ct, &bone, &detector, config);
-    bar.finish_and_clear();
-    let registration = prepared.map_err(input("preparing the CT"))?;
-    let prepare_ms = ms(t);
 
     let xray = Xray::new(file.image.clone()).with_intensity(intensity).with_fov(fov);
     let result = registration.register_xray(&xray).map_err(|e| match e {
@@ -320,10 +401,9 @@ fn register(args: RegisterArgs) -> Result<(), CliError> {
         eprintln!("rayemb: warning: {warning}");
     }
     if let Some(path) = &args.overlay {
-        overlay::write(path, &registration, &xray, &bone, &result)
-            .map_err(input(format!("--overlay {}", path.display())))?;
+        overlay::write(path, &registration, &xray, &result).map_err(input(format!("--overlay {}", path.display())))?;
     }
-    let sid = (result.pose.inverse().translation() - ct.center().coords).norm();
+    let sid = (result.pose.inverse().translation() - ct_center.coords).norm();
     let carm = CArmPose::from_pose(&result.pose, sid);
     let json = serde_json::json!({
         "world_to_camera": rows(&result.pose),
@@ -357,6 +437,41 @@ fn register(args: RegisterArgs) -> Result<(), CliError> {
         },
     });
     println!("{json}");
+    Ok(())
+}
+
+fn prepare(args: PrepareArgs) -> Result<(), CliError> {
+    let start = Instant::now();
+    let detector = match (&args.xray, args.detector_size.as_deref()) {
+        (Some(path), _) => {
+            let file = XrayFile::read(path).map_err(input(format!("X-ray {}", path.display())))?;
+            detector_for(file.image.height(), file.image.width(), &file.meta, &args.geometry)?
+        }
+        (None, Some([h, w])) => detector_for(*h, *w, &XrayMeta::new(rayemb::image::XrayFormat::Npy), &args.geometry)?,
+        _ => return Err(CliError::Input("give --xray FILE or --detector-size ROWS,COLUMNS".into())),
+    };
+    let (ct, bone) = load_ct(&args.ct)?;
+    let weights = load_weights(args.weights.as_deref())?;
+    let config = config_for(args.config.as_deref(), args.seed, RegistrationConfig::default())?;
+    let bar = spinner("preparing the CT (templates, bone points, refinement volumes)");
+    let prepared = PreparedCt::new(&weights, &ct, &bone, &detector, &config);
+    bar.finish_and_clear();
+    let prepared = prepared.map_err(input("preparing the CT"))?;
+    prepared.save(&args.out).map_err(input(format!("--out {}", args.out.display())))?;
+    let info = prepared.info();
+    println!(
+        "{}",
+        serde_json::json!({
+            "out": args.out,
+            "ct_sha256": info.ct_sha256,
+            "mask_sha256": info.mask_sha256,
+            "weights_sha256": info.weights_sha256,
+            "points": prepared.points().len(),
+            "templates": info.config.templates.len(),
+            "working_detector": info.working_detector,
+            "ms": ms(start),
+        })
+    );
     Ok(())
 }
 

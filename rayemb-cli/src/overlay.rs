@@ -2,7 +2,7 @@
 
 use std::path::Path;
 
-use rayemb::drr::{Mask, Renderer, Siddon};
+use rayemb::drr::{Renderer, Siddon};
 use rayemb::geom::Camera;
 use rayemb::{Registration, RegistrationResult, Xray};
 
@@ -16,14 +16,12 @@ pub fn write(
     path: &Path,
     registration: &Registration,
     xray: &Xray,
-    bone: &Mask,
     result: &RegistrationResult,
 ) -> Result<(), Box<dyn std::error::Error>> {
     let working = registration.working_xray(xray)?;
     let (h, w) = (working.detector.height(), working.detector.width());
-    // A 0/1 volume on the mask's grid: its DRR is the bone's thickness along each ray (mm).
-    let thickness = bone.map(|b| if b { 1.0f32 } else { 0.0 });
-    let drr = Siddon::default().render(&thickness, &Camera::new(working.detector, result.pose))?;
+    // The DRR of the bone fraction is the bone's thickness along each ray (mm).
+    let drr = Siddon::default().render(registration.bone_fraction(), &Camera::new(working.detector, result.pose))?;
     let grey = working.image.normalized();
     let mut rgb = image::RgbImage::new(w as u32, h as u32);
     for r in 0..h {

@@ -64,9 +64,7 @@ fn pose_of(json: &serde_json::Value, key: &str) -> Pose {
 #[test]
 fn a_dicom_xray_registers_from_the_command_line() {
     let s = Scene::new();
-    let config = s.path("config.json");
-    // A coarse template grid keeps the test quick; the rest are the defaults.
-    std::fs::write(&config, r#"{"templates": {"lao_rao": [-0.7853981633974483, 0.7853981633974483], "cra_cau": [-0.39269908169872414, 0.39269908169872414], "lao_rao_steps": 6, "cra_cau_steps": 6, "source_to_isocenter": 850.0}, "points": 1000}"#).unwrap();
+    let config = coarse_config(&s);
     let out = rayemb(&[
         "register",
         "--ct",
@@ -153,4 +151,99 @@ fn bad_inputs_are_named_with_exit_code_3() {
     run(args, "intensity model");
     // Bad arguments are clap's exit code 2.
     assert_eq!(rayemb(&["register", "--ct"]).status.code(), Some(2));
+}
+
+/// The coarse settings of these tests (a 6 x 6 template grid, 1000 points: quick; the rest are
+/// the defaults), as a config file.
+fn coarse_config(s: &Scene) -> String {
+    let config = s.path("config.json");
+    std::fs::write(&config, r#"{"templates": {"lao_rao": [-0.7853981633974483, 0.7853981633974483], "cra_cau": [-0.39269908169872414, 0.39269908169872414], "lao_rao_steps": 6, "cra_cau_steps": 6, "source_to_isocenter": 850.0}, "points": 1000}"#).unwrap();
+    config
+}
+
+#[test]
+fn a_prepared_ct_registers_from_the_command_line_and_refuses_what_it_was_not_made_for() {
+    let s = Scene::new();
+    let (ct, bone, xray, w, config) =
+        (s.path("ct.nii"), s.path("bone.nii"), s.path("xray.dcm"), weights(), coarse_config(&s));
+    let prepared = s.path("ct.prepared.safetensors");
+    let out = rayemb(&[
+        "prepare",
+        "--ct",
+        &ct,
+        "--mask",
+        &bone,
+        "--weights",
+        &w,
+        "--xray",
+        &xray,
+        "--config",
+        &config,
+        "--out",
+        &prepared,
+    ]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let info: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(info["points"], 1000);
+    assert_eq!(info["templates"], 36);
+
+    // (That it gives the pose `Registration::new` gives, bit for bit, is rayemb's unit test.)
+    let from_file = rayemb(&["register", "--prepared", &prepared, "--weights", &w, "--xray", &xray]);
+    assert!(from_file.status.success(), "{}", String::from_utf8_lossy(&from_file.stderr));
+    let b: serde_json::Value = serde_json::from_slice(&from_file.stdout).unwrap();
+    let err = mtre(&s.check, &s.truth, &pose_of(&b, "world_to_camera")).unwrap();
+    assert!(err < 1.0, "mTRE {err:.2} mm");
+    eprintln!(
+        "prepare + register: prepare {} ms, register --prepared {} ms in all",
+        info["ms"], b["timings_ms"]["total"]
+    );
+    // With the CT and mask given too, they are checked and pass.
+    let checked =
+        rayemb(&["register", "--prepared", &prepared, "--ct", &ct, "--mask", &bone, "--weights", &w, "--xray", &xray]);
+    assert!(checked.status.success(), "{}", String::from_utf8_lossy(&checked.stderr));
+
+    // Other weights (the embedded default), another CT, another mask, another seed, another
+    // detector, a file that is not a prepared CT: each refused, named.
+    fails_with_input_error(&["register", "--prepared", &prepared, "--xray", &xray], "other weights");
+    let other = Phantom::builder().seed(7).build().unwrap();
+    std::fs::write(s.path("other-ct.nii"), nifti_bytes(other.hu())).unwrap();
+    fails_with_input_error(
+        &["register", "--prepared", &prepared, "--ct", &s.path("other-ct.nii"), "--weights", &w, "--xray", &xray],
+        "other CT",
+    );
+    let mut mask = Phantom::builder().build().unwrap().bone_mask().map(|b| if b { 1.0f32 } else { 0.0 });
+    mask.data_mut()[0] = 1.0 - mask.data()[0];
+    std::fs::write(s.path("other-bone.nii"), nifti_bytes(&mask)).unwrap();
+    fails_with_input_error(
+        &[
+            "register",
+            "--prepared",
+            &prepared,
+            "--ct",
+            &ct,
+            "--mask",
+            &s.path("other-bone.nii"),
+            "--weights",
+            &w,
+            "--xray",
+            &xray,
+        ],
+        "other bone mask",
+    );
+    fails_with_input_error(
+        &["register", "--prepared", &prepared, "--weights", &w, "--xray", &xray, "--seed", "5"],
+        "other config",
+    );
+    fails_with_input_error(
+        &["register", "--prepared", &prepared, "--weights", &w, "--xray", &xray, "--sdd", "900"],
+        "other detector",
+    );
+    fails_with_input_error(&["register", "--prepared", &w, "--weights", &w, "--xray", &xray], "not a prepared CT");
+    let bytes = std::fs::read(&prepared).unwrap();
+    std::fs::write(s.path("cut.safetensors"), &bytes[..bytes.len() / 2]).unwrap();
+    fails_with_input_error(
+        &["register", "--prepared", &s.path("cut.safetensors"), "--weights", &w, "--xray", &xray],
+        "cut.safetensors",
+    );
+    // (A prepare that cannot write leaves nothing behind: rayemb's unit test.)
 }
