@@ -2,6 +2,7 @@
 //! published): readers for the peer implementations' reference data.
 #![deny(missing_docs)]
 
+pub mod c_arm;
 pub mod eval_dev;
 pub mod npy;
 pub mod pnp_reference;
