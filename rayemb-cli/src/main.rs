@@ -112,6 +112,19 @@ struct RegisterArgs {
     /// Field of view: a mask image of the X-ray's size (non-zero inside).
     #[arg(long)]
     fov_mask: Option<PathBuf>,
+    #[command(flatten)]
+    setup: SetupArgs,
+    /// Stop at the PnP pose.
+    #[arg(long)]
+    no_refine: bool,
+    /// Write the X-ray with the registered DRR's bone edges and the landmarks over it (PNG).
+    #[arg(long)]
+    overlay: Option<PathBuf>,
+}
+
+/// The encoder and the settings.
+#[derive(clap::Args)]
+struct SetupArgs {
     /// Encoder weights (default: the embedded patient-wide encoder).
     #[arg(long)]
     weights: Option<PathBuf>,
@@ -121,12 +134,6 @@ struct RegisterArgs {
     /// Seed of every random choice (overrides the config's).
     #[arg(long)]
     seed: Option<u64>,
-    /// Stop at the PnP pose.
-    #[arg(long)]
-    no_refine: bool,
-    /// Write the X-ray with the registered DRR's bone edges and the landmarks over it (PNG).
-    #[arg(long)]
-    overlay: Option<PathBuf>,
 }
 
 #[derive(clap::Args)]
@@ -141,15 +148,8 @@ struct PrepareArgs {
     detector_size: Option<Vec<usize>>,
     #[command(flatten)]
     geometry: GeometryArgs,
-    /// Encoder weights (default: the embedded patient-wide encoder).
-    #[arg(long)]
-    weights: Option<PathBuf>,
-    /// Settings as JSON (`RegistrationConfig`; missing fields are the paper's defaults).
-    #[arg(long)]
-    config: Option<PathBuf>,
-    /// Seed of every random choice (overrides the config's).
-    #[arg(long)]
-    seed: Option<u64>,
+    #[command(flatten)]
+    setup: SetupArgs,
     /// The file to write (safetensors).
     #[arg(long)]
     out: PathBuf,
@@ -316,19 +316,15 @@ fn load_weights(path: Option<&Path>) -> Result<Weights, CliError> {
 }
 
 /// `--config` (or `base`), then `--seed` over it.
-fn config_for(
-    path: Option<&Path>,
-    seed: Option<u64>,
-    base: RegistrationConfig,
-) -> Result<RegistrationConfig, CliError> {
-    let config = match path {
+fn config_for(setup: &SetupArgs, base: RegistrationConfig) -> Result<RegistrationConfig, CliError> {
+    let config = match &setup.config {
         Some(p) => {
             let text = std::fs::read_to_string(p).map_err(input(format!("--config {}", p.display())))?;
             serde_json::from_str::<RegistrationConfig>(&text).map_err(input(format!("--config {}", p.display())))?
         }
         None => base,
     };
-    Ok(match seed {
+    Ok(match setup.seed {
         Some(seed) => config.with_seed(seed),
         None => config,
     })
@@ -354,7 +350,7 @@ fn register(args: RegisterArgs) -> Result<(), CliError> {
     let detector = detector_for(h, w, &file.meta, &args.geometry)?;
     let intensity = intensity_for(&args.intensity, &file.meta)?;
     let fov = fov_for(&args, h, w)?;
-    let weights = load_weights(args.weights.as_deref())?;
+    let weights = load_weights(args.setup.weights.as_deref())?;
     let (registration, ct_center, prepare_ms, read_ms) = match &args.prepared {
         Some(path) => {
             let prepared = PreparedCt::load(path).map_err(input("--prepared"))?;
@@ -366,7 +362,7 @@ fn register(args: RegisterArgs) -> Result<(), CliError> {
                 }
             }
             let base = prepared.info().config.clone();
-            let mut config = config_for(args.config.as_deref(), args.seed, base)?;
+            let mut config = config_for(&args.setup, base)?;
             if args.no_refine {
                 config = config.without_refinement();
             }
@@ -379,7 +375,7 @@ fn register(args: RegisterArgs) -> Result<(), CliError> {
         }
         None => {
             let (ct, bone) = load_ct(&args.ct)?;
-            let mut config = config_for(args.config.as_deref(), args.seed, RegistrationConfig::default())?;
+            let mut config = config_for(&args.setup, RegistrationConfig::default())?;
             if args.no_refine {
                 config = config.without_refinement();
             }
@@ -451,8 +447,8 @@ fn prepare(args: PrepareArgs) -> Result<(), CliError> {
         _ => return Err(CliError::Input("give --xray FILE or --detector-size ROWS,COLUMNS".into())),
     };
     let (ct, bone) = load_ct(&args.ct)?;
-    let weights = load_weights(args.weights.as_deref())?;
-    let config = config_for(args.config.as_deref(), args.seed, RegistrationConfig::default())?;
+    let weights = load_weights(args.setup.weights.as_deref())?;
+    let config = config_for(&args.setup, RegistrationConfig::default())?;
     let bar = spinner("preparing the CT (templates, bone points, refinement volumes)");
     let prepared = PreparedCt::new(&weights, &ct, &bone, &detector, &config);
     bar.finish_and_clear();
