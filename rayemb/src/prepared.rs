@@ -350,8 +350,13 @@ fn same_detector(a: &Detector, b: &Detector) -> bool {
 /// ```
 pub fn volume_digest(v: &Volume<f32>) -> String {
     let mut hash = grid_hash(v);
-    let bytes: Vec<u8> = v.data().iter().flat_map(|x| x.to_le_bytes()).collect();
-    hash.update(&bytes);
+    // In chunks: a CT's bytes are hundreds of MB, one buffer of them is not needed.
+    let mut bytes = Vec::with_capacity(4 * 65536);
+    for chunk in v.data().chunks(65536) {
+        bytes.clear();
+        bytes.extend(chunk.iter().flat_map(|x| x.to_le_bytes()));
+        hash.update(&bytes);
+    }
     hex(&hash.finalize())
 }
 
