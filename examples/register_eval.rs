@@ -21,7 +21,7 @@ use std::time::Instant;
 use clap::Parser;
 use rayemb::drr::Volume;
 use rayemb::embed::Weights;
-use rayemb::eval::{MethodSummary, ViewMetrics};
+use rayemb::eval::{MethodSummary, RegisteredView};
 use rayemb::geom::{mean, median};
 use rayemb::{Registration, RegistrationConfig};
 use rayemb_dev::eval_dev::EvalDev;
@@ -97,23 +97,12 @@ fn main() -> Result<(), rayemb_dev::DevError> {
     for i in 0..n {
         let case = set.load(i)?;
         let t = Instant::now();
-        let result = registration.register(&case.image);
+        let view = RegisteredView::new(&registration, &case, &landmarks);
         let ms = t.elapsed().as_secs_f64() * 1e3;
         times.push(ms);
-        let measured = result.and_then(|r| {
-            let (found_px, true_px): (Vec<_>, Vec<_>) = r
-                .landmarks
-                .iter()
-                .filter_map(|l| case.camera.project(&registration.points()[l.point]).map(|uv| (l.pixel, uv)))
-                .unzip();
-            let at_pnp =
-                ViewMetrics::new(&landmarks, &case.camera, &r.pnp.pose)?.with_landmark_errors(&found_px, &true_px)?;
-            let at_end = ViewMetrics::new(&landmarks, &case.camera, &r.pose)?;
-            Ok((r, found_px, true_px, at_pnp, at_end))
-        });
         // A view the pipeline cannot register counts as a gross failure, as in the paper.
-        let (r, found_px, true_px, at_pnp, at_end) = match measured {
-            Ok(m) => m,
+        let RegisteredView { result: r, pnp: at_pnp, registered: at_end, found_px, true_px } = match view {
+            Ok(v) => v,
             Err(e) => {
                 println!("{}", serde_json::json!({"case": case.name, "error": e.to_string(), "ms": ms}));
                 refined.push(None);

@@ -163,5 +163,5 @@ fn bad_registration_settings_are_errors_before_any_rendering() {
     assert!(matches!(e, RayembError::Pnp(_)), "{e}");
     let nothing = Mask::from_labels(phantom.labels(), &[]);
     let e = Registration::new(w, ct, &nothing, &det, RegistrationConfig::default()).unwrap_err();
-    assert!(matches!(&e, RayembError::Input { reason } if reason.contains("no voxels")), "{e}");
+    assert!(matches!(&e, RayembError::EmptyMask), "{e}");
 }

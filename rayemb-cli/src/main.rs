@@ -7,13 +7,18 @@
 //!     --out CT.prepared.safetensors
 //! rayemb register --prepared CT.prepared.safetensors --xray FILE --sdd 1020 --pixel-spacing 0.1953125
 //! rayemb render --ct CT.nii.gz --view 20,-10,0,850 --out drr.png
+//! rayemb evaluate ../shared/eval-dev data/cxr.nii.gz data/mask.nii.gz --weights weights/cxr.safetensors
+//! rayemb train --ct CT.nii.gz --mask MASK.nii.gz --downsample 2,2,1 --contrast hu --lr 1e-3 \
+//!     --final-lr-fraction 0.05 --steps 1500 --out W.safetensors
 //! ```
 //!
 //! JSON goes to stdout (one object), messages and progress to stderr. Exit codes: 0 a pose was
 //! found (read its `warnings`), 2 bad arguments, 3 an input that cannot be read or used (a file,
-//! a geometry, a mask on another grid), 4 the registration found no pose.
+//! a geometry, a mask on another grid), 4 the registration found no pose (or training failed).
 
+mod evaluate;
 mod overlay;
+mod train;
 
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
@@ -50,13 +55,19 @@ enum Command {
     Prepare(Box<PrepareArgs>),
     /// Render a DRR of a CT at a C-arm view as a PNG.
     Render(RenderArgs),
+    /// Train a ray-embedding encoder on DRRs of the phantom, a CT or a manifest of CTs
+    /// (self-supervised; resumable with --resume); prints JSON when done.
+    Train(Box<train::TrainArgs>),
+    /// Score every method (RayEmb's PnP pose, RayEmb refined, the DiffDRR-only baseline from an
+    /// AP view) on a benchmark of X-rays at known poses: JSON lines, the paper's tables on stderr.
+    Evaluate(Box<evaluate::EvaluateArgs>),
 }
 
 /// The CT and its bone.
 #[derive(clap::Args)]
 struct CtArgs {
-    /// The CT: a NIfTI file (HU) or a directory holding one DICOM series. With `--prepared`,
-    /// optional: then checked to be the CT the file was prepared from.
+    /// The CT: a NIfTI file (HU) or a directory holding one DICOM series. With `register
+    /// --prepared`, optional: then checked to be the CT the file was prepared from.
     #[arg(long)]
     ct: Option<PathBuf>,
     /// The bone mask on the CT's grid: a binary 0/1 NIfTI (every 1 is bone), a TotalSegmentator
@@ -208,6 +219,8 @@ fn main() -> ExitCode {
         Command::Register(args) => register(*args),
         Command::Prepare(args) => prepare(*args),
         Command::Render(args) => render(args),
+        Command::Train(args) => train::train(*args),
+        Command::Evaluate(args) => evaluate::evaluate(*args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

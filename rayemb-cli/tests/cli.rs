@@ -247,3 +247,116 @@ fn a_prepared_ct_registers_from_the_command_line_and_refuses_what_it_was_not_mad
     );
     // (A prepare that cannot write leaves nothing behind: rayemb's unit test.)
 }
+
+/// Writes a benchmark of the phantom in the eval-dev format: `landmarks.json` and two
+/// `caseNNN/` views (128 px line integrals at known poses, `image.npy` + `case.json`).
+fn write_benchmark(s: &Scene) -> String {
+    let dir = s.dir.path().join("bench");
+    std::fs::create_dir_all(&dir).unwrap();
+    let phantom = Phantom::builder().build().unwrap();
+    let points = rayemb::landmarks::sample_points(&phantom.bone_mask(), 8, 11).unwrap();
+    let landmarks: Vec<serde_json::Value> = points
+        .iter()
+        .enumerate()
+        .map(|(i, p)| serde_json::json!({"name": format!("p{i}"), "world_mm": [p.x, p.y, p.z]}))
+        .collect();
+    std::fs::write(dir.join("landmarks.json"), serde_json::json!({"landmarks": landmarks}).to_string()).unwrap();
+    let density = HuConversion::diffdrr().with_bone_multiplier(2.0).apply(phantom.hu()).unwrap();
+    let det = Detector::square(128, 300.0, 1020.0).unwrap();
+    for (i, (lao, cra)) in [(0.3, -0.1), (-0.2, 0.15)].into_iter().enumerate() {
+        let truth = CArmPose::new(lao, cra, 0.0, 860.0, density.center()).world_to_camera();
+        let camera = Camera::new(det, truth);
+        let image = Siddon::default().render(&density, &camera).unwrap();
+        let case = dir.join(format!("case{i:03}"));
+        std::fs::create_dir_all(&case).unwrap();
+        let mut bytes = Vec::new();
+        let mut w = npyz::WriteOptions::new().default_dtype().shape(&[128, 128]).writer(&mut bytes).begin_nd().unwrap();
+        w.extend(image.data().iter().copied()).unwrap();
+        w.finish().unwrap();
+        std::fs::write(case.join("image.npy"), bytes).unwrap();
+        let k = det.intrinsics();
+        let m = truth.to_matrix4();
+        let px: Vec<[f64; 2]> = points.iter().map(|p| camera.project(p).map_or([f64::NAN; 2], |uv| [uv.x, uv.y])).collect();
+        let json = serde_json::json!({
+            "height": 128, "width": 128, "sdd_mm": 1020.0, "pixel_spacing_mm": det.pixel_spacing(),
+            "K": [[k[(0, 0)], k[(0, 1)], k[(0, 2)]], [k[(1, 0)], k[(1, 1)], k[(1, 2)]], [k[(2, 0)], k[(2, 1)], k[(2, 2)]]],
+            "world_to_camera": (0..4).map(|r| (0..4).map(|c| m[(r, c)]).collect::<Vec<_>>()).collect::<Vec<_>>(),
+            "landmarks_px": px,
+            "render": {"renderer": "rayemb siddon", "bone_attenuation_multiplier": 2.0, "blur_sigma_px": 0.0,
+                       "gamma": 1.0, "noise_std": 0.0, "partial_view": false, "seconds_cpu_2threads": 0.0},
+        });
+        std::fs::write(case.join("case.json"), json.to_string()).unwrap();
+    }
+    dir.display().to_string()
+}
+
+#[test]
+fn a_benchmark_is_evaluated_by_every_method_with_the_papers_tables() {
+    let s = Scene::new();
+    let (bench, config, tables) = (write_benchmark(&s), coarse_config(&s), s.path("tables.md"));
+    let out = rayemb(&[
+        "evaluate",
+        &bench,
+        &s.path("ct.nii"),
+        &s.path("bone.nii"),
+        "--weights",
+        &weights(),
+        "--config",
+        &config,
+        "--tables",
+        &tables,
+    ]);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{stderr}");
+    let lines: Vec<serde_json::Value> =
+        String::from_utf8_lossy(&out.stdout).lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    assert_eq!(lines.len(), 3, "one line per view and the summary");
+    assert_eq!((lines[0]["case"].as_str(), lines[1]["case"].as_str()), (Some("case000"), Some("case001")));
+    let summary = &lines[2];
+    eprintln!("evaluate: {summary}");
+    assert_eq!(summary["cases"], 2);
+    for method in ["rayemb", "rayemb_refined", "refine_only_ap"] {
+        for key in ["mtre_p25", "mtre_p50", "mtre_p95", "mpd_p50", "gfr10", "gfr5", "ms_per_image"] {
+            assert!(summary["methods"][method][key].is_number(), "{method}.{key} in {summary}");
+        }
+    }
+    // The views are noise-free DRRs of the CT itself: the refined poses are sub-millimetre,
+    // and the per-view lines agree with the summary.
+    let refined = summary["methods"]["rayemb_refined"]["mtre_p95"].as_f64().unwrap();
+    assert!(refined < 1.0, "{summary}");
+    let worst = lines[..2].iter().map(|l| l["rayemb_refined"]["mtre_mm"].as_f64().unwrap()).fold(0.0, f64::max);
+    assert!(worst <= refined + 1e-9 && worst > 0.0);
+    let md = std::fs::read_to_string(&tables).unwrap();
+    assert!(md.contains("| rayemb_refined |") && md.contains("mPD 50th"), "{md}");
+    assert!(stderr.contains("Table 1"), "the tables also go to stderr");
+    // A directory that is not a benchmark: exit 3, named.
+    fails_with_input_error(&["evaluate", &s.path(""), &s.path("ct.nii"), &s.path("bone.nii")], "landmarks.json");
+}
+
+#[test]
+fn training_writes_weights_and_a_log_and_resumes_where_it_stopped() {
+    let dir = tempfile::tempdir().unwrap();
+    let out_path = dir.path().join("w.safetensors").display().to_string();
+    let train = |steps: &str, resume: bool| {
+        let mut args = vec!["train", "--out", &out_path, "--steps", steps, "--validate-every", "0", "--checkpoint-every", "2"];
+        if resume {
+            args.push("--resume");
+        }
+        let out = rayemb(&args);
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+        serde_json::from_slice::<serde_json::Value>(&out.stdout).unwrap()
+    };
+    assert_eq!(train("2", false)["steps"], 2);
+    let log = dir.path().join("w.metrics.jsonl");
+    assert_eq!(std::fs::read_to_string(&log).unwrap().lines().count(), 2);
+    assert_eq!(train("3", true)["steps"], 3);
+    let steps: Vec<u64> = std::fs::read_to_string(&log)
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap()["step"].as_u64().unwrap())
+        .collect();
+    assert_eq!(steps, [1, 2, 3], "each step logged once");
+    // The weights load, and a manifest that does not exist is an input error.
+    rayemb::embed::Weights::load(&out_path, &candle_core::Device::Cpu).unwrap();
+    fails_with_input_error(&["train", "--out", &out_path, "--manifest", "missing.json"], "missing.json");
+}

@@ -27,6 +27,7 @@ use crate::error::EmbedError;
 /// ```
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(default)]
+#[non_exhaustive]
 pub struct AnatomyAugmentation {
     /// Scale factor along each of the volume's axes, drawn per axis (default 0.9-1.1).
     pub scale: Range,

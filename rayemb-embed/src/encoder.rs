@@ -18,6 +18,7 @@ use crate::layers::{ConvBlock, Dense, Params, Patchify, Residual, interpolation_
 /// assert_eq!((c.embedding_dim, c.input_size), (16, 128));
 /// ```
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[non_exhaustive]
 pub struct EncoderConfig {
     /// D, the embedding dimension.
     pub embedding_dim: usize,

@@ -42,7 +42,7 @@
 //! forward 0.16 s, backward 0.5 s; a 2 x 2 x 1 CT renders in 0.15 s). The loss is evaluated at the
 //! encoder's cell resolution with the bilinear upsampling folded in ([`subspace_info_nce_cells`])
 //! and a vectorised exponential: with the per-pixel loss and glibc's `expf` the same step took
-//! 1.5 s. `StepRecord` logs the split per step; `RAYEMB_PROFILE=1` makes `train_encoder` print
+//! 1.5 s. `StepRecord` logs the split per step; `RAYEMB_PROFILE=1` makes `rayemb train` print
 //! the time of each kernel.
 #![deny(missing_docs)]
 

@@ -37,6 +37,7 @@ use adam::Adam;
 /// assert_eq!((c.steps, c.points_per_query, c.temperature), (100, 40, 1e-4));
 /// ```
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[non_exhaustive]
 pub struct TrainConfig {
     /// Optimiser steps.
     pub steps: usize,

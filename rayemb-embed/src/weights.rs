@@ -57,7 +57,7 @@ fn weights_err(path: &Path, reason: impl Into<String>) -> EmbedError {
 
 impl Weights {
     /// The CT block-averaging factors the encoder was trained with (`downsample` in the training
-    /// record, which `train_encoder` writes), if recorded: templates rendered from the CT
+    /// record, which `rayemb train` writes), if recorded: templates rendered from the CT
     /// averaged the same way look like the training views.
     ///
     /// ```

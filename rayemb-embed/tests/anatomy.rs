@@ -63,14 +63,12 @@ fn marker_scene(marker: Point3<f64>) -> TrainingScene {
 fn the_bone_mask_follows_the_deformed_ct() {
     let marker = Point3::new(22.0, -15.0, 12.0);
     let scene = marker_scene(marker);
-    let a = AnatomyAugmentation {
-        scale: [0.85, 1.15],
-        deformation_mm: [5.0, 5.0],
-        truncate_probability: 0.0,
-        remove_outside_body: 0.0,
-        spacing_mm: [1.25, 1.25],
-        ..AnatomyAugmentation::default()
-    };
+    let mut a = AnatomyAugmentation::default();
+    a.scale = [0.85, 1.15];
+    a.deformation_mm = [5.0, 5.0];
+    a.truncate_probability = 0.0;
+    a.remove_outside_body = 0.0;
+    a.spacing_mm = [1.25, 1.25];
     let mut moved = 0.0f64;
     for seed in 0..3 {
         let (v, map) = scene.augmented(&a, 200, seed).unwrap();
@@ -148,7 +146,10 @@ fn training_across_a_phantom_and_a_ct_with_varied_anatomy_lowers_the_loss() {
     c.validation_views = 4;
     c.checkpoint_every = 0;
     c.grid = TemplateGrid::default().with_steps(4, 3);
-    c.anatomy = Some(AnatomyAugmentation { every: 4, spacing_mm: [4.0, 6.0], ..AnatomyAugmentation::default() });
+    let mut anatomy = AnatomyAugmentation::default();
+    anatomy.every = 4;
+    anatomy.spacing_mm = [4.0, 6.0];
+    c.anatomy = Some(anatomy);
     let encoder = EncoderConfig::default().with_input_size(32).with_widths([4, 8, 8, 8], 8).with_embedding_dim(8);
     let mut t = Trainer::new(encoder, c, [phantom_scene(2), example_ct_scene()]).unwrap();
     let before = t.validation_loss().unwrap();

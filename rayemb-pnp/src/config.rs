@@ -59,6 +59,7 @@ pub enum FinalFit {
 /// ```
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(default)]
+#[non_exhaustive]
 pub struct PnpConfig {
     /// The largest reprojection error (px) an inlier may have: MAGSAC++'s `k sigma_max`.
     pub threshold_px: f64,

@@ -51,4 +51,4 @@ pub use adam::{Adam, StepLr};
 pub use error::RefineError;
 pub use ncc::{PatchSize, Similarity, SimilarityWorkspace, global_ncc, global_ncc_masked, local_ncc};
 pub use ray_march::{MarchVolume, RayMarcher, perturb, pose_gradient};
-pub use refine::{EarlyStop, Level, RefineConfig, Refinement, Refiner, Sparse};
+pub use refine::{EarlyStop, Level, RefineConfig, RefinePyramid, Refinement, Refiner, Sparse};

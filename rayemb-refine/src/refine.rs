@@ -102,6 +102,11 @@ pub struct Sparse {
     pub seed: u64,
 }
 
+/// Whether block-averaging by `g` and then by a whole factor per axis gives block-averaging by `f`.
+fn divides(g: [usize; 3], f: [usize; 3]) -> bool {
+    (0..3).all(|a| f[a].is_multiple_of(g[a]))
+}
+
 /// Settings of the refiner. The defaults are the paper's optimiser: Adam with AMSGrad at
 /// learning rates 7e-3 (rotation, rad) and 7 (translation, mm), StepLR(25, 0.9), 100 iterations,
 /// multi-scale NCC (0.5 global + 0.5 patch), keeping the best-scoring pose, plus what makes it fast:
@@ -119,6 +124,7 @@ pub struct Sparse {
 /// assert_eq!(RefineConfig::diffdrr_only().total_iterations(), 150);
 /// ```
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[non_exhaustive]
 pub struct RefineConfig {
     levels: Vec<Level>,
     similarity: Similarity,
@@ -180,6 +186,23 @@ impl RefineConfig {
             l.iterations = l.iterations * 3 / 2;
         }
         c
+    }
+
+    /// The distinct volume block-averaging factors of the levels, coarse to fine as the levels
+    /// come: the volumes a [`RefinePyramid`] for this schedule holds.
+    ///
+    /// ```
+    /// let c = rayemb_refine::RefineConfig::precise();
+    /// assert_eq!(c.volume_factors(), vec![[8, 8, 4], [4, 4, 2], [2, 2, 1]]);
+    /// ```
+    pub fn volume_factors(&self) -> Vec<[usize; 3]> {
+        let mut out: Vec<[usize; 3]> = Vec::new();
+        for l in &self.levels {
+            if !out.contains(&l.volume_downsample) {
+                out.push(l.volume_downsample);
+            }
+        }
+        out
     }
 
     /// Sets the coarse-to-fine schedule (at least one level, each valid).
@@ -384,6 +407,112 @@ pub struct Refinement {
 /// weights, in that level's pixels).
 const MIN_INSIDE_PIXELS: f64 = 16.0;
 
+/// The volumes a [`Refiner`] integrates, block-averaged once: the refinement's share of a
+/// prepared CT, which a later run hands to [`Refiner::from_pyramid`] instead of downsampling the
+/// CT again. Each level is `(factors, volume)`: the full-resolution volume block-averaged by
+/// `factors` ([`Volume::downsample`]); the centre is the full volume's (the pivot of the pose's
+/// perturbations).
+///
+/// ```
+/// # use rayemb_drr::Phantom;
+/// use rayemb_refine::RefinePyramid;
+/// # let mu = Phantom::builder().dims([32, 32, 32]).build()?.attenuation()?;
+/// let pyramid = RefinePyramid::new(&mu, [[4, 4, 2], [2, 2, 1], [4, 4, 2]])?;
+/// assert_eq!(pyramid.levels()[1].1.dims(), [16, 16, 32]); // repeated factors kept once
+/// assert_eq!(pyramid.levels().len(), 2);
+/// assert!(RefinePyramid::new(&mu, [[0, 1, 1]]).is_err());
+/// # Ok::<(), Box<dyn std::error::Error>>(())
+/// ```
+#[derive(Debug, Clone, PartialEq)]
+pub struct RefinePyramid {
+    center: Point3<f64>,
+    levels: Vec<([usize; 3], Volume<f32>)>,
+}
+
+impl RefinePyramid {
+    /// `volume` (what the DRR integrates; CT world affine) block-averaged by each of `factors`
+    /// (repeats kept once; `[1, 1, 1]` is the volume itself).
+    ///
+    /// See [`RefinePyramid`] for an example.
+    pub fn new(volume: &Volume<f32>, factors: impl IntoIterator<Item = [usize; 3]>) -> Result<Self, RefineError> {
+        let mut levels: Vec<([usize; 3], Volume<f32>)> = Vec::new();
+        for f in factors {
+            if levels.iter().any(|(g, _)| *g == f) {
+                continue;
+            }
+            let v = if f == [1, 1, 1] { volume.clone() } else { volume.downsample(f)? };
+            levels.push((f, v));
+        }
+        Ok(Self { center: volume.center(), levels })
+    }
+
+    /// A pyramid from its parts as [`center`](Self::center) and [`levels`](Self::levels)
+    /// returned them (read back from a file). Errors on a level with a zero factor, repeated
+    /// factors, or non-finite voxels.
+    ///
+    /// ```
+    /// # use rayemb_drr::Phantom;
+    /// use rayemb_refine::RefinePyramid;
+    /// # let mu = Phantom::builder().dims([32, 32, 32]).build()?.attenuation()?;
+    /// let p = RefinePyramid::new(&mu, [[2, 2, 2]])?;
+    /// let back = RefinePyramid::from_parts(p.center(), p.levels().to_vec())?;
+    /// assert_eq!(back, p);
+    /// # Ok::<(), Box<dyn std::error::Error>>(())
+    /// ```
+    pub fn from_parts(center: Point3<f64>, levels: Vec<([usize; 3], Volume<f32>)>) -> Result<Self, RefineError> {
+        for (i, (f, v)) in levels.iter().enumerate() {
+            if f.contains(&0) || levels[..i].iter().any(|(g, _)| g == f) {
+                return Err(RefineError::InvalidParameter {
+                    what: "pyramid levels",
+                    reason: format!("factors {f:?} are zero or repeated"),
+                });
+            }
+            v.check_finite()?;
+        }
+        Ok(Self { center, levels })
+    }
+
+    /// The full volume's centre (CT world, mm).
+    pub fn center(&self) -> Point3<f64> {
+        self.center
+    }
+
+    /// The levels: block-averaging factors and the volume averaged by them.
+    pub fn levels(&self) -> &[([usize; 3], Volume<f32>)] {
+        &self.levels
+    }
+
+    /// Whether a level with block-averaging `factors` can be had: held, or made from a held
+    /// level whose factors divide them.
+    ///
+    /// ```
+    /// # use rayemb_drr::Phantom;
+    /// # let mu = Phantom::builder().dims([32, 32, 32]).build()?.attenuation()?;
+    /// let p = rayemb_refine::RefinePyramid::new(&mu, [[2, 2, 1]])?;
+    /// assert!(p.provides([2, 2, 1]) && p.provides([8, 8, 4]) && !p.provides([3, 3, 1]) && !p.provides([1, 1, 1]));
+    /// # Ok::<(), Box<dyn std::error::Error>>(())
+    /// ```
+    pub fn provides(&self, factors: [usize; 3]) -> bool {
+        self.levels.iter().any(|(g, _)| divides(*g, factors))
+    }
+
+    /// A level the pyramid does not hold, block-averaged from the coarsest held level whose
+    /// factors divide `factors`.
+    fn derived(&self, factors: [usize; 3]) -> Result<Volume<f32>, RefineError> {
+        let source = self.levels.iter().filter(|(g, _)| divides(*g, factors)).max_by_key(|(g, _)| g[0] * g[1] * g[2]);
+        match source {
+            Some((g, v)) => Ok(v.downsample([factors[0] / g[0], factors[1] / g[1], factors[2] / g[2]])?),
+            None => Err(RefineError::InvalidParameter {
+                what: "levels",
+                reason: format!(
+                    "volume downsampling {factors:?}: the pyramid holds {:?}, none of which divides it",
+                    self.levels.iter().map(|(g, _)| *g).collect::<Vec<_>>()
+                ),
+            }),
+        }
+    }
+}
+
 /// Pose refinement against one CT: holds the ray-marching volumes of every level, prepared once.
 ///
 /// ```
@@ -421,6 +550,40 @@ impl Refiner {
     /// # Ok::<(), Box<dyn std::error::Error>>(())
     /// ```
     pub fn new(volume: &Volume<f32>, config: RefineConfig) -> Result<Self, RefineError> {
+        Self::build(config, volume.center(), |f| {
+            if f == [1, 1, 1] { MarchVolume::new(volume) } else { MarchVolume::new(&volume.downsample(f)?) }
+        })
+    }
+
+    /// A refiner for `config` from volumes block-averaged before (a [`RefinePyramid`], e.g. one
+    /// read back from a file): nothing is downsampled again where the pyramid has a level's
+    /// factors, and it refines exactly like [`new`](Self::new) on the volume the pyramid was made
+    /// from. A level whose factors are not in the pyramid is made from a level whose factors
+    /// divide them; with none, an error names them.
+    ///
+    /// ```
+    /// # use rayemb_drr::Phantom;
+    /// use rayemb_refine::{RefineConfig, RefinePyramid, Refiner};
+    /// # let mu = Phantom::builder().dims([32, 32, 32]).build()?.attenuation()?;
+    /// let config = RefineConfig::default();
+    /// let pyramid = RefinePyramid::new(&mu, config.volume_factors())?;
+    /// assert_eq!(pyramid.levels().len(), 2);
+    /// let refiner = Refiner::from_pyramid(&pyramid, config)?;
+    /// assert!(Refiner::from_pyramid(&pyramid, RefineConfig::precise()).is_err()); // 2 x 2 x 1 is finer than any
+    /// # Ok::<(), Box<dyn std::error::Error>>(())
+    /// ```
+    pub fn from_pyramid(pyramid: &RefinePyramid, config: RefineConfig) -> Result<Self, RefineError> {
+        Self::build(config, pyramid.center, |f| match pyramid.levels.iter().find(|(g, _)| *g == f) {
+            Some((_, v)) => MarchVolume::new(v),
+            None => MarchVolume::new(&pyramid.derived(f)?),
+        })
+    }
+
+    fn build(
+        config: RefineConfig,
+        center: Point3<f64>,
+        mut volume_for: impl FnMut([usize; 3]) -> Result<MarchVolume, RefineError>,
+    ) -> Result<Self, RefineError> {
         let mut factors: Vec<[usize; 3]> = Vec::new();
         let mut volumes = Vec::new();
         let mut level_volume = Vec::new();
@@ -429,19 +592,14 @@ impl Refiner {
             let idx = match factors.iter().position(|f| *f == l.volume_downsample) {
                 Some(i) => i,
                 None => {
-                    let v = if l.volume_downsample == [1, 1, 1] {
-                        MarchVolume::new(volume)?
-                    } else {
-                        MarchVolume::new(&volume.downsample(l.volume_downsample)?)?
-                    };
+                    volumes.push(volume_for(l.volume_downsample)?);
                     factors.push(l.volume_downsample);
-                    volumes.push(v);
                     volumes.len() - 1
                 }
             };
             level_volume.push(idx);
         }
-        Ok(Self { config, volumes, level_volume, center: volume.center() })
+        Ok(Self { config, volumes, level_volume, center })
     }
 
     /// The settings.

@@ -45,6 +45,7 @@ const MAX_WINDOW: usize = 65;
 /// assert!(c.validate().is_ok());
 /// ```
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[non_exhaustive]
 pub struct CoarseToFineConfig {
     /// Downsampling factor of the coarse map (per axis).
     pub factor: usize,

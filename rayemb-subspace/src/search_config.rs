@@ -21,6 +21,7 @@ pub(crate) const MAX_CELL_PIXELS: usize = 1024;
 /// assert_eq!(config.exclusion_radius, 3.0);
 /// ```
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[non_exhaustive]
 pub struct SearchConfig {
     /// Pixels per tile (a multiple of `cell_pixels`).
     pub tile_pixels: usize,

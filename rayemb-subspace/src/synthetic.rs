@@ -27,6 +27,7 @@ use crate::template::TemplateBank;
 /// assert_eq!((c.points, c.height, c.width, c.dim), (10, 16, 20, 32));
 /// ```
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[non_exhaustive]
 pub struct SyntheticConfig {
     /// Image rows.
     pub height: usize,

@@ -112,6 +112,7 @@ pub enum SearchMode {
 /// assert_eq!((c.templates_per_round, c.top_k, c.rounds, c.seed), (4, 600, 3, 7));
 /// ```
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[non_exhaustive]
 pub struct TtaConfig {
     /// Templates per subspace `T`.
     pub templates_per_round: usize,

@@ -3,8 +3,8 @@
 /// What can go wrong in the facade's pipeline: a bad input, or an error of one of the crates.
 ///
 /// ```
-/// let e = rayemb::RayembError::Input { reason: "empty image".into() };
-/// assert!(e.to_string().contains("empty image"));
+/// let e = rayemb::RayembError::Mismatch { what: "template embeddings", expected: 10, got: 8 };
+/// assert_eq!(e.to_string(), "template embeddings: 10 expected, got 8");
 /// ```
 #[derive(Debug, thiserror::Error)]
 #[non_exhaustive]
@@ -25,9 +25,35 @@ pub enum RayembError {
         /// The X-ray's.
         got: [usize; 2],
     },
-    /// An input the pipeline cannot use.
-    #[error("invalid input: {reason}")]
-    Input {
+    /// A bone mask without a voxel of bone: no points to sample.
+    #[error("the bone mask has no voxels to sample points from")]
+    EmptyMask,
+    /// A bone mask on another grid than its CT's.
+    #[error("the bone mask must lie on the CT's grid: {0}")]
+    MaskGrid(Box<rayemb_drr::DrrError>),
+    /// Two things that must agree in count or size do not (template embeddings and their grid,
+    /// the bank's and the encoder's embedding dimension, found and true landmarks).
+    #[error("{what}: {expected} expected, got {got}")]
+    Mismatch {
+        /// What was counted.
+        what: &'static str,
+        /// What the other side asks for.
+        expected: usize,
+        /// What was given.
+        got: usize,
+    },
+    /// Values that must be finite are not (a pose, template embeddings).
+    #[error("{what} has non-finite values")]
+    NonFinite {
+        /// What holds them.
+        what: &'static str,
+    },
+    /// A registration benchmark directory that cannot be read ([`crate::benchmark`]): a missing
+    /// or malformed `landmarks.json` or `case.json`, an image of another size than its case says.
+    #[error("benchmark {}: {reason}", path.display())]
+    Benchmark {
+        /// The file or directory.
+        path: std::path::PathBuf,
         /// What is wrong.
         reason: String,
     },

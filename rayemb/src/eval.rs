@@ -25,6 +25,12 @@ use nalgebra::{Point2, Point3, Vector3};
 use serde::{Deserialize, Serialize};
 
 use crate::RayembError;
+use crate::benchmark::BenchmarkCase;
+use crate::drr::{HuConversion, Volume};
+use crate::geom::{CArmPose, Detector};
+use crate::refine::{RefineConfig, Refinement, Refiner};
+use crate::registration::{Registration, RegistrationResult};
+use crate::xray::{WorkingXray, Xray};
 use rayemb_geom::{Camera, Pose, gfr, mpd, mtre, percentile};
 
 /// How one registered view compares with its true pose. Distances in mm, angles in radians;
@@ -58,7 +64,7 @@ impl ViewMetrics {
     pub fn new(landmarks: &[Point3<f64>], truth: &Camera, found: &Pose) -> Result<Self, RayembError> {
         let true_pose = truth.world_to_camera();
         if !found.to_matrix4().iter().all(|v| v.is_finite()) {
-            return Err(RayembError::Input { reason: "the found pose has non-finite entries".into() });
+            return Err(RayembError::NonFinite { what: "the found pose" });
         }
         let mtre_mm = mtre(landmarks, true_pose, found)?;
         let mpd_mm = mpd(landmarks, truth, &truth.with_pose(*found)).unwrap_or(f64::INFINITY);
@@ -97,11 +103,105 @@ impl ViewMetrics {
     /// See [`ViewMetrics::with_landmark_errors`].
     pub fn landmark_errors(found: &[Point2<f64>], truth: &[Point2<f64>]) -> Result<Vec<f64>, RayembError> {
         if found.len() != truth.len() {
-            return Err(RayembError::Input {
-                reason: format!("{} found landmarks against {} true ones", found.len(), truth.len()),
+            return Err(RayembError::Mismatch {
+                what: "found landmarks (one per true one)",
+                expected: truth.len(),
+                got: found.len(),
             });
         }
         Ok(found.iter().zip(truth).map(|(f, t)| (f - t).norm()).collect())
+    }
+}
+
+/// A benchmark view registered by [`Registration::register`], measured at the PnP pose (the
+/// paper's "RayEmb" row, with each landmark's 2D error against its point's true projection) and
+/// at the refined one ("RayEmb" + refinement).
+#[derive(Debug, Clone)]
+pub struct RegisteredView {
+    /// What the registration returned.
+    pub result: RegistrationResult,
+    /// The metrics of the PnP pose, with the landmarks' 2D errors (px).
+    pub pnp: ViewMetrics,
+    /// The metrics of the final pose.
+    pub registered: ViewMetrics,
+    /// The landmarks found (pixel frame of the X-ray) whose points project into the true view,
+    /// and those true projections, pair by pair (what `pnp`'s landmark errors measure).
+    pub found_px: Vec<Point2<f64>>,
+    /// See [`found_px`](Self::found_px).
+    pub true_px: Vec<Point2<f64>>,
+}
+
+impl RegisteredView {
+    /// Registers `case`'s X-ray (line integrals, its whole detector) and measures the poses
+    /// over `landmarks` (CT world, mm). An error is the registration's: the paper counts such a
+    /// view as a gross failure ([`MethodSummary::new`] takes it as `None`).
+    ///
+    /// ```no_run
+    /// # use rayemb::{Registration, benchmark::Benchmark, eval::RegisteredView};
+    /// # fn run(registration: &Registration) -> Result<(), rayemb::RayembError> {
+    /// let set = Benchmark::open("../shared/eval-dev")?;
+    /// let view = RegisteredView::new(registration, &set.load(0)?, &set.landmark_points())?;
+    /// println!("PnP {:.1} mm, refined {:.2} mm", view.pnp.mtre_mm, view.registered.mtre_mm);
+    /// # Ok(()) }
+    /// ```
+    pub fn new(
+        registration: &Registration,
+        case: &BenchmarkCase,
+        landmarks: &[Point3<f64>],
+    ) -> Result<Self, RayembError> {
+        let result = registration.register(&case.image)?;
+        let (found_px, true_px): (Vec<_>, Vec<_>) = result
+            .landmarks
+            .iter()
+            .filter_map(|l| case.camera.project(&registration.points()[l.point]).map(|uv| (l.pixel, uv)))
+            .unzip();
+        let pnp =
+            ViewMetrics::new(landmarks, &case.camera, &result.pnp.pose)?.with_landmark_errors(&found_px, &true_px)?;
+        let registered = ViewMetrics::new(landmarks, &case.camera, &result.pose)?;
+        Ok(Self { result, pnp, registered, found_px, true_px })
+    }
+}
+
+/// The paper's "DiffDRR-only" baseline: intensity refinement alone
+/// ([`RefineConfig::diffdrr_only`]: the default schedule stretched to 150 iterations) from a
+/// standard AP view, the CT's centre at 850 mm from the source; no landmarks.
+///
+/// ```
+/// use rayemb::drr::{HuConversion, Phantom, Renderer, Siddon};
+/// use rayemb::eval::ApBaseline;
+/// use rayemb::geom::{CArmPose, Camera, Detector};
+/// use rayemb::Xray;
+/// let p = Phantom::builder().dims([48, 48, 48]).build()?;
+/// let baseline = ApBaseline::new(p.hu(), 2.0)?;
+/// let density = HuConversion::diffdrr().with_bone_multiplier(2.0).apply(p.hu())?;
+/// let detector = Detector::square(128, 300.0, 1020.0)?;
+/// let truth = CArmPose::new(0.05, 0.02, 0.0, 850.0, density.center()).world_to_camera();
+/// let xray = Siddon::default().render(&density, &Camera::new(detector, truth))?;
+/// let refined = baseline.register(&Xray::new(xray), &detector, 128)?;
+/// let start = CArmPose::ap(850.0, density.center()).world_to_camera();
+/// assert!(refined.pose.distance(&truth).0 < start.distance(&truth).0);
+/// # Ok::<(), Box<dyn std::error::Error>>(())
+/// ```
+#[derive(Debug)]
+pub struct ApBaseline {
+    refiner: Refiner,
+    center: Point3<f64>,
+}
+
+impl ApBaseline {
+    /// The baseline for `ct` (HU, CT world affine), its DRRs integrating DiffDRR's density with
+    /// `bone_multiplier` (as [`RegistrationConfig::bone_multiplier`](crate::RegistrationConfig::bone_multiplier)).
+    pub fn new(ct: &Volume<f32>, bone_multiplier: f32) -> Result<Self, RayembError> {
+        let density = HuConversion::diffdrr().with_bone_multiplier(bone_multiplier).apply(ct)?;
+        Ok(Self { refiner: Refiner::new(&density, RefineConfig::diffdrr_only())?, center: ct.center() })
+    }
+
+    /// The pose of `xray` (taken with `detector`), refined from the AP view on the working
+    /// image of `working_size` px (as [`Registration`] resamples X-rays).
+    pub fn register(&self, xray: &Xray, detector: &Detector, working_size: usize) -> Result<Refinement, RayembError> {
+        let working = WorkingXray::new(xray, detector, working_size)?;
+        let start = CArmPose::ap(850.0, self.center).world_to_camera();
+        Ok(self.refiner.refine_masked(&working.image, working.fov.as_ref(), &Camera::new(working.detector, start))?)
     }
 }
 

@@ -34,7 +34,7 @@ const VISIBLE_MARGIN_PX: f64 = 2.0;
 /// ```
 pub fn sample_points(mask: &Mask, n: usize, seed: u64) -> Result<Vec<Point3<f64>>, RayembError> {
     if mask.count() == 0 {
-        return Err(RayembError::Input { reason: "the mask has no voxels to sample points from".into() });
+        return Err(RayembError::EmptyMask);
     }
     Ok(mask.sample_points(n, seed)?)
 }
@@ -152,15 +152,11 @@ impl Templates {
     ) -> Result<Self, RayembError> {
         let Layout { cameras, size, cells, dim, stride, shifts } = Layout::new(weights, center, grid, detector)?;
         let expected = cameras.len() * shifts.len() * cells * cells * dim;
-        if raw.len() != expected || raw.iter().any(|v| !v.is_finite()) {
-            return Err(RayembError::Input {
-                reason: format!(
-                    "template embeddings: {} finite values expected ({} templates of {cells} x {cells} x {dim}), got {}",
-                    expected,
-                    cameras.len(),
-                    raw.len()
-                ),
-            });
+        if raw.len() != expected {
+            return Err(RayembError::Mismatch { what: "template embedding values", expected, got: raw.len() });
+        }
+        if raw.iter().any(|v| !v.is_finite()) {
+            return Err(RayembError::NonFinite { what: "the template embeddings" });
         }
         Ok(Self { cameras, raw, cells, dim, stride: stride as f64, size, shifts })
     }
@@ -285,8 +281,10 @@ pub fn detect(
 ) -> Result<Vec<Landmark>, RayembError> {
     let config = weights.encoder.config();
     if bank.dim() != config.embedding_dim {
-        return Err(RayembError::Input {
-            reason: format!("template bank has D = {}, the encoder D = {}", bank.dim(), config.embedding_dim),
+        return Err(RayembError::Mismatch {
+            what: "embedding dimension of the template bank (the encoder's expected)",
+            expected: config.embedding_dim,
+            got: bank.dim(),
         });
     }
     let size = weights.preprocess.image_size(config.input_size);

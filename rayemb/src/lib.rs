@@ -34,6 +34,7 @@
 //! ```
 #![deny(missing_docs)]
 
+pub mod benchmark;
 mod error;
 pub mod eval;
 pub mod landmarks;

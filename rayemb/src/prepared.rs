@@ -5,8 +5,10 @@
 //!
 //! The file is safetensors. Its tensors: `templates` (f32, templates x embeddings of each),
 //! `points` (f64, N x 3, CT world mm), `attenuation` and `bone` (f32, the templates' grid: the
-//! CT block-averaged, physical attenuation and bone fraction), `density` (f32, the CT's grid:
-//! refinement's DiffDRR density). Its metadata: `rayemb.format` ([`PREPARED_FORMAT`]) and
+//! CT block-averaged, physical attenuation and bone fraction), `density_AxBxC` (f32:
+//! refinement's DiffDRR density block-averaged by A x B x C, one per volume downsampling of the
+//! config's refinement levels, a [`RefinePyramid`](crate::refine::RefinePyramid); none without
+//! refinement). Its metadata: `rayemb.format` ([`PREPARED_FORMAT`]) and
 //! `rayemb.prepared` (the [`PreparedInfo`] as JSON: SHA-256 digests of the CT, the mask and
 //! the weights, the config, the detectors, the volumes' grids). Loading checks the format,
 //! every shape, and, when it is used, that the weights, the detector and the config are those
@@ -47,12 +49,13 @@ use crate::embed::Weights;
 use crate::error::RayembError;
 use crate::geom::Detector;
 use crate::landmarks::{Templates, sample_points};
+use crate::refine::RefinePyramid;
 use crate::registration::RegistrationConfig;
 use crate::xray::working_dims;
 
 /// The format of prepared-CT files, in their `rayemb.format` metadata; a file of another
 /// version is refused, not guessed at.
-pub const PREPARED_FORMAT: &str = "rayemb-prepared-ct-1";
+pub const PREPARED_FORMAT: &str = "rayemb-prepared-ct-2";
 
 /// What a prepared-CT file records about how it was made.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -76,8 +79,9 @@ pub struct PreparedInfo {
     pub ct_center_mm: [f64; 3],
     /// The grid of `attenuation` and `bone`: dims and voxel -> world (row-major 4 x 4).
     pub template_grid: VolumeGrid,
-    /// The grid of `density` (the CT's).
-    pub density_grid: VolumeGrid,
+    /// The block-averaging factors and grids of refinement's volumes (`density_AxBxC`), coarse
+    /// to fine as the refinement levels come.
+    pub refinement_grids: Vec<([usize; 3], VolumeGrid)>,
 }
 
 /// A volume's grid in a prepared-CT file.
@@ -111,7 +115,7 @@ pub struct PreparedCt {
     pub(crate) points: Vec<Point3<f64>>,
     pub(crate) attenuation: Volume<f32>,
     pub(crate) bone: Volume<f32>,
-    pub(crate) density: Volume<f32>,
+    pub(crate) refinement: RefinePyramid,
 }
 
 impl PreparedCt {
@@ -127,8 +131,7 @@ impl PreparedCt {
         config: &RegistrationConfig,
     ) -> Result<Self, RayembError> {
         config.validate()?;
-        ct.check_same_grid(bone)
-            .map_err(|e| RayembError::Input { reason: format!("the bone mask must lie on the CT's grid: {e}") })?;
+        ct.check_same_grid(bone).map_err(|e| RayembError::MaskGrid(Box::new(e)))?;
         let points = sample_points(bone, config.points, config.seed)?;
         let factors = config.template_downsample_for(weights, ct.spacing());
         let fraction = bone.map(|b| if b { 1.0f32 } else { 0.0 });
@@ -141,7 +144,15 @@ impl PreparedCt {
         let (wh, ww) = working_dims(detector.height(), detector.width(), config.working_size);
         let working = detector.rescaled(wh, ww)?;
         let templates = Templates::render(weights, &attenuation, &config.templates, &working)?;
-        let density = HuConversion::diffdrr().with_bone_multiplier(config.bone_multiplier).apply(ct)?;
+        // Only the levels' block averages are kept: the full-resolution density is several times
+        // their size and takes a second to average down at every load.
+        let refinement = match &config.refine {
+            Some(rc) => {
+                let density = HuConversion::diffdrr().with_bone_multiplier(config.bone_multiplier).apply(ct)?;
+                RefinePyramid::new(&density, rc.volume_factors())?
+            }
+            None => RefinePyramid::from_parts(ct.center(), Vec::new())?,
+        };
         let info = PreparedInfo {
             ct_sha256: volume_digest(ct),
             mask_sha256: mask_digest(bone),
@@ -151,9 +162,9 @@ impl PreparedCt {
             working_detector: working,
             ct_center_mm: ct.center().coords.into(),
             template_grid: VolumeGrid::of(&attenuation),
-            density_grid: VolumeGrid::of(&density),
+            refinement_grids: refinement.levels().iter().map(|(f, v)| (*f, VolumeGrid::of(v))).collect(),
         };
-        Ok(Self { info, templates: templates.raw().to_vec(), points, attenuation, bone: bone_coarse, density })
+        Ok(Self { info, templates: templates.raw().to_vec(), points, attenuation, bone: bone_coarse, refinement })
     }
 
     /// How it was made.
@@ -173,18 +184,22 @@ impl PreparedCt {
         let points: Vec<u8> = self.points.iter().flat_map(|p| [p.x, p.y, p.z]).flat_map(f64::to_le_bytes).collect();
         let k = self.info.config.templates.len();
         let per = self.templates.len() / k.max(1);
-        let tensors: Vec<(&str, Dtype, Vec<usize>, Vec<u8>)> = vec![
-            ("templates", Dtype::F32, vec![k, per], le32(&self.templates)),
-            ("points", Dtype::F64, vec![self.points.len(), 3], points),
-            ("attenuation", Dtype::F32, self.attenuation.dims().to_vec(), le32(self.attenuation.data())),
-            ("bone", Dtype::F32, self.bone.dims().to_vec(), le32(self.bone.data())),
-            ("density", Dtype::F32, self.density.dims().to_vec(), le32(self.density.data())),
+        let mut tensors: Vec<(String, Dtype, Vec<usize>, Vec<u8>)> = vec![
+            ("templates".into(), Dtype::F32, vec![k, per], le32(&self.templates)),
+            ("points".into(), Dtype::F64, vec![self.points.len(), 3], points),
+            ("attenuation".into(), Dtype::F32, self.attenuation.dims().to_vec(), le32(self.attenuation.data())),
+            ("bone".into(), Dtype::F32, self.bone.dims().to_vec(), le32(self.bone.data())),
         ];
+        for (f, v) in self.refinement.levels() {
+            tensors.push((density_name(*f), Dtype::F32, v.dims().to_vec(), le32(v.data())));
+        }
         let bad = |reason: String| RayembError::PreparedFile { path: path.to_path_buf(), reason };
         let mut views = Vec::with_capacity(tensors.len());
         for (name, dtype, shape, bytes) in &tensors {
-            views
-                .push((*name, TensorView::new(*dtype, shape.clone(), bytes).map_err(|e| bad(format!("{name}: {e}")))?));
+            views.push((
+                name.as_str(),
+                TensorView::new(*dtype, shape.clone(), bytes).map_err(|e| bad(format!("{name}: {e}")))?,
+            ));
         }
         let mut meta = HashMap::new();
         meta.insert("rayemb.format".to_string(), PREPARED_FORMAT.to_string());
@@ -258,8 +273,14 @@ impl PreparedCt {
         };
         let attenuation = volume("attenuation", &info.template_grid)?;
         let bone = volume("bone", &info.template_grid)?;
-        let density = volume("density", &info.density_grid)?;
-        Ok(Self { info, templates, points, attenuation, bone, density })
+        let mut levels = Vec::with_capacity(info.refinement_grids.len());
+        for (f, grid) in &info.refinement_grids {
+            levels.push((*f, volume(&density_name(*f), grid)?));
+        }
+        let center = Point3::from(info.ct_center_mm);
+        let refinement =
+            RefinePyramid::from_parts(center, levels).map_err(|e| bad(format!("refinement volumes: {e}")))?;
+        Ok(Self { info, templates, points, attenuation, bone, refinement })
     }
 
     /// Checks that the file can serve `weights`, X-rays of `detector` and `config`: the same
@@ -293,6 +314,17 @@ impl PreparedCt {
         preparation.tta = self.info.config.tta.clone();
         preparation.pnp = self.info.config.pnp;
         preparation.refine = self.info.config.refine.clone();
+        if let Some(rc) = &config.refine {
+            let missing: Vec<[usize; 3]> =
+                rc.volume_factors().into_iter().filter(|f| !self.refinement.provides(*f)).collect();
+            if !missing.is_empty() {
+                return Err(RayembError::PreparedMismatch {
+                    what: "refinement volumes (block-averaging factors; prepare with this refinement)",
+                    prepared: format!("{:?}", self.info.refinement_grids.iter().map(|(f, _)| *f).collect::<Vec<_>>()),
+                    given: format!("{missing:?}"),
+                });
+            }
+        }
         if preparation != self.info.config {
             let json = |c: &RegistrationConfig| serde_json::to_string(c).unwrap_or_default();
             return Err(RayembError::PreparedMismatch {
@@ -325,6 +357,11 @@ impl PreparedCt {
         }
         Ok(())
     }
+}
+
+/// The tensor of refinement's volume block-averaged by `f`.
+fn density_name(f: [usize; 3]) -> String {
+    format!("density_{}x{}x{}", f[0], f[1], f[2])
 }
 
 /// Two detectors that project alike: sizes equal, intrinsics and distance equal to 1e-9 relative.
@@ -418,9 +455,10 @@ mod tests {
         assert_eq!(back.templates, prepared.templates);
         assert_eq!(back.points, prepared.points);
         assert_eq!(
-            (&back.attenuation, &back.bone, &back.density),
-            (&prepared.attenuation, &prepared.bone, &prepared.density)
+            (&back.attenuation, &back.bone, &back.refinement),
+            (&prepared.attenuation, &prepared.bone, &prepared.refinement)
         );
+        assert_eq!(back.refinement.levels().len(), 3); // precise(): 8x8x4, 4x4x2, 2x2x1
         back.check_ct(p.hu()).unwrap();
         back.check_mask(&p.bone_mask()).unwrap();
 
@@ -440,6 +478,9 @@ mod tests {
         let large = det.rescaled(256, 256).unwrap();
         let c = config().without_refinement();
         Registration::from_prepared(weights(1), back.clone(), &large, c).unwrap();
+        // A coarser refinement is made from the stored volumes; one at full resolution is not.
+        let coarser = config().with_refine(Some(crate::refine::RefineConfig::default()));
+        Registration::from_prepared(weights(1), back.clone(), &det, coarser).unwrap();
         // What it was not made for.
         let mismatch = |r: Result<Registration, RayembError>| match r {
             Err(RayembError::PreparedMismatch { what, .. }) => what,
@@ -454,6 +495,19 @@ mod tests {
         assert!(
             mismatch(Registration::from_prepared(weights(1), back.clone(), &det, config().with_points(61)))
                 .starts_with("config")
+        );
+        let full = crate::refine::RefineConfig::default()
+            .with_levels(vec![crate::refine::Level::new(1, [1, 1, 1], 1.0, 10).unwrap()])
+            .unwrap();
+        assert!(
+            mismatch(Registration::from_prepared(weights(1), back.clone(), &det, config().with_refine(Some(full))))
+                .starts_with("refinement volumes")
+        );
+        // Prepared without refinement: no density kept, and refinement refused.
+        let bare = PreparedCt::new(&weights(1), p.hu(), &p.bone_mask(), &det, &config().without_refinement()).unwrap();
+        assert!(bare.refinement.levels().is_empty());
+        assert!(
+            mismatch(Registration::from_prepared(weights(1), bare, &det, config())).starts_with("refinement volumes")
         );
         let other = Phantom::builder().dims([40, 40, 40]).seed(9).build().unwrap();
         assert!(matches!(back.check_ct(other.hu()), Err(RayembError::PreparedMismatch { what: "CT", .. })));

@@ -42,6 +42,7 @@ use crate::xray::{WorkingXray, Xray};
 /// ```
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(default)]
+#[non_exhaustive]
 pub struct RegistrationConfig {
     /// The template views (rendered once per CT).
     pub templates: TemplateGrid,
@@ -52,9 +53,9 @@ pub struct RegistrationConfig {
     pub template_downsample: Option<[usize; 3]>,
     /// Points sampled in the bone mask (once per CT, seeded by [`seed`](Self::seed)).
     pub points: usize,
-    /// Landmark search and test-time augmentation; its seed is replaced by [`seed`](Self::seed).
+    /// Landmark search and test-time augmentation, with its own seed (the template subsets').
     pub tta: TtaConfig,
-    /// The robust PnP solver; its seed is replaced by [`seed`](Self::seed).
+    /// The robust PnP solver, with its own seed (the minimal samples').
     pub pnp: PnpConfig,
     /// Refinement of the PnP pose; `None` stops at PnP.
     pub refine: Option<RefineConfig>,
@@ -66,7 +67,8 @@ pub struct RegistrationConfig {
     /// aspect ratio kept; a smaller X-ray is used as it is). The refinement's levels bin the
     /// working image, so they are the same in pixels whatever the C-arm's resolution.
     pub working_size: usize,
-    /// Seed of every random choice: points, template subsets, minimal samples.
+    /// Seed of the bone points' draw. [`with_seed`](Self::with_seed) sets it and the seeds of
+    /// [`tta`](Self::tta) and [`pnp`](Self::pnp); each is used as it stands, none overwrites another.
     pub seed: u64,
 }
 
@@ -194,9 +196,17 @@ impl RegistrationConfig {
         self
     }
 
-    /// Sets [`seed`](Self::seed) (default `0`).
+    /// Seeds every random choice with `seed`: the points ([`seed`](Self::seed)), the template
+    /// subsets ([`tta`](Self::tta)'s) and the minimal samples ([`pnp`](Self::pnp)'s); default 0.
+    ///
+    /// ```
+    /// let c = rayemb::RegistrationConfig::default().with_seed(7);
+    /// assert_eq!((c.seed, c.tta.seed, c.pnp.seed), (7, 7, 7));
+    /// ```
     pub fn with_seed(mut self, seed: u64) -> Self {
         self.seed = seed;
+        self.tta.seed = seed;
+        self.pnp = self.pnp.with_seed(seed);
         self
     }
 }
@@ -414,8 +424,8 @@ impl Registration {
         config.validate()?;
         prepared.check(&weights, detector, &config)?;
         // A bad solver config fails here, not at the first X-ray.
-        let solver = PnpSolver::new(config.pnp.with_seed(config.seed))?;
-        let tta = config.tta.clone().with_seed(config.seed);
+        let solver = PnpSolver::new(config.pnp)?;
+        let tta = config.tta.clone();
         let working = prepared.info.working_detector;
         let templates = Templates::from_raw(
             &weights,
@@ -426,7 +436,7 @@ impl Registration {
         )?;
         let bank = templates.bank(&prepared.points)?;
         let refiner = match &config.refine {
-            Some(rc) => Some(Refiner::new(&prepared.density, rc.clone())?),
+            Some(rc) => Some(Refiner::from_pyramid(&prepared.refinement, rc.clone())?),
             None => None,
         };
         Ok(Self {

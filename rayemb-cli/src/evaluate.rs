@@ -1,0 +1,170 @@
+//! `rayemb evaluate`: every method on every view of a registration benchmark (the eval-dev
+//! format, [`rayemb::benchmark`]), as JSON lines and the paper's Tables 1-2.
+
+use std::path::PathBuf;
+use std::time::Instant;
+
+use indicatif::{ProgressBar, ProgressStyle};
+use rayemb::benchmark::Benchmark;
+use rayemb::drr::{BoneSource, Volume};
+use rayemb::eval::{ApBaseline, MethodSummary, RegisteredView, Table, ViewMetrics};
+use rayemb::geom::percentile;
+use rayemb::{Registration, RegistrationConfig, Xray};
+
+use crate::{CliError, SetupArgs, config_for, input, load_weights};
+
+/// The arguments of `rayemb evaluate`.
+#[derive(clap::Args)]
+pub(crate) struct EvaluateArgs {
+    /// The benchmark directory (`landmarks.json` and `caseNNN/{image.npy, case.json}`).
+    dataset: PathBuf,
+    /// Its CT (NIfTI or a DICOM series directory).
+    ct: PathBuf,
+    /// Its bone mask: a binary 0/1 NIfTI, a TotalSegmentator label map, or `hu:T`; default:
+    /// `--bone-hu`.
+    mask: Option<String>,
+    /// Bone = voxels at or above this HU (instead of MASK).
+    #[arg(long, conflicts_with = "mask")]
+    bone_hu: Option<f32>,
+    #[command(flatten)]
+    setup: SetupArgs,
+    /// Only the first N views.
+    #[arg(long)]
+    cases: Option<usize>,
+    /// Leave out the DiffDRR-only baseline from an AP view (about as long as a registration).
+    #[arg(long)]
+    no_baseline: bool,
+    /// Also write the two tables (Markdown) to this file; they always go to stderr.
+    #[arg(long)]
+    tables: Option<PathBuf>,
+}
+
+/// Registers every view with each method, printing one JSON line per view and the summary
+/// `{"cases", "methods": {name: MethodSummary}, "ms_per_image"}` last.
+pub(crate) fn evaluate(args: EvaluateArgs) -> Result<(), CliError> {
+    let set = Benchmark::open(&args.dataset).map_err(input("dataset"))?;
+    let n = args.cases.map_or(set.len(), |c| c.min(set.len()));
+    if n == 0 {
+        return Err(CliError::Input(format!("dataset {}: no cases", args.dataset.display())));
+    }
+    let landmarks = set.landmark_points();
+    let first = set.load(0).map_err(input("dataset"))?;
+    let ct = Volume::open(&args.ct).map_err(input(format!("CT {}", args.ct.display())))?;
+    let source = match (&args.mask, args.bone_hu) {
+        (Some(m), _) => m.parse::<BoneSource>().map_err(input("mask"))?,
+        (None, Some(t)) => BoneSource::HuThreshold(t),
+        (None, None) => return Err(CliError::Input("give the CT's bone: MASK or --bone-hu T".into())),
+    };
+    let bone = source.mask_for(&ct).map_err(input("bone mask"))?;
+    let weights = load_weights(args.setup.weights.as_deref())?;
+    let config = config_for(&args.setup, RegistrationConfig::default())?;
+    let working_size = config.working_size;
+    let bar = crate::spinner("preparing the CT (templates, bone points, refinement volumes)");
+    let t = Instant::now();
+    let registration = Registration::new(weights, &ct, &bone, first.camera.detector(), config);
+    bar.finish_and_clear();
+    let registration = registration.map_err(input("preparing the CT"))?;
+    let baseline = if args.no_baseline {
+        None
+    } else {
+        Some(ApBaseline::new(&ct, registration.config().bone_multiplier).map_err(input("baseline"))?)
+    };
+    let prepare_ms = ms(t);
+
+    let bar = ProgressBar::new(n as u64);
+    if let Ok(style) = ProgressStyle::with_template("{bar:40} {pos}/{len} views {elapsed_precise} eta {eta} {msg}") {
+        bar.set_style(style);
+    }
+    let (mut pnp, mut refined, mut ap) = (Vec::new(), Vec::new(), Vec::new());
+    let (mut pnp_ms, mut refined_ms, mut ap_ms) = (Vec::new(), Vec::new(), Vec::new());
+    for i in 0..n {
+        let case = set.load(i).map_err(input("dataset"))?;
+        let t = Instant::now();
+        let view = RegisteredView::new(&registration, &case, &landmarks);
+        let total = ms(t);
+        let mut line = serde_json::json!({"case": case.name, "partial_view": case.meta.render.partial_view});
+        match view {
+            Ok(v) => {
+                let tm = v.result.timings;
+                pnp_ms.push(tm.input_ms + tm.landmarks_ms + tm.pnp_ms);
+                refined_ms.push(total);
+                line["rayemb"] = view_json(&v.pnp);
+                line["rayemb"]["pnp_inliers"] = v.result.pnp.num_inliers.into();
+                line["rayemb"]["landmark_median_px"] = percentile(&v.pnp.landmark_errors_px, 50.0).ok().into();
+                line["rayemb_refined"] = view_json(&v.registered);
+                line["rayemb_refined"]["agreement"] = v.result.agreement.into();
+                line["ms"] = total.into();
+                pnp.push(Some(v.pnp));
+                refined.push(Some(v.registered));
+            }
+            Err(e) => {
+                // A view the pipeline cannot register is a gross failure, as in the paper.
+                line["rayemb"] = serde_json::json!({"error": e.to_string()});
+                refined_ms.push(total);
+                pnp_ms.push(total);
+                pnp.push(None);
+                refined.push(None);
+            }
+        }
+        if let Some(b) = &baseline {
+            let t = Instant::now();
+            let found = b.register(&Xray::new(case.image.clone()), case.camera.detector(), working_size);
+            ap_ms.push(ms(t));
+            let metrics = found.and_then(|r| ViewMetrics::new(&landmarks, &case.camera, &r.pose));
+            line["refine_only_ap"] = match &metrics {
+                Ok(m) => view_json(m),
+                Err(e) => serde_json::json!({"error": e.to_string()}),
+            };
+            ap.push(metrics.ok());
+        }
+        bar.suspend(|| println!("{line}"));
+        bar.inc(1);
+        if let Some(Some(v)) = refined.last() {
+            bar.set_message(format!("{}: {:.2} mm", case.name, v.mtre_mm));
+        }
+    }
+    bar.finish_and_clear();
+    let summary = |views: &[Option<ViewMetrics>], times: &[f64]| {
+        MethodSummary::new(views, mean(times)).map_err(|e| CliError::Failed(e.to_string()))
+    };
+    let mut table = Table::new()
+        .with_method("rayemb", summary(&pnp, &pnp_ms)?)
+        .with_method("rayemb_refined", summary(&refined, &refined_ms)?);
+    if baseline.is_some() {
+        table = table.with_method("refine_only_ap", summary(&ap, &ap_ms)?);
+    }
+    let markdown = format!(
+        "Table 1 (mTRE), {n} views of {}:\n\n{}\nTable 2 (mPD):\n\n{}",
+        args.dataset.display(),
+        table.mtre_markdown(),
+        table.mpd_markdown()
+    );
+    eprintln!("{markdown}");
+    if let Some(path) = &args.tables {
+        rayemb::image::write_atomically(path, "--tables", |tmp| {
+            std::fs::write(tmp, &markdown).map_err(|e| rayemb::image::ImageError::Io { path: tmp.into(), source: e })
+        })
+        .map_err(input(format!("--tables {}", path.display())))?;
+    }
+    let mut out = table.to_json();
+    out["ms_per_image"] = mean(&refined_ms).into();
+    out["prepare_ms"] = prepare_ms.into();
+    println!("{out}");
+    Ok(())
+}
+
+fn view_json(v: &ViewMetrics) -> serde_json::Value {
+    serde_json::json!({
+        "mtre_mm": v.mtre_mm, "mpd_mm": v.mpd_mm, "rot_err_deg": v.rotation_err_rad.to_degrees(),
+        "trans_err_mm": v.translation_err_mm, "depth_err_mm": v.depth_err_mm, "lateral_err_mm": v.lateral_err_mm,
+    })
+}
+
+/// The mean time; 0 for no views.
+fn mean(v: &[f64]) -> f64 {
+    rayemb::geom::mean(v).unwrap_or(0.0)
+}
+
+fn ms(t: Instant) -> f64 {
+    t.elapsed().as_secs_f64() * 1e3
+}
