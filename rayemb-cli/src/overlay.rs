@@ -4,25 +4,28 @@ use std::path::Path;
 
 use rayemb::drr::{Renderer, Siddon};
 use rayemb::geom::Camera;
+use rayemb::xray::WorkingXray;
 use rayemb::{Registration, RegistrationResult, Xray};
 
 /// Bone thicker than this (mm along the ray) counts as bone in the outline.
 const BONE_MM: f32 = 3.0;
 
-/// Writes an RGB PNG at the working resolution: the X-ray's line integrals in grey (bone
-/// bright), the outline of the CT's bone projected at the found pose in green, and the
-/// landmarks, PnP inliers in red and the rest in yellow. Written whole or not at all.
+/// Writes an RGB PNG at the X-ray's own resolution: its line integrals in grey (bone bright),
+/// the outline of the CT's bone projected at the found pose in green, and the landmarks as
+/// small crosses, PnP inliers in red and the rest in yellow. Written whole or not at all.
 pub fn write(
     path: &Path,
     registration: &Registration,
     xray: &Xray,
     result: &RegistrationResult,
 ) -> Result<(), Box<dyn std::error::Error>> {
-    let working = registration.working_xray(xray)?;
-    let (h, w) = (working.detector.height(), working.detector.width());
+    let (h, w) = (xray.image().height(), xray.image().width());
+    // A working size of the X-ray's long side keeps its pixels: the conversion to line
+    // integrals and the field of view's fill only.
+    let full = WorkingXray::new(xray, registration.detector(), h.max(w))?;
     // The DRR of the bone fraction is the bone's thickness along each ray (mm).
-    let drr = Siddon::default().render(registration.bone_fraction(), &Camera::new(working.detector, result.pose))?;
-    let grey = working.image.normalized();
+    let drr = Siddon::default().render(registration.bone_fraction(), &Camera::new(full.detector, result.pose))?;
+    let grey = full.image.normalized();
     let mut rgb = image::RgbImage::new(w as u32, h as u32);
     for r in 0..h {
         for c in 0..w {
@@ -39,14 +42,18 @@ pub fn write(
             }
         }
     }
-    // Landmarks are reported in the X-ray's own pixels; the overlay is at the working size.
-    let (sx, sy) = (w as f64 / xray.image().width() as f64, h as f64 / xray.image().height() as f64);
+    // Crosses a 256th of the long side in arm length, so they show at any resolution.
+    let arm = (h.max(w) / 256).max(1) as i64;
     for (i, l) in result.landmarks.iter().enumerate() {
         let inlier = result.pnp.weights.get(i).is_some_and(|w| *w > 0.0);
         let colour = if inlier { image::Rgb([230, 40, 40]) } else { image::Rgb([240, 210, 40]) };
-        let (u, v) = (l.pixel.x * sx, l.pixel.y * sy);
-        if u >= 0.0 && v >= 0.0 && (u as usize) < w && (v as usize) < h {
-            rgb.put_pixel(u as u32, v as u32, colour);
+        let (u, v) = (l.pixel.x.floor() as i64, l.pixel.y.floor() as i64);
+        for d in -arm..=arm {
+            for (x, y) in [(u + d, v), (u, v + d)] {
+                if x >= 0 && y >= 0 && (x as usize) < w && (y as usize) < h {
+                    rgb.put_pixel(x as u32, y as u32, colour);
+                }
+            }
         }
     }
     // Written whole or not at all, as every file rayemb writes.

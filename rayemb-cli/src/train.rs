@@ -100,7 +100,8 @@ fn scenes(args: &TrainArgs) -> Result<(Vec<TrainingScene>, String), CliError> {
     if let Some(path) = &args.manifest {
         let manifest = SceneManifest::load(path).map_err(input(format!("--manifest {}", path.display())))?;
         let base = path.parent().unwrap_or(Path::new("."));
-        let loaded = manifest.scenes(base, 50_000, args.seed).map_err(input(format!("--manifest {}", path.display())))?;
+        let loaded =
+            manifest.scenes(base, 50_000, args.seed).map_err(input(format!("--manifest {}", path.display())))?;
         let names: Vec<String> = loaded.iter().map(|(n, s)| format!("{n} x{}", s.weight())).collect();
         return Ok((loaded.into_iter().map(|(_, s)| s).collect(), names.join("; ")));
     }

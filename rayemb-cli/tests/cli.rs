@@ -93,7 +93,12 @@ fn a_dicom_xray_registers_from_the_command_line() {
     assert!(json["agreement"].as_f64().unwrap() > 0.5);
     assert!(json["timings_ms"]["total"].as_f64().unwrap() > 0.0);
     let overlay = image::open(s.path("overlay.png")).unwrap();
-    assert_eq!((overlay.width(), overlay.height()), (256, 256));
+    assert_eq!((overlay.width(), overlay.height()), (512, 512), "at the X-ray's resolution");
+    // The bone outline (green) and the landmarks (red inliers) are drawn on the grey X-ray.
+    let rgb = overlay.to_rgb8();
+    let count = |c: [u8; 3]| rgb.pixels().filter(|p| p.0 == c).count();
+    assert!(count([40, 220, 60]) > 500, "a bone outline");
+    assert!(count([230, 40, 40]) > 100, "inlier landmarks");
 }
 
 fn fails_with_input_error(args: &[&str], says: &str) {
@@ -276,7 +281,8 @@ fn write_benchmark(s: &Scene) -> String {
         std::fs::write(case.join("image.npy"), bytes).unwrap();
         let k = det.intrinsics();
         let m = truth.to_matrix4();
-        let px: Vec<[f64; 2]> = points.iter().map(|p| camera.project(p).map_or([f64::NAN; 2], |uv| [uv.x, uv.y])).collect();
+        let px: Vec<[f64; 2]> =
+            points.iter().map(|p| camera.project(p).map_or([f64::NAN; 2], |uv| [uv.x, uv.y])).collect();
         let json = serde_json::json!({
             "height": 128, "width": 128, "sdd_mm": 1020.0, "pixel_spacing_mm": det.pixel_spacing(),
             "K": [[k[(0, 0)], k[(0, 1)], k[(0, 2)]], [k[(1, 0)], k[(1, 1)], k[(1, 2)]], [k[(2, 0)], k[(2, 1)], k[(2, 2)]]],
@@ -322,10 +328,11 @@ fn a_benchmark_is_evaluated_by_every_method_with_the_papers_tables() {
     }
     // The views are noise-free DRRs of the CT itself: the refined poses are sub-millimetre,
     // and the per-view lines agree with the summary.
-    let refined = summary["methods"]["rayemb_refined"]["mtre_p95"].as_f64().unwrap();
-    assert!(refined < 1.0, "{summary}");
-    let worst = lines[..2].iter().map(|l| l["rayemb_refined"]["mtre_mm"].as_f64().unwrap()).fold(0.0, f64::max);
-    assert!(worst <= refined + 1e-9 && worst > 0.0);
+    let at = |p: &str| summary["methods"]["rayemb_refined"][p].as_f64().unwrap();
+    assert!(at("mtre_p95") < 1.0, "{summary}");
+    let views: Vec<f64> = lines[..2].iter().map(|l| l["rayemb_refined"]["mtre_mm"].as_f64().unwrap()).collect();
+    let (lo, hi) = (views[0].min(views[1]), views[0].max(views[1]));
+    assert!(lo > 0.0 && lo <= at("mtre_p25") && at("mtre_p25") <= at("mtre_p95") && at("mtre_p95") <= hi, "{views:?}");
     let md = std::fs::read_to_string(&tables).unwrap();
     assert!(md.contains("| rayemb_refined |") && md.contains("mPD 50th"), "{md}");
     assert!(stderr.contains("Table 1"), "the tables also go to stderr");
@@ -338,7 +345,8 @@ fn training_writes_weights_and_a_log_and_resumes_where_it_stopped() {
     let dir = tempfile::tempdir().unwrap();
     let out_path = dir.path().join("w.safetensors").display().to_string();
     let train = |steps: &str, resume: bool| {
-        let mut args = vec!["train", "--out", &out_path, "--steps", steps, "--validate-every", "0", "--checkpoint-every", "2"];
+        let mut args =
+            vec!["train", "--out", &out_path, "--steps", steps, "--validate-every", "0", "--checkpoint-every", "2"];
         if resume {
             args.push("--resume");
         }
