@@ -74,5 +74,7 @@ pub use manifest::{SceneEntry, SceneManifest};
 pub use ops::{KernelTimes, take_kernel_times};
 pub use preprocess::{Normalization, Preprocess};
 pub use scene::{BoneContrast, TrainingScene};
-pub use training::{StepRecord, TrainConfig, Trainer};
+pub use training::{
+    FixedDetection, FixedLandmark, FixedLandmarkDetector, FixedLandmarkTrainer, StepRecord, TrainConfig, Trainer,
+};
 pub use weights::{EXTRA_PREFIX, WEIGHTS_FORMAT, Weights};

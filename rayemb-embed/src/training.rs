@@ -25,6 +25,9 @@ use crate::weights::Weights;
 
 mod adam;
 mod checkpoint;
+mod fixed_landmark;
+
+pub use fixed_landmark::{FixedDetection, FixedLandmark, FixedLandmarkDetector, FixedLandmarkTrainer};
 
 use adam::Adam;
 

@@ -129,17 +129,13 @@ impl Benchmark {
     /// See the [module](self) for an example.
     pub fn open(dir: impl AsRef<Path>) -> Result<Self, RayembError> {
         let dir = dir.as_ref().to_path_buf();
-        let path = dir.join("landmarks.json");
-        let lj: LandmarksJson = read_json(&path)?;
-        if lj.landmarks.is_empty() {
-            return Err(RayembError::Benchmark { path, reason: "no landmarks".into() });
-        }
+        let landmarks = read_landmarks(dir.join("landmarks.json"))?;
         let entries =
             std::fs::read_dir(&dir).map_err(|e| RayembError::Benchmark { path: dir.clone(), reason: e.to_string() })?;
         let mut case_dirs: Vec<PathBuf> =
             entries.filter_map(|e| e.ok().map(|e| e.path())).filter(|p| p.join("case.json").is_file()).collect();
         case_dirs.sort();
-        Ok(Self { dir, landmarks: lj.landmarks, case_dirs })
+        Ok(Self { dir, landmarks, case_dirs })
     }
 
     /// The landmarks as points (CT world, mm), for [`crate::geom::mtre`] and projection.
@@ -182,6 +178,18 @@ impl Benchmark {
     pub fn cases(&self) -> impl Iterator<Item = Result<BenchmarkCase, RayembError>> + '_ {
         (0..self.len()).map(|i| self.load(i))
     }
+}
+
+/// Reads a landmark list (`{"landmarks": [{"name", "world_mm", ...}, ...]}`, a benchmark's
+/// `landmarks.json`, also what [`crate::embed::FixedLandmarkTrainer`] is given); an error on a
+/// missing, malformed or empty list.
+pub fn read_landmarks(path: impl AsRef<Path>) -> Result<Vec<BenchmarkLandmark>, RayembError> {
+    let path = path.as_ref();
+    let lj: LandmarksJson = read_json(path)?;
+    if lj.landmarks.is_empty() {
+        return Err(RayembError::Benchmark { path: path.to_path_buf(), reason: "no landmarks".into() });
+    }
+    Ok(lj.landmarks)
 }
 
 /// Loads one case directory (`image.npy` + `case.json`) and builds its true camera.

@@ -37,6 +37,7 @@
 pub mod benchmark;
 mod error;
 pub mod eval;
+pub mod fixed_landmark;
 pub mod landmarks;
 pub mod prepared;
 pub mod registration;

@@ -90,7 +90,8 @@ impl Default for RegistrationConfig {
 
 impl RegistrationConfig {
     /// Checks the settings that can be checked without a CT: at least 4 points, a positive
-    /// finite bone multiplier, a working size of at least 16 px. [`Registration::new`] and
+    /// finite bone multiplier, a working size of at least 16 px, the PnP solver's settings and
+    /// the similarity search's. [`Registration::new`] and
     /// [`Registration::from_prepared`] call it; the setters do not.
     ///
     /// ```
@@ -118,6 +119,8 @@ impl RegistrationConfig {
                 reason: format!("must be at least 16 px, got {}", self.working_size),
             });
         }
+        self.pnp.validate()?;
+        self.tta.search.validate()?;
         Ok(())
     }
 
@@ -599,6 +602,16 @@ impl Registration {
     /// See [`Registration`] for an example.
     pub fn working_detector(&self) -> &Detector {
         &self.working
+    }
+
+    /// The robust PnP solver, built once (shared with [`crate::fixed_landmark`]).
+    pub(crate) fn solver(&self) -> &PnpSolver {
+        &self.solver
+    }
+
+    /// The refiner, when the config has refinement.
+    pub(crate) fn refiner(&self) -> Option<&Refiner> {
+        self.refiner.as_ref()
     }
 
     /// The settings.
