@@ -7,7 +7,9 @@ use std::time::Instant;
 use indicatif::{ProgressBar, ProgressStyle};
 use rayemb::benchmark::Benchmark;
 use rayemb::drr::{BoneSource, Volume};
+use rayemb::embed::Weights;
 use rayemb::eval::{ApBaseline, MethodSummary, RegisteredView, Table, ViewMetrics};
+use rayemb::fixed_landmark::FixedLandmarks;
 use rayemb::geom::percentile;
 use rayemb::{Registration, RegistrationConfig, Xray};
 
@@ -31,6 +33,10 @@ pub(crate) struct EvaluateArgs {
     /// Only the first N views.
     #[arg(long)]
     cases: Option<usize>,
+    /// A Fixed Landmark network (`rayemb train --fixed-landmarks`): adds the `fixed_landmark`
+    /// and `fixed_landmark_refined` methods (its landmarks, the same PnP and refinement).
+    #[arg(long)]
+    fixed_weights: Option<PathBuf>,
     /// Leave out the DiffDRR-only baseline from an AP view (about as long as a registration).
     #[arg(long)]
     no_baseline: bool,
@@ -57,6 +63,14 @@ pub(crate) fn evaluate(args: EvaluateArgs) -> Result<(), CliError> {
     };
     let bone = source.mask_for(&ct).map_err(input("bone mask"))?;
     let weights = load_weights(args.setup.weights.as_deref())?;
+    let fixed = match &args.fixed_weights {
+        Some(p) => {
+            let w = Weights::load(p, &candle_core::Device::Cpu)
+                .map_err(input(format!("--fixed-weights {}", p.display())))?;
+            Some(FixedLandmarks::new(w).map_err(input(format!("--fixed-weights {}", p.display())))?)
+        }
+        None => None,
+    };
     let config = config_for(&args.setup, RegistrationConfig::default())?;
     let working_size = config.working_size;
     let bar = crate::spinner("preparing the CT (templates, bone points, refinement volumes)");
@@ -77,6 +91,8 @@ pub(crate) fn evaluate(args: EvaluateArgs) -> Result<(), CliError> {
     }
     let (mut pnp, mut refined, mut ap) = (Vec::new(), Vec::new(), Vec::new());
     let (mut pnp_ms, mut refined_ms, mut ap_ms) = (Vec::new(), Vec::new(), Vec::new());
+    let (mut fixed_pnp, mut fixed_refined, mut fixed_pnp_ms, mut fixed_ms) =
+        (Vec::new(), Vec::new(), Vec::new(), Vec::new());
     for i in 0..n {
         let case = set.load(i).map_err(input("dataset"))?;
         let t = Instant::now();
@@ -106,6 +122,31 @@ pub(crate) fn evaluate(args: EvaluateArgs) -> Result<(), CliError> {
                 refined.push(None);
             }
         }
+        if let Some(f) = &fixed {
+            let found = f.register(&registration, &Xray::new(case.image.clone()));
+            let measured = found.and_then(|r| {
+                let at_pnp = ViewMetrics::new(&landmarks, &case.camera, &r.pnp.pose)?;
+                let at_end = ViewMetrics::new(&landmarks, &case.camera, &r.pose)?;
+                Ok((r, at_pnp, at_end))
+            });
+            match measured {
+                Ok((r, at_pnp, at_end)) => {
+                    line["fixed_landmark"] = view_json(&at_pnp);
+                    line["fixed_landmark"]["found"] = r.detections.len().into();
+                    line["fixed_landmark"]["pnp_inliers"] = r.pnp.num_inliers.into();
+                    line["fixed_landmark_refined"] = view_json(&at_end);
+                    fixed_pnp_ms.push(r.pnp_ms);
+                    fixed_ms.push(r.total_ms);
+                    fixed_pnp.push(Some(at_pnp));
+                    fixed_refined.push(Some(at_end));
+                }
+                Err(e) => {
+                    line["fixed_landmark"] = serde_json::json!({"error": e.to_string()});
+                    fixed_pnp.push(None);
+                    fixed_refined.push(None);
+                }
+            }
+        }
         if let Some(b) = &baseline {
             let t = Instant::now();
             let found = b.register(&Xray::new(case.image.clone()), case.camera.detector(), working_size);
@@ -130,6 +171,11 @@ pub(crate) fn evaluate(args: EvaluateArgs) -> Result<(), CliError> {
     let mut table = Table::new()
         .with_method("rayemb", summary(&pnp, &pnp_ms)?)
         .with_method("rayemb_refined", summary(&refined, &refined_ms)?);
+    if fixed.is_some() {
+        table = table
+            .with_method("fixed_landmark", summary(&fixed_pnp, &fixed_pnp_ms)?)
+            .with_method("fixed_landmark_refined", summary(&fixed_refined, &fixed_ms)?);
+    }
     if baseline.is_some() {
         table = table.with_method("refine_only_ap", summary(&ap, &ap_ms)?);
     }

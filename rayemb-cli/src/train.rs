@@ -6,9 +6,11 @@ use std::io::Write;
 use std::path::{Path, PathBuf};
 
 use indicatif::{ProgressBar, ProgressStyle};
+use rayemb::benchmark::read_landmarks;
 use rayemb::drr::{BONE_HU, BoneSource, Phantom};
 use rayemb::embed::{
-    AnatomyAugmentation, BoneContrast, EncoderConfig, SceneManifest, TrainConfig, Trainer, TrainingScene, Weights,
+    AnatomyAugmentation, BoneContrast, EmbedError, EncoderConfig, FixedLandmarkTrainer, SceneManifest, StepRecord,
+    TrainConfig, Trainer, TrainingScene, Weights,
 };
 
 use crate::{CliError, CtArgs, input, load_bone, load_volume};
@@ -93,6 +95,40 @@ pub(crate) struct TrainArgs {
     /// Where checkpoints go (default: next to --out, `<out>.checkpoint.safetensors`).
     #[arg(long)]
     checkpoint: Option<PathBuf>,
+    /// Train the paper's Fixed Landmark baseline instead: a heatmap network for the landmarks of
+    /// this file (`{"landmarks": [{"name", "world_mm"}, ...]}`, e.g. a benchmark's
+    /// landmarks.json) on the same views, schedule and seeds; not resumable.
+    #[arg(long, conflicts_with_all = ["resume", "init", "anatomy"])]
+    fixed_landmarks: Option<PathBuf>,
+}
+
+/// The trainer the arguments ask for.
+enum Job {
+    RayEmbedding(Trainer),
+    FixedLandmark(FixedLandmarkTrainer),
+}
+
+impl Job {
+    fn steps_done(&self) -> usize {
+        match self {
+            Job::RayEmbedding(t) => t.steps_done(),
+            Job::FixedLandmark(t) => t.steps_done(),
+        }
+    }
+
+    fn run(&mut self, checkpoint: &Path, on_step: impl FnMut(&StepRecord)) -> Result<Vec<StepRecord>, EmbedError> {
+        match self {
+            Job::RayEmbedding(t) => t.run(Some(checkpoint), on_step),
+            Job::FixedLandmark(t) => t.run(on_step),
+        }
+    }
+
+    fn weights(&self, data: &str) -> Weights {
+        match self {
+            Job::RayEmbedding(t) => t.weights(data),
+            Job::FixedLandmark(t) => t.weights(data),
+        }
+    }
 }
 
 /// The training scenes the arguments name, and a line describing them for the weights' record.
@@ -161,15 +197,22 @@ pub(crate) fn train(args: TrainArgs) -> Result<(), CliError> {
         Some(p) => Some(Weights::load(p, &device).map_err(input(format!("--init {}", p.display())))?),
         None => None,
     };
-    let failed = |e: rayemb::embed::EmbedError| CliError::Failed(format!("training: {e}"));
-    let mut trainer = if args.resume {
-        Trainer::resume(&checkpoint, config, scenes).map_err(input(format!("checkpoint {}", checkpoint.display())))?
+    let failed = |e: EmbedError| CliError::Failed(format!("training: {e}"));
+    let encoder = EncoderConfig::default().with_output_stride(args.output_stride);
+    let mut trainer = if let Some(path) = &args.fixed_landmarks {
+        let list = read_landmarks(path).map_err(input("--fixed-landmarks"))?;
+        let landmarks = list.into_iter().map(|l| (l.name, nalgebra::Point3::from(l.world_mm))).collect();
+        Job::FixedLandmark(FixedLandmarkTrainer::new(encoder, config, scenes, landmarks).map_err(failed)?)
+    } else if args.resume {
+        Job::RayEmbedding(
+            Trainer::resume(&checkpoint, config, scenes)
+                .map_err(input(format!("checkpoint {}", checkpoint.display())))?,
+        )
     } else {
-        match &init {
+        Job::RayEmbedding(match &init {
             Some(start) => Trainer::with_encoder(start.encoder.clone(), config, scenes).map_err(failed)?,
-            None => Trainer::new(EncoderConfig::default().with_output_stride(args.output_stride), config, scenes)
-                .map_err(failed)?,
-        }
+            None => Trainer::new(encoder, config, scenes).map_err(failed)?,
+        })
     };
     let log_path = args.out.with_extension("metrics.jsonl");
     // A sitting cut off after its last checkpoint logged steps that the resumed run repeats: keep
@@ -191,7 +234,7 @@ pub(crate) fn train(args: TrainArgs) -> Result<(), CliError> {
     let mut io_error = None;
     let profile = std::env::var_os("RAYEMB_PROFILE").is_some();
     trainer
-        .run(Some(&checkpoint), |rec| {
+        .run(&checkpoint, |rec| {
             bar.set_position(rec.step as u64);
             if profile {
                 let t = rayemb::embed::take_kernel_times();

@@ -300,6 +300,13 @@ fn write_benchmark(s: &Scene) -> String {
 fn a_benchmark_is_evaluated_by_every_method_with_the_papers_tables() {
     let s = Scene::new();
     let (bench, config, tables) = (write_benchmark(&s), coarse_config(&s), s.path("tables.md"));
+    // A Fixed Landmark network for the benchmark's landmarks, two steps on the phantom: too
+    // short to find them, so its views count as gross failures, but its methods are scored.
+    let fixed = s.path("fixed.safetensors");
+    let landmarks = format!("{bench}/landmarks.json");
+    let out =
+        rayemb(&["train", "--fixed-landmarks", &landmarks, "--steps", "2", "--validate-every", "0", "--out", &fixed]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let out = rayemb(&[
         "evaluate",
         &bench,
@@ -307,6 +314,8 @@ fn a_benchmark_is_evaluated_by_every_method_with_the_papers_tables() {
         &s.path("bone.nii"),
         "--weights",
         &weights(),
+        "--fixed-weights",
+        &fixed,
         "--config",
         &config,
         "--tables",
@@ -326,6 +335,16 @@ fn a_benchmark_is_evaluated_by_every_method_with_the_papers_tables() {
             assert!(summary["methods"][method][key].is_number(), "{method}.{key} in {summary}");
         }
     }
+    for method in ["fixed_landmark", "fixed_landmark_refined"] {
+        let gfr = summary["methods"][method]["gfr10"].as_f64().unwrap_or(-1.0);
+        assert!((0.0..=1.0).contains(&gfr), "{method} in {summary}");
+    }
+    assert!(lines[0]["fixed_landmark"].is_object());
+    // Ray-embedding weights are not a Fixed Landmark network.
+    fails_with_input_error(
+        &["evaluate", &bench, &s.path("ct.nii"), &s.path("bone.nii"), "--fixed-weights", &weights()],
+        "fixed landmark",
+    );
     // The views are noise-free DRRs of the CT itself: the refined poses are sub-millimetre,
     // and the per-view lines agree with the summary.
     let at = |p: &str| summary["methods"]["rayemb_refined"][p].as_f64().unwrap();
