@@ -316,6 +316,39 @@ pub struct StepRecord {
     pub learning_rate: f64,
 }
 
+/// Gradient-norm clipping at `config.grad_clip`, then one Adam step of `vars` at the schedule's
+/// rate for step `step` of a run that began at `started` (the time budget's origin).
+fn clipped_step(
+    vars: &[Var],
+    grads: &GradStore,
+    adam: &mut Adam,
+    config: &TrainConfig,
+    step: usize,
+    started: Option<Instant>,
+) -> Result<(), EmbedError> {
+    let mut g: Vec<Tensor> = Vec::with_capacity(vars.len());
+    let mut norm2 = 0.0f64;
+    for v in vars {
+        let gi = match grads.get(v.as_tensor()) {
+            Some(t) => t.detach(),
+            None => v.as_tensor().zeros_like()?,
+        };
+        norm2 += gi.sqr()?.sum_all()?.to_scalar::<f32>()? as f64;
+        g.push(gi);
+    }
+    let norm = norm2.sqrt();
+    if norm > config.grad_clip {
+        let scale = config.grad_clip / norm;
+        g = g.into_iter().map(|t| t * scale).collect::<candle_core::Result<_>>()?;
+    }
+    let mut progress = step as f64 / config.steps.max(1) as f64;
+    if let (true, Some(budget), Some(started)) = (config.decay_over_time_budget, config.time_budget_s, started) {
+        progress = progress.max(started.elapsed().as_secs_f64() / budget);
+    }
+    adam.lr = config.learning_rate_at_progress(progress);
+    adam.step(vars, &g)
+}
+
 /// Trains an encoder on one or more scenes (CTs or phantoms): each step draws its queries and
 /// templates from one scene, chosen at random.
 ///
@@ -775,29 +808,7 @@ impl Trainer {
     /// Gradient-norm clipping and the optimiser step; returns its time (ms).
     fn apply(&mut self, grads: &GradStore) -> Result<f64, EmbedError> {
         let t3 = Instant::now();
-        let mut g: Vec<Tensor> = Vec::with_capacity(self.vars.len());
-        let mut norm2 = 0.0f64;
-        for v in &self.vars {
-            let gi = match grads.get(v.as_tensor()) {
-                Some(t) => t.detach(),
-                None => v.as_tensor().zeros_like()?,
-            };
-            norm2 += gi.sqr()?.sum_all()?.to_scalar::<f32>()? as f64;
-            g.push(gi);
-        }
-        let norm = norm2.sqrt();
-        if norm > self.config.grad_clip {
-            let scale = self.config.grad_clip / norm;
-            g = g.into_iter().map(|t| t * scale).collect::<candle_core::Result<_>>()?;
-        }
-        let mut progress = self.step as f64 / self.config.steps.max(1) as f64;
-        if let (true, Some(budget), Some(started)) =
-            (self.config.decay_over_time_budget, self.config.time_budget_s, self.started)
-        {
-            progress = progress.max(started.elapsed().as_secs_f64() / budget);
-        }
-        self.adam.lr = self.config.learning_rate_at_progress(progress);
-        self.adam.step(&self.vars, &g)?;
+        clipped_step(&self.vars, grads, &mut self.adam, &self.config, self.step, self.started)?;
         self.step += 1;
         Ok(t3.elapsed().as_secs_f64() * 1e3)
     }

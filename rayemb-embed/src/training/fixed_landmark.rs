@@ -34,7 +34,7 @@ use rayemb_image::Image;
 use serde::{Deserialize, Serialize};
 
 use super::adam::Adam;
-use super::{StepRecord, TrainConfig};
+use super::{StepRecord, TrainConfig, clipped_step};
 use crate::augment::{degrade, random_view, uniform};
 use crate::encoder::{Encoder, EncoderConfig};
 use crate::error::EmbedError;
@@ -231,26 +231,7 @@ impl FixedLandmarkTrainer {
             let t2 = Instant::now();
             let grads = loss.backward()?;
             let t3 = Instant::now();
-            let mut g = Vec::with_capacity(self.vars.len());
-            let mut norm2 = 0.0f64;
-            for v in &self.vars {
-                let gi = match grads.get(v.as_tensor()) {
-                    Some(t) => t.detach(),
-                    None => v.as_tensor().zeros_like()?,
-                };
-                norm2 += gi.sqr()?.sum_all()?.to_scalar::<f32>()? as f64;
-                g.push(gi);
-            }
-            if norm2.sqrt() > self.config.grad_clip {
-                let scale = self.config.grad_clip / norm2.sqrt();
-                g = g.into_iter().map(|t| t * scale).collect::<candle_core::Result<_>>()?;
-            }
-            let mut progress = self.step as f64 / self.config.steps.max(1) as f64;
-            if let (true, Some(budget)) = (self.config.decay_over_time_budget, self.config.time_budget_s) {
-                progress = progress.max(start.elapsed().as_secs_f64() / budget);
-            }
-            self.adam.lr = self.config.learning_rate_at_progress(progress);
-            self.adam.step(&self.vars, &g)?;
+            clipped_step(&self.vars, &grads, &mut self.adam, &self.config, self.step, Some(start))?;
             self.step += 1;
             let ms = |a: Instant, b: Instant| (b - a).as_secs_f64() * 1e3;
             let mut rec = StepRecord {
