@@ -215,6 +215,17 @@ impl TrainConfig {
     }
 
     /// The whole detector (`image_size · zoom` pixels over `field_mm`).
+    /// Whether a run that began at `start` ends after step `step`: the schedule's last step,
+    /// or the time budget spent.
+    fn ends_at(&self, step: usize, start: Instant) -> bool {
+        step == self.steps || self.time_budget_s.is_some_and(|b| start.elapsed().as_secs_f64() >= b)
+    }
+
+    /// Whether step `step` validates: every `validate_every` steps, and the run's last.
+    fn validates_at(&self, step: usize, last: bool) -> bool {
+        (self.validate_every > 0 && step.is_multiple_of(self.validate_every)) || last
+    }
+
     fn detector(&self) -> Result<Detector, EmbedError> {
         Ok(Detector::square(self.image_size * self.zoom, self.field_mm, self.sdd)?)
     }
@@ -860,10 +871,8 @@ impl Trainer {
                 optimizer_ms,
                 learning_rate: self.adam.lr,
             };
-            let last = self.step == self.config.steps
-                || self.config.time_budget_s.is_some_and(|b| start.elapsed().as_secs_f64() >= b);
-            let ve = self.config.validate_every;
-            if (ve > 0 && self.step.is_multiple_of(ve)) || last {
+            let last = self.config.ends_at(self.step, start);
+            if self.config.validates_at(self.step, last) {
                 let (m, w) = self.validate()?;
                 rec.val_median_px = Some(m);
                 rec.val_within_5px = Some(w);

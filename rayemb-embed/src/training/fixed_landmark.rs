@@ -246,10 +246,8 @@ impl FixedLandmarkTrainer {
                 optimizer_ms: t3.elapsed().as_secs_f64() * 1e3,
                 learning_rate: self.adam.lr,
             };
-            let last = self.step == self.config.steps
-                || self.config.time_budget_s.is_some_and(|b| start.elapsed().as_secs_f64() >= b);
-            let ve = self.config.validate_every;
-            if (ve > 0 && self.step.is_multiple_of(ve)) || last {
+            let last = self.config.ends_at(self.step, start);
+            if self.config.validates_at(self.step, last) {
                 let (m, w) = self.validate()?;
                 rec.val_median_px = Some(m);
                 rec.val_within_5px = Some(w);
