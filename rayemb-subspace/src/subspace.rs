@@ -83,6 +83,28 @@ impl Subspace {
         Self { dim, rank: 0, basis: Vec::new(), singular_values: Vec::new() }
     }
 
+    /// The subspace of `point` of `bank` spanned by its embeddings in `templates` (one of a
+    /// [`TemplateSubsets`]' lists); an invisible template contributes zeros.
+    ///
+    /// ```
+    /// use rayemb_subspace::{Subspace, TemplateBank};
+    /// // 1 point, 2 templates, D = 3.
+    /// let bank = TemplateBank::new(3, 2, 1, vec![1.0, 0.0, 0.0, 0.0, 1.0, 0.0], vec![true, true])?;
+    /// assert_eq!(Subspace::from_bank(&bank, 0, &[0, 1])?.rank(), 2);
+    /// assert_eq!(Subspace::from_bank(&bank, 0, &[1])?.similarity(&[0.0, 1.0, 0.0])?, 1.0);
+    /// assert!(Subspace::from_bank(&bank, 1, &[0]).is_err());
+    /// # Ok::<(), rayemb_subspace::SubspaceError>(())
+    /// ```
+    pub fn from_bank(bank: &TemplateBank, point: usize, templates: &[usize]) -> Result<Self, SubspaceError> {
+        if point >= bank.points() {
+            return Err(SubspaceError::PointOutOfRange { index: point, len: bank.points() });
+        }
+        if let Some(&t) = templates.iter().find(|&&t| t >= bank.templates()) {
+            return Err(SubspaceError::TemplateOutOfRange { point, template: t, templates: bank.templates() });
+        }
+        Self::from_columns(bank.dim(), templates.iter().map(|&t| bank.embedding(point, t)), point)
+    }
+
     /// Builds the subspace from template columns of length `dim`; `point` only labels errors.
     pub(crate) fn from_columns<'a>(
         dim: usize,
@@ -281,7 +303,7 @@ impl SubspaceSet {
             .into_par_iter()
             .map(|i| {
                 let (point, templates) = subsets.get(i);
-                Subspace::from_columns(dim, templates.iter().map(|&t| bank.embedding(point, t)), point)
+                Subspace::from_bank(bank, point, templates)
             })
             .collect::<Result<_, _>>()?;
         Self::new(dim, &subspaces)

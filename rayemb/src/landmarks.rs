@@ -14,7 +14,7 @@ use crate::embed::{Encoder, Weights};
 use crate::error::RayembError;
 use crate::geom::{Camera, Detector, TemplateGrid};
 use crate::image::Image;
-use crate::subspace::{EmbeddingMap, TemplateBank, TtaConfig, run_tta};
+use crate::subspace::{EmbeddingMap, Subspace, TemplateBank, TtaConfig, choose_subsets, heatmap, run_tta};
 
 /// A point counts as seen by a template when its projection lies at least this far inside the
 /// template's border (pixels of the encoder's image size, input size x zoom), as in training:
@@ -279,19 +279,8 @@ pub fn detect(
     detector: &Detector,
     tta: &TtaConfig,
 ) -> Result<Vec<Landmark>, RayembError> {
-    let config = weights.encoder.config();
-    if bank.dim() != config.embedding_dim {
-        return Err(RayembError::Mismatch {
-            what: "embedding dimension of the template bank (the encoder's expected)",
-            expected: config.embedding_dim,
-            got: bank.dim(),
-        });
-    }
-    let size = weights.preprocess.image_size(config.input_size);
-    let (small, _) = weights.preprocess.apply(image, detector, size)?;
-    let pixels = weights.encoder.embed_pixels_ensemble(small.data(), size, weights.preprocess.shift_ensemble)?;
-    let map = EmbeddingMap::from_interleaved(size, size, config.embedding_dim, &pixels)?;
-    let (sx, sy) = (image.width() as f64 / size as f64, image.height() as f64 / size as f64);
+    check_bank(weights, bank)?;
+    let (map, (sx, sy)) = query_map(weights, image, detector)?;
     Ok(run_tta(&map, bank, tta)?
         .into_iter()
         .map(|c| Landmark {
@@ -301,4 +290,83 @@ pub fn detect(
             round: c.round,
         })
         .collect())
+}
+
+/// Refuses a bank made by an encoder of another embedding dimension.
+fn check_bank(weights: &Weights, bank: &TemplateBank) -> Result<(), RayembError> {
+    let expected = weights.encoder.config().embedding_dim;
+    if bank.dim() != expected {
+        return Err(RayembError::Mismatch {
+            what: "embedding dimension of the template bank (the encoder's expected)",
+            expected,
+            got: bank.dim(),
+        });
+    }
+    Ok(())
+}
+
+/// The query's ray embeddings at the encoder's input size, and the scale from its pixels to
+/// `image`'s (x, y).
+fn query_map(weights: &Weights, image: &Image, detector: &Detector) -> Result<(EmbeddingMap, (f64, f64)), RayembError> {
+    let config = weights.encoder.config();
+    let size = weights.preprocess.image_size(config.input_size);
+    let (small, _) = weights.preprocess.apply(image, detector, size)?;
+    let pixels = weights.encoder.embed_pixels_ensemble(small.data(), size, weights.preprocess.shift_ensemble)?;
+    let map = EmbeddingMap::from_interleaved(size, size, config.embedding_dim, &pixels)?;
+    Ok((map, (image.width() as f64 / size as f64, image.height() as f64 / size as f64)))
+}
+
+/// One point's similarity over a whole X-ray (the paper's Fig. 6 heatmaps): sim(x) =
+/// |U^T e(x)| / |e(x)| at every pixel of the encoder's input, row-major, 0 where the point's
+/// subspace is invalid.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SimilarityMap {
+    /// The bank's point it belongs to.
+    pub point: usize,
+    /// Width and height of the map (the encoder's input size).
+    pub size: usize,
+    /// `size * size` similarities in [0, 1], row-major.
+    pub values: Vec<f32>,
+    /// Multiply a map pixel (x, y) by this to get a pixel of the X-ray it was made from.
+    pub to_image: (f64, f64),
+}
+
+impl SimilarityMap {
+    /// The map's highest pixel, in the pixels of the X-ray (the pixel's centre), and its value.
+    ///
+    /// ```
+    /// # use rayemb::landmarks::SimilarityMap;
+    /// let m = SimilarityMap { point: 0, size: 2, values: vec![0.1, 0.9, 0.2, 0.3], to_image: (4.0, 4.0) };
+    /// assert_eq!(m.peak(), Some((nalgebra::Point2::new(6.0, 2.0), 0.9)));
+    /// ```
+    pub fn peak(&self) -> Option<(Point2<f64>, f32)> {
+        let (i, v) = self.values.iter().enumerate().max_by(|a, b| a.1.total_cmp(b.1))?;
+        let (x, y) = ((i % self.size) as f64 + 0.5, (i / self.size) as f64 + 0.5);
+        Some((Point2::new(x * self.to_image.0, y * self.to_image.1), *v))
+    }
+}
+
+/// The similarity maps of `points` (indices into `bank`) over `image`, each from the point's
+/// round-0 template subset of `tta` (the subset detection searches first).
+///
+/// Errors: a point outside the bank, an encoder whose embedding dimension is not the bank's,
+/// an image the preprocessing refuses.
+pub fn similarity_maps(
+    weights: &Weights,
+    bank: &TemplateBank,
+    image: &Image,
+    detector: &Detector,
+    tta: &TtaConfig,
+    points: &[usize],
+) -> Result<Vec<SimilarityMap>, RayembError> {
+    check_bank(weights, bank)?;
+    let (map, to_image) = query_map(weights, image, detector)?;
+    let (subsets, _) = choose_subsets(bank, points, 0, 0, false, tta)?;
+    (0..subsets.len())
+        .map(|i| {
+            let (point, templates) = subsets.get(i);
+            let values = heatmap(&map, &Subspace::from_bank(bank, point, templates)?)?;
+            Ok(SimilarityMap { point, size: map.width(), values, to_image })
+        })
+        .collect()
 }

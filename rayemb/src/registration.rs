@@ -15,7 +15,7 @@ use crate::embed::Weights;
 use crate::error::RayembError;
 use crate::geom::{Camera, Detector, Pose, TemplateGrid};
 use crate::image::Image;
-use crate::landmarks::{Landmark, Templates, detect};
+use crate::landmarks::{Landmark, SimilarityMap, Templates, detect, similarity_maps};
 use crate::pnp::{Correspondences, Intrinsics, PnpConfig, PnpResult, PnpSolver};
 use crate::prepared::PreparedCt;
 use crate::refine::{RefineConfig, Refinement, Refiner, global_ncc};
@@ -347,6 +347,12 @@ const CHECK_SCALE: usize = 4;
 /// assert!(result.landmarks.len() > 300 && result.landmarks.len() <= 400); // the points the view shows
 /// let err = mtre(reg.points(), &truth, &result.pose)?;
 /// assert!(err < 2.0, "mTRE {err} mm");
+///
+/// // A landmark of the first TTA round lies at the peak of its point's similarity map.
+/// let l = result.landmarks.iter().find(|l| l.round == 0).expect("a first-round landmark");
+/// let map = &reg.similarity_maps(&rayemb::Xray::new(xray.clone()), &[l.point])?[0];
+/// let (peak, value) = map.peak().expect("a non-empty map");
+/// assert!((peak - l.pixel).norm() < 3.0 && (value - l.similarity).abs() < 0.05);
 /// # Ok::<(), Box<dyn std::error::Error>>(())
 /// ```
 ///
@@ -602,6 +608,26 @@ impl Registration {
     /// See [`Registration`] for an example.
     pub fn working_detector(&self) -> &Detector {
         &self.working
+    }
+
+    /// The similarity maps of some of [`points`](Self::points) (indices) over `xray` at the
+    /// working resolution, each from the point's first template subset, the one detection
+    /// searches first; their [`SimilarityMap::to_image`] scales to the pixels of `xray` as given,
+    /// like [`RegistrationResult::landmarks`]. For figures and for debugging a detection.
+    ///
+    /// See [`Registration`] for an example.
+    pub fn similarity_maps(&self, xray: &Xray, points: &[usize]) -> Result<Vec<SimilarityMap>, RayembError> {
+        let working = self.working_xray(xray)?;
+        let mut maps =
+            similarity_maps(&self.weights, &self.bank, &working.image, &working.detector, &self.tta, points)?;
+        let (sx, sy) = (
+            self.detector.width() as f64 / working.detector.width() as f64,
+            self.detector.height() as f64 / working.detector.height() as f64,
+        );
+        for m in &mut maps {
+            m.to_image = (m.to_image.0 * sx, m.to_image.1 * sy);
+        }
+        Ok(maps)
     }
 
     /// The robust PnP solver, built once (shared with [`crate::fixed_landmark`]).
