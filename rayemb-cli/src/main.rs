@@ -17,6 +17,7 @@
 //! a geometry, a mask on another grid), 4 the registration found no pose (or training failed).
 
 mod evaluate;
+mod figures;
 mod overlay;
 mod train;
 
@@ -87,12 +88,12 @@ struct GeometryArgs {
     sdd: Option<f64>,
     /// Pixel spacing on the detector (mm): one value, or `column,row` spacings; default: the
     /// DICOM's ImagerPixelSpacing.
-    #[arg(long, value_delimiter = ',', num_args = 1..=2)]
-    pixel_spacing: Option<Vec<f64>>,
+    #[arg(long, value_parser = spacing)]
+    pixel_spacing: Option<[f64; 2]>,
     /// Principal point `u,v` (px, pixel frame: (0, 0) the top-left corner); default: the image
     /// centre.
-    #[arg(long, value_delimiter = ',', num_args = 2)]
-    principal_point: Option<Vec<f64>>,
+    #[arg(long, value_parser = list::<f64, 2>)]
+    principal_point: Option<[f64; 2]>,
 }
 
 #[derive(clap::Args)]
@@ -115,8 +116,8 @@ struct RegisterArgs {
     #[arg(long, default_value = "auto")]
     intensity: String,
     /// Field of view: a circle `u,v,r` (px).
-    #[arg(long, value_delimiter = ',', num_args = 3)]
-    fov_circle: Option<Vec<f64>>,
+    #[arg(long, value_parser = list::<f64, 3>)]
+    fov_circle: Option<[f64; 3]>,
     /// Field of view: pixels cut off each edge.
     #[arg(long, default_value_t = 0)]
     fov_border: usize,
@@ -155,8 +156,8 @@ struct PrepareArgs {
     #[arg(long, required_unless_present = "detector_size")]
     xray: Option<PathBuf>,
     /// Or the detector's size `rows,columns` (px), with `--sdd` and `--pixel-spacing`.
-    #[arg(long, value_delimiter = ',', num_args = 2, conflicts_with = "xray")]
-    detector_size: Option<Vec<usize>>,
+    #[arg(long, value_parser = list::<usize, 2>, conflicts_with = "xray")]
+    detector_size: Option<[usize; 2]>,
     #[command(flatten)]
     geometry: GeometryArgs,
     #[command(flatten)]
@@ -173,8 +174,8 @@ struct RenderArgs {
     ct: PathBuf,
     /// The view: LAO (+) / RAO (-), CRA (+) / CAU (-), in-plane rotation (degrees) and
     /// source-to-isocentre distance (mm); the isocentre is the CT's centre.
-    #[arg(long, value_delimiter = ',', num_args = 4, allow_hyphen_values = true, default_value = "0,0,0,850")]
-    view: Vec<f64>,
+    #[arg(long, value_parser = list::<f64, 4>, allow_hyphen_values = true, default_value = "0,0,0,850")]
+    view: [f64; 4],
     /// Detector side (px, square).
     #[arg(long, default_value_t = 256)]
     size: usize,
@@ -253,15 +254,36 @@ fn load_bone(args: &CtArgs, ct: &Volume<f32>) -> Result<Option<Mask>, CliError> 
     Ok(Some(source.mask_for(ct).map_err(input("bone mask"))?))
 }
 
+/// clap's parser of `a,b,...`: exactly `N` comma-separated values. (`value_delimiter` with
+/// `num_args = N` would count the unsplit `a,b,c` as one value and refuse it.)
+pub(crate) fn list<T: std::str::FromStr, const N: usize>(s: &str) -> Result<[T; N], String>
+where
+    T::Err: std::fmt::Display,
+{
+    let values = s
+        .split(',')
+        .map(|v| v.trim().parse::<T>().map_err(|e| format!("'{v}': {e}")))
+        .collect::<Result<Vec<T>, String>>()?;
+    let n = values.len();
+    values.try_into().map_err(|_| format!("{N} comma-separated values expected, got {n}"))
+}
+
+/// `--pixel-spacing`: one spacing for both directions or `column,row`.
+fn spacing(s: &str) -> Result<[f64; 2], String> {
+    match list::<f64, 1>(s) {
+        Ok([v]) => Ok([v, v]),
+        Err(_) => list::<f64, 2>(s).map_err(|e| format!("one spacing or column,row: {e}")),
+    }
+}
+
 /// The detector of an X-ray of `height` x `width` px: flags first, then the file's tags.
 fn detector_for(height: usize, width: usize, meta: &XrayMeta, g: &GeometryArgs) -> Result<Detector, CliError> {
     let sdd = g.sdd.or(meta.source_to_detector_mm).ok_or_else(|| {
         CliError::Input("no source-to-detector distance: the X-ray file does not give one, pass --sdd MM".into())
     })?;
-    let [delx, dely] = match g.pixel_spacing.as_deref() {
-        Some([s]) => [*s, *s],
-        Some([x, y]) => [*x, *y],
-        _ => match meta.pixel_spacing_mm {
+    let [delx, dely] = match g.pixel_spacing {
+        Some(spacing) => spacing,
+        None => match meta.pixel_spacing_mm {
             // DICOM's order: between rows, then between columns.
             Some([row, col]) => [col, row],
             None => {
@@ -272,9 +294,9 @@ fn detector_for(height: usize, width: usize, meta: &XrayMeta, g: &GeometryArgs) 
         },
     };
     let det = Detector::new(height, width, sdd, delx, dely).map_err(input("detector"))?;
-    match g.principal_point.as_deref() {
-        Some([u, v]) => det.with_principal_point(*u, *v).map_err(input("--principal-point")),
-        _ => Ok(det),
+    match g.principal_point {
+        Some([u, v]) => det.with_principal_point(u, v).map_err(input("--principal-point")),
+        None => Ok(det),
     }
 }
 
@@ -300,8 +322,8 @@ fn intensity_for(flag: &str, meta: &XrayMeta) -> Result<IntensityModel, CliError
 
 fn fov_for(args: &RegisterArgs, height: usize, width: usize) -> Result<FieldOfView, CliError> {
     let mut fov = FieldOfView::full().with_border(args.fov_border);
-    if let Some([u, v, radius]) = args.fov_circle.as_deref() {
-        fov = fov.with_circle(Some(Circle { u: *u, v: *v, radius: *radius }));
+    if let Some([u, v, radius]) = args.fov_circle {
+        fov = fov.with_circle(Some(Circle { u, v, radius }));
     }
     if let Some(path) = &args.fov_mask {
         let mask = XrayFile::read(path).map_err(input(format!("--fov-mask {}", path.display())))?.image;
@@ -451,12 +473,12 @@ fn register(args: RegisterArgs) -> Result<(), CliError> {
 
 fn prepare(args: PrepareArgs) -> Result<(), CliError> {
     let start = Instant::now();
-    let detector = match (&args.xray, args.detector_size.as_deref()) {
+    let detector = match (&args.xray, args.detector_size) {
         (Some(path), _) => {
             let file = XrayFile::read(path).map_err(input(format!("X-ray {}", path.display())))?;
             detector_for(file.image.height(), file.image.width(), &file.meta, &args.geometry)?
         }
-        (None, Some([h, w])) => detector_for(*h, *w, &XrayMeta::new(rayemb::image::XrayFormat::Npy), &args.geometry)?,
+        (None, Some([h, w])) => detector_for(h, w, &XrayMeta::new(rayemb::image::XrayFormat::Npy), &args.geometry)?,
         _ => return Err(CliError::Input("give --xray FILE or --detector-size ROWS,COLUMNS".into())),
     };
     let (ct, bone) = load_ct(&args.ct)?;
@@ -486,9 +508,7 @@ fn prepare(args: PrepareArgs) -> Result<(), CliError> {
 
 fn render(args: RenderArgs) -> Result<(), CliError> {
     let ct = Volume::open(&args.ct).map_err(input(format!("CT {}", args.ct.display())))?;
-    let [lao, cra, inplane, sid] = args.view[..] else {
-        return Err(CliError::Input("--view needs 4 values: LAO/RAO, CRA/CAU, in-plane (deg), SID (mm)".into()));
-    };
+    let [lao, cra, inplane, sid] = args.view;
     let mu = HuConversion::physical().apply(&ct).map_err(input("CT"))?;
     let view = CArmPose::new(lao.to_radians(), cra.to_radians(), inplane.to_radians(), sid, mu.center());
     view.validate().map_err(input("--view"))?;
@@ -504,4 +524,20 @@ fn render(args: RenderArgs) -> Result<(), CliError> {
 
 fn ms(t: Instant) -> f64 {
     t.elapsed().as_secs_f64() * 1e3
+}
+
+#[cfg(test)]
+mod tests {
+    use super::{list, spacing};
+
+    #[test]
+    fn comma_lists_take_exactly_their_length() {
+        assert_eq!(list::<f64, 4>("-10,5,0,850"), Ok([-10.0, 5.0, 0.0, 850.0]));
+        assert_eq!(list::<usize, 3>("2, 2, 1"), Ok([2, 2, 1]));
+        assert!(list::<usize, 3>("2,2").unwrap_err().contains("got 2"));
+        assert!(list::<usize, 3>("2,x,1").unwrap_err().contains("'x'"));
+        assert_eq!(spacing("0.2"), Ok([0.2, 0.2]));
+        assert_eq!(spacing("0.2,0.3"), Ok([0.2, 0.3]));
+        assert!(spacing("1,2,3").is_err());
+    }
 }

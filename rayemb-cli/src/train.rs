@@ -35,8 +35,8 @@ pub(crate) struct TrainArgs {
     #[arg(long)]
     anatomy: bool,
     /// Block-average the CT by these factors first (for example 2,2,1).
-    #[arg(long, value_delimiter = ',', num_args = 3)]
-    downsample: Option<Vec<usize>>,
+    #[arg(long, value_parser = crate::list::<usize, 3>)]
+    downsample: Option<[usize; 3]>,
     /// What the bone-contrast augmentation scales: `labels` (the attenuation of the bone mask's
     /// voxels) or `hu` (DiffDRR's convention: the HU of voxels above 350 HU). CT only.
     #[arg(long, default_value = "labels")]
