@@ -43,7 +43,15 @@ pub(crate) struct EvaluateArgs {
     /// Also write the two tables (Markdown) to this file; they always go to stderr.
     #[arg(long)]
     tables: Option<PathBuf>,
+    /// Write the paper's figures as PNGs into this directory (made if missing):
+    /// `mtre_boxplot.png` (Fig. 5), `heatmaps.png` and `similarity_vs_error.png` (Fig. 6) and
+    /// `overlays/CASE.png`, the registered DRR's bone outline over each X-ray.
+    #[arg(long)]
+    figures: Option<PathBuf>,
 }
+
+/// How many points the heatmap figure shows.
+const HEATMAP_POINTS: usize = 4;
 
 /// Registers every view with each method, printing one JSON line per view and the summary
 /// `{"cases", "methods": {name: MethodSummary}, "ms_per_image"}` last.
@@ -93,6 +101,13 @@ pub(crate) fn evaluate(args: EvaluateArgs) -> Result<(), CliError> {
     let (mut pnp_ms, mut refined_ms, mut ap_ms) = (Vec::new(), Vec::new(), Vec::new());
     let (mut fixed_pnp, mut fixed_refined, mut fixed_pnp_ms, mut fixed_ms) =
         (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    if let Some(dir) = &args.figures {
+        std::fs::create_dir_all(dir.join("overlays"))
+            .map_err(|e| CliError::Input(format!("--figures {}: {e}", dir.display())))?;
+    }
+    // Every landmark's (similarity, 2D error in px) for Fig. 6 right.
+    let mut similarity_errors: Vec<(f32, f64)> = Vec::new();
+    let mut heatmap_drawn = false;
     for i in 0..n {
         let case = set.load(i).map_err(input("dataset"))?;
         let t = Instant::now();
@@ -110,6 +125,20 @@ pub(crate) fn evaluate(args: EvaluateArgs) -> Result<(), CliError> {
                 line["rayemb_refined"] = view_json(&v.registered);
                 line["rayemb_refined"]["agreement"] = v.result.agreement.into();
                 line["ms"] = total.into();
+                if let Some(dir) = &args.figures {
+                    for l in &v.result.landmarks {
+                        if let Some(uv) = case.camera.project(&registration.points()[l.point]) {
+                            similarity_errors.push((l.similarity, (l.pixel - uv).norm()));
+                        }
+                    }
+                    let xray = Xray::new(case.image.clone());
+                    let overlay = dir.join("overlays").join(format!("{}.png", case.name));
+                    crate::overlay::write(&overlay, &registration, &xray, &v.result).map_err(failed("overlay"))?;
+                    if !heatmap_drawn {
+                        heatmap_figure(&dir.join("heatmaps.png"), &registration, &case, &xray, &v.result)?;
+                        heatmap_drawn = true;
+                    }
+                }
                 pnp.push(Some(v.pnp));
                 refined.push(Some(v.registered));
             }
@@ -192,11 +221,74 @@ pub(crate) fn evaluate(args: EvaluateArgs) -> Result<(), CliError> {
         })
         .map_err(input(format!("--tables {}", path.display())))?;
     }
+    if let Some(dir) = &args.figures {
+        let mtre = |views: &[Option<ViewMetrics>]| views.iter().map(|v| v.as_ref().map(|m| m.mtre_mm)).collect();
+        let mut methods: Vec<(String, Vec<Option<f64>>)> =
+            vec![("rayemb".into(), mtre(&pnp)), ("rayemb_refined".into(), mtre(&refined))];
+        if fixed.is_some() {
+            methods.push(("fixed_landmark".into(), mtre(&fixed_pnp)));
+            methods.push(("fixed_landmark_refined".into(), mtre(&fixed_refined)));
+        }
+        if baseline.is_some() {
+            methods.push(("refine_only_ap".into(), mtre(&ap)));
+        }
+        let name =
+            args.dataset.file_name().map_or_else(|| args.dataset.display().to_string(), |f| f.to_string_lossy().into());
+        crate::figures::mtre_boxplot(
+            &dir.join("mtre_boxplot.png"),
+            &format!("mTRE per method, {n} views of {name}"),
+            &methods,
+        )
+        .map_err(failed("figure"))?;
+        crate::figures::similarity_vs_error(
+            &dir.join("similarity_vs_error.png"),
+            &format!("{} landmarks of {n} views of {name}", similarity_errors.len()),
+            &similarity_errors,
+        )
+        .map_err(failed("figure"))?;
+    }
     let mut out = table.to_json();
     out["ms_per_image"] = mean(&refined_ms).into();
     out["prepare_ms"] = prepare_ms.into();
     println!("{out}");
     Ok(())
+}
+
+/// Fig. 6 left for one view: the similarity maps of a few of its landmarks' points, chosen at
+/// even steps of similarity from the highest to the lowest kept.
+fn heatmap_figure(
+    path: &std::path::Path,
+    registration: &Registration,
+    case: &rayemb::benchmark::BenchmarkCase,
+    xray: &Xray,
+    result: &rayemb::RegistrationResult,
+) -> Result<(), CliError> {
+    let mut seen: Vec<&rayemb::landmarks::Landmark> =
+        result.landmarks.iter().filter(|l| case.camera.project(&registration.points()[l.point]).is_some()).collect();
+    seen.sort_by(|a, b| b.similarity.total_cmp(&a.similarity));
+    if seen.is_empty() {
+        return Ok(());
+    }
+    let k = HEATMAP_POINTS.min(seen.len());
+    let chosen: Vec<&rayemb::landmarks::Landmark> =
+        (0..k).map(|i| seen[if k == 1 { 0 } else { i * (seen.len() - 1) / (k - 1) }]).collect();
+    let indices: Vec<usize> = chosen.iter().map(|l| l.point).collect();
+    let maps = registration.similarity_maps(xray, &indices).map_err(failed("similarity maps"))?;
+    let points: Vec<crate::figures::HeatmapPoint<'_>> = maps
+        .iter()
+        .zip(&chosen)
+        .filter_map(|(map, l)| {
+            let truth = case.camera.project(&registration.points()[l.point])?;
+            Some(crate::figures::HeatmapPoint { map, truth, found: Some(l.pixel) })
+        })
+        .collect();
+    let title = format!("{}: similarity maps (green: true projection, red: landmark found)", case.name);
+    crate::figures::heatmaps(path, &title, xray.image(), &points).map_err(failed("figure"))
+}
+
+/// A failure to write a figure, naming what.
+fn failed<E: std::fmt::Display>(what: &'static str) -> impl Fn(E) -> CliError {
+    move |e| CliError::Failed(format!("{what}: {e}"))
 }
 
 fn view_json(v: &ViewMetrics) -> serde_json::Value {

@@ -154,8 +154,21 @@ fn bad_inputs_are_named_with_exit_code_3() {
     let mut args = base(&xray);
     args.extend(["--intensity", "log"].map(String::from));
     run(args, "intensity model");
-    // Bad arguments are clap's exit code 2.
+    // Bad arguments are clap's exit code 2, and so is a comma list of the wrong length.
     assert_eq!(rayemb(&["register", "--ct"]).status.code(), Some(2));
+    for flags in [["--principal-point", "1,2,3"], ["--fov-circle", "1,2"], ["--pixel-spacing", "1,2,3"]] {
+        let mut args = base(&xray);
+        args.extend(flags.map(String::from));
+        let refs: Vec<&str> = args.iter().map(String::as_str).collect();
+        let out = rayemb(&refs);
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert!(out.status.code() == Some(2) && stderr.contains("comma-separated"), "{flags:?}: {stderr}");
+    }
+    // The comma lists as the README writes them (a negative first value included) are taken.
+    let png = s.path("view.png");
+    let out = rayemb(&["render", "--ct", &ct, "--view", "-10,5,0,850", "--size", "32", "--out", &png]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert_eq!(image::image_dimensions(&png).unwrap(), (32, 32));
 }
 
 /// The coarse settings of these tests (a 6 x 6 template grid, 1000 points: quick; the rest are
@@ -300,6 +313,7 @@ fn write_benchmark(s: &Scene) -> String {
 fn a_benchmark_is_evaluated_by_every_method_with_the_papers_tables() {
     let s = Scene::new();
     let (bench, config, tables) = (write_benchmark(&s), coarse_config(&s), s.path("tables.md"));
+    let figures = s.path("figures");
     // A Fixed Landmark network for the benchmark's landmarks, two steps on the phantom: too
     // short to find them, so its views count as gross failures, but its methods are scored.
     let fixed = s.path("fixed.safetensors");
@@ -320,6 +334,8 @@ fn a_benchmark_is_evaluated_by_every_method_with_the_papers_tables() {
         &config,
         "--tables",
         &tables,
+        "--figures",
+        &figures,
     ]);
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(out.status.success(), "{stderr}");
@@ -355,6 +371,23 @@ fn a_benchmark_is_evaluated_by_every_method_with_the_papers_tables() {
     let md = std::fs::read_to_string(&tables).unwrap();
     assert!(md.contains("| rayemb_refined |") && md.contains("mPD 50th"), "{md}");
     assert!(stderr.contains("Table 1"), "the tables also go to stderr");
+    // The figures: each a PNG with something drawn on it, an overlay per view.
+    let colours = |name: &str| {
+        let img = image::open(format!("{figures}/{name}")).unwrap_or_else(|e| panic!("{name}: {e}")).to_rgb8();
+        let mut seen: Vec<[u8; 3]> = img.pixels().map(|p| p.0).collect();
+        seen.sort_unstable();
+        seen.dedup();
+        (img.dimensions(), seen.len())
+    };
+    for name in ["mtre_boxplot.png", "similarity_vs_error.png", "heatmaps.png"] {
+        let (size, n) = colours(name);
+        assert!(n > 20, "{name} ({size:?}) has {n} colours");
+    }
+    let ((w, h), n) = colours("heatmaps.png");
+    assert!(w > 4 * 256 && h > 256 && n > 200, "heatmaps: {w} x {h}, {n} colours (one X-ray and four maps)");
+    for case in ["case000", "case001"] {
+        assert_eq!(colours(&format!("overlays/{case}.png")).0, (128, 128), "{case}'s overlay at its X-ray's size");
+    }
     // A directory that is not a benchmark: exit 3, named.
     fails_with_input_error(&["evaluate", &s.path(""), &s.path("ct.nii"), &s.path("bone.nii")], "landmarks.json");
 }
