@@ -36,8 +36,9 @@ use rayemb::{RayembError, Registration, RegistrationConfig, Xray};
 #[global_allocator]
 static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
-/// The shipped patient-wide encoder, embedded so that the command needs no weights file.
-static DEFAULT_WEIGHTS: &[u8] = include_bytes!("../../weights/patient-wide-without-vhf.safetensors");
+/// The shipped patient-wide encoder (`weights/patient-wide.safetensors`: the chest, both pelvis
+/// CTs and phantoms), embedded so that the command needs no weights file.
+static DEFAULT_WEIGHTS: &[u8] = include_bytes!("../../weights/patient-wide.safetensors");
 
 /// 2D/3D registration of C-arm X-rays to a CT with ray embeddings (RayEmb, ACCV 2024).
 #[derive(Parser)]
