@@ -156,19 +156,22 @@ impl Default for RefineConfig {
 
 impl RefineConfig {
     /// The default schedule with a third, finer level: the X-ray binned 2 x 2, the volume
-    /// block-averaged 2 x 2 x 1, 1.25 mm steps, at most 30 iterations. On eval-dev (256 px views)
-    /// it is what brings the shifted partial views under 2 mm after a PnP start, for about 0.8 s
-    /// more per view on 2 cores; `rayemb::Registration` uses it by default.
+    /// block-averaged 2 x 2 x 1, 1.25 mm steps, 15 iterations. On eval-dev (256 px views) it is
+    /// what brings the shifted partial views under 2 mm after a PnP start, for about 0.5 s more
+    /// per view on 2 cores; `rayemb::Registration` uses it by default. 15 iterations because the
+    /// level starts at the previous level's best pose: on eval-dev 30 gave the same registrations
+    /// (median mTRE 0.34 mm against 0.33, p95 1.00 against 0.97, under 2 mm 96 % against 100 %),
+    /// and on eval-vhf 1.22 mm against 1.18 (p95 2.46 against 2.73), for 0.5-1.0 s more.
     ///
     /// ```
     /// let c = rayemb_refine::RefineConfig::precise();
     /// assert_eq!(c.levels().len(), 3);
-    /// assert_eq!(c.levels()[2].image_binning, 2);
+    /// assert_eq!((c.levels()[2].image_binning, c.levels()[2].iterations), (2, 15));
     /// assert_eq!(&c.levels()[..2], rayemb_refine::RefineConfig::default().levels());
     /// ```
     pub fn precise() -> Self {
         let mut c = Self::default();
-        c.levels.push(Level { image_binning: 2, volume_downsample: [2, 2, 1], step_mm: 1.25, iterations: 30 });
+        c.levels.push(Level { image_binning: 2, volume_downsample: [2, 2, 1], step_mm: 1.25, iterations: 15 });
         c
     }
 
