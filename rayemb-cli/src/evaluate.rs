@@ -33,10 +33,15 @@ pub(crate) struct EvaluateArgs {
     /// Only the first N views.
     #[arg(long)]
     cases: Option<usize>,
-    /// A Fixed Landmark network (`rayemb train --fixed-landmarks`): adds the `fixed_landmark`
-    /// and `fixed_landmark_refined` methods (its landmarks, the same PnP and refinement).
+    /// A Fixed Landmark network (`rayemb train --fixed-landmarks`) for the `fixed_landmark` and
+    /// `fixed_landmark_refined` methods (its landmarks, the same PnP and refinement); default: the
+    /// embedded network of the example CT's 14 landmarks (`weights/fixed-landmark.safetensors`),
+    /// used when the benchmark's landmarks are those.
     #[arg(long)]
     fixed_weights: Option<PathBuf>,
+    /// Leave out the Fixed Landmark methods.
+    #[arg(long, conflicts_with = "fixed_weights")]
+    no_fixed: bool,
     /// Leave out the DiffDRR-only baseline from an AP view (about as long as a registration).
     #[arg(long)]
     no_baseline: bool,
@@ -71,14 +76,7 @@ pub(crate) fn evaluate(args: EvaluateArgs) -> Result<(), CliError> {
     };
     let bone = source.mask_for(&ct).map_err(input("bone mask"))?;
     let weights = load_weights(args.setup.weights.as_deref())?;
-    let fixed = match &args.fixed_weights {
-        Some(p) => {
-            let w = Weights::load(p, &candle_core::Device::Cpu)
-                .map_err(input(format!("--fixed-weights {}", p.display())))?;
-            Some(FixedLandmarks::new(w).map_err(input(format!("--fixed-weights {}", p.display())))?)
-        }
-        None => None,
-    };
+    let fixed = fixed_landmarks(&args, &set)?;
     let config = config_for(&args.setup, RegistrationConfig::default())?;
     let working_size = config.working_size;
     let bar = crate::spinner("preparing the CT (templates, bone points, refinement volumes)");
@@ -252,6 +250,41 @@ pub(crate) fn evaluate(args: EvaluateArgs) -> Result<(), CliError> {
     out["prepare_ms"] = prepare_ms.into();
     println!("{out}");
     Ok(())
+}
+
+/// The shipped Fixed Landmark network of the example CT (eval-dev's 14 landmarks), embedded.
+static DEFAULT_FIXED_WEIGHTS: &[u8] = include_bytes!("../../weights/fixed-landmark.safetensors");
+
+/// `--fixed-weights`, or the embedded network when its landmarks are the benchmark's (by name
+/// and within 1e-3 mm), or none.
+fn fixed_landmarks(args: &EvaluateArgs, set: &Benchmark) -> Result<Option<FixedLandmarks>, CliError> {
+    let device = candle_core::Device::Cpu;
+    if args.no_fixed {
+        return Ok(None);
+    }
+    if let Some(p) = &args.fixed_weights {
+        let name = format!("--fixed-weights {}", p.display());
+        let w = Weights::load(p, &device).map_err(input(name.clone()))?;
+        return Ok(Some(FixedLandmarks::new(w).map_err(input(name))?));
+    }
+    let what = "the embedded Fixed Landmark weights";
+    let w = Weights::from_bytes(DEFAULT_FIXED_WEIGHTS, std::path::Path::new(what), &device).map_err(input(what))?;
+    let fixed = FixedLandmarks::new(w).map_err(input(what))?;
+    let same = fixed.detector().landmarks().len() == set.landmarks.len()
+        && fixed
+            .detector()
+            .landmarks()
+            .iter()
+            .zip(&set.landmarks)
+            .all(|(a, b)| a.name == b.name && (0..3).all(|i| (a.world_mm[i] - b.world_mm[i]).abs() < 1e-3));
+    if !same {
+        eprintln!(
+            "rayemb: {what} are for the example CT's landmarks, not this benchmark's: no fixed_landmark \
+             methods (train a network for them with `rayemb train --fixed-landmarks` and pass --fixed-weights)"
+        );
+        return Ok(None);
+    }
+    Ok(Some(fixed))
 }
 
 /// Fig. 6 left for one view: the similarity maps of a few of its landmarks' points, chosen at

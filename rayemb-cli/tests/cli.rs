@@ -388,6 +388,27 @@ fn a_benchmark_is_evaluated_by_every_method_with_the_papers_tables() {
     for case in ["case000", "case001"] {
         assert_eq!(colours(&format!("overlays/{case}.png")).0, (128, 128), "{case}'s overlay at its X-ray's size");
     }
+    // Without --fixed-weights the embedded network is the example CT's: not this benchmark's
+    // landmarks, so its methods are left out, saying why.
+    let out = rayemb(&[
+        "evaluate",
+        &bench,
+        &s.path("ct.nii"),
+        &s.path("bone.nii"),
+        "--weights",
+        &weights(),
+        "--config",
+        &config,
+        "--cases",
+        "1",
+        "--no-baseline",
+    ]);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{stderr}");
+    let last: serde_json::Value =
+        serde_json::from_str(String::from_utf8_lossy(&out.stdout).lines().last().unwrap()).unwrap();
+    assert!(last["methods"]["rayemb_refined"].is_object() && last["methods"]["fixed_landmark"].is_null(), "{last}");
+    assert!(stderr.contains("not this benchmark's"), "{stderr}");
     // A directory that is not a benchmark: exit 3, named.
     fails_with_input_error(&["evaluate", &s.path(""), &s.path("ct.nii"), &s.path("bone.nii")], "landmarks.json");
 }
