@@ -161,6 +161,17 @@ pub(crate) fn evaluate(args: EvaluateArgs) -> Result<(), CliError> {
                     line["fixed_landmark"] = view_json(&at_pnp);
                     line["fixed_landmark"]["found"] = r.detections.len().into();
                     line["fixed_landmark"]["pnp_inliers"] = r.pnp.num_inliers.into();
+                    // Each detection against its landmark's true projection (px of the X-ray).
+                    let errors: Vec<f64> = r
+                        .detections
+                        .iter()
+                        .filter_map(|d| {
+                            let p = f.detector().landmarks().get(d.landmark)?;
+                            let uv = case.camera.project(&nalgebra::Point3::from(p.world_mm))?;
+                            Some((d.pixel - uv).norm())
+                        })
+                        .collect();
+                    line["fixed_landmark"]["landmark_median_px"] = percentile(&errors, 50.0).ok().into();
                     line["fixed_landmark_refined"] = view_json(&at_end);
                     fixed_pnp_ms.push(r.pnp_ms);
                     fixed_ms.push(r.total_ms);

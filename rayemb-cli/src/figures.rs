@@ -212,9 +212,23 @@ fn log_range(values: impl Iterator<Item = f64>, floor: f64) -> (f32, f32) {
     ((lo.max(floor) / 1.5) as f32, (hi * 1.5).max(lo.max(floor) * 10.0) as f32)
 }
 
-/// Fig. 5: one box per method of its views' mTRE (mm, log axis; a view a method could not
-/// register drawn at the top edge, as the gross failure it is), every view as a dot beside it,
-/// and the 10 mm gross-failure line.
+/// Tukey's box of `values` on a log axis: the quartiles, and whiskers to the most extreme values
+/// within 1.5 inter-quartile ranges of them in log10 (`[low whisker, q1, median, q3, high
+/// whisker]`); `None` for no positive values.
+fn log_box(values: &[f64]) -> Option<[f64; 5]> {
+    let mut logs: Vec<f64> = values.iter().filter(|v| **v > 0.0 && v.is_finite()).map(|v| v.log10()).collect();
+    logs.sort_by(f64::total_cmp);
+    let q = |p: f64| rayemb::geom::percentile(&logs, p).ok();
+    let (q1, q2, q3) = (q(25.0)?, q(50.0)?, q(75.0)?);
+    let iqr = q3 - q1;
+    let lo = logs.iter().copied().find(|v| *v >= q1 - 1.5 * iqr).unwrap_or(q1);
+    let hi = logs.iter().rev().copied().find(|v| *v <= q3 + 1.5 * iqr).unwrap_or(q3);
+    Some([lo, q1, q2, q3, hi].map(|v| 10f64.powf(v)))
+}
+
+/// Fig. 5: one box per method of its views' mTRE (mm, log axis; Tukey's whiskers on the log
+/// values; a view a method could not register drawn at the top edge, as the gross failure it
+/// is), every view as a dot beside it, and the 10 mm gross-failure line.
 pub(crate) fn mtre_boxplot(path: &Path, title: &str, methods: &[(String, Vec<Option<f64>>)]) -> FigureResult {
     let (lo, hi) = log_range(methods.iter().flat_map(|(_, v)| v.iter().flatten().copied()).chain([10.0]), 0.01);
     let names: Vec<&str> = methods.iter().map(|(n, _)| n.as_str()).collect();
@@ -242,12 +256,19 @@ pub(crate) fn mtre_boxplot(path: &Path, title: &str, methods: &[(String, Vec<Opt
         chart.draw_series(LineSeries::new(limit, RED.mix(0.6).stroke_width(1)))?;
         for (i, (_, views)) in methods.iter().enumerate() {
             let values: Vec<f64> = views.iter().map(|v| v.unwrap_or(f64::from(hi))).collect();
-            if values.is_empty() {
-                continue;
-            }
             let key = SegmentValue::CenterOf(i as i32);
-            let style = Palette99::pick(i).stroke_width(2);
-            chart.draw_series([Boxplot::new_vertical(key.clone(), &Quartiles::new(&values)).width(40).style(style)])?;
+            let colour = Palette99::pick(i);
+            if let Some([w0, q1, q2, q3, w1]) = log_box(&values) {
+                let at = |v: f64| chart.backend_coord(&(key.clone(), (v as f32).clamp(lo, hi)));
+                let ((x, y0), (_, y1), (_, ym), (_, y3), (_, y4)) = (at(w0), at(q1), at(q2), at(q3), at(w1));
+                let style = colour.stroke_width(2);
+                area.draw(&Rectangle::new([(x - 20, y3), (x + 20, y1)], style))?;
+                area.draw(&PathElement::new([(x - 20, ym), (x + 20, ym)], style))?;
+                for (from, to) in [(y1, y0), (y3, y4)] {
+                    area.draw(&PathElement::new([(x, from), (x, to)], colour.stroke_width(1)))?;
+                    area.draw(&PathElement::new([(x - 10, to), (x + 10, to)], style))?;
+                }
+            }
             // Deterministic jitter (pixels) so equal values do not hide each other.
             chart.draw_series(values.iter().enumerate().map(|(j, &v)| {
                 let dx = 30 + (j as i32 * 7) % 17;
@@ -259,10 +280,12 @@ pub(crate) fn mtre_boxplot(path: &Path, title: &str, methods: &[(String, Vec<Opt
     })
 }
 
-/// Fig. 6 right: each landmark's similarity against its 2D error (px, log axis).
+/// Fig. 6 right: each landmark's 2D error (px) against its distance from a perfect similarity,
+/// 1 - |U^T e| / |e| (both log axes: trained encoders put every pixel within a few 1e-3 of 1).
 pub(crate) fn similarity_vs_error(path: &Path, title: &str, points: &[(f32, f64)]) -> FigureResult {
     let (lo, hi) = log_range(points.iter().map(|p| p.1), 0.01);
-    let smin = points.iter().map(|p| p.0).fold(1.0f32, f32::min).clamp(0.0, 0.99);
+    let gap = |s: f32| (1.0 - f64::from(s)).max(1e-7);
+    let (glo, ghi) = log_range(points.iter().map(|p| gap(p.0)), 1e-7);
     canvas(path, (640, 480), |area| {
         area.fill(&WHITE)?;
         let mut chart = ChartBuilder::on(area)
@@ -270,16 +293,17 @@ pub(crate) fn similarity_vs_error(path: &Path, title: &str, points: &[(f32, f64)
             .margin(12)
             .x_label_area_size(40)
             .y_label_area_size(60)
-            .build_cartesian_2d(smin..1.0f32, (lo..hi).log_scale())?;
+            .build_cartesian_2d((glo..ghi).log_scale(), (lo..hi).log_scale())?;
         chart
             .configure_mesh()
-            .x_desc("similarity |U^T e| / |e|")
+            .x_desc("1 - similarity  (similarity = |U^T e| / |e|)")
             .y_desc("2D error (px)")
+            .x_label_formatter(&|v| format!("{v:.0e}"))
             .label_style(("sans-serif", 14))
             .draw()?;
-        chart.draw_series(
-            points.iter().map(|&(s, e)| Circle::new((s, (e as f32).clamp(lo, hi)), 2, BLUE.mix(0.25).filled())),
-        )?;
+        chart.draw_series(points.iter().map(|&(s, e)| {
+            Circle::new(((gap(s) as f32).clamp(glo, ghi), (e as f32).clamp(lo, hi)), 2, BLUE.mix(0.25).filled())
+        }))?;
         Ok(())
     })
 }
@@ -292,8 +316,10 @@ pub(crate) struct HeatmapPoint<'a> {
     pub found: Option<Point2<f64>>,
 }
 
-/// Fig. 6 left: the X-ray, then each point's similarity map (viridis, 0 to its maximum) with
-/// its true projection (green circle) and its landmark (red cross), 256 px panels.
+/// Fig. 6 left: the X-ray, then each point's similarity map with its true projection (green
+/// circle) and its landmark (red cross), 256 px panels. The maps are drawn as -log10(1 - sim),
+/// stretched from their minimum to their maximum (viridis): a trained encoder's similarities all
+/// lie within a few 1e-3 of 1, and the peak is where they come closest.
 pub(crate) fn heatmaps(path: &Path, title: &str, xray: &Image, points: &[HeatmapPoint<'_>]) -> FigureResult {
     const PANEL: u32 = 256;
     const HEADER: u32 = 40;
@@ -331,12 +357,14 @@ pub(crate) fn heatmaps(path: &Path, title: &str, xray: &Image, points: &[Heatmap
             let k = i as u32 + 1;
             let (x, y) = panel_origin(k);
             let m = p.map;
-            let max = m.values.iter().copied().fold(f32::MIN_POSITIVE, f32::max);
+            let shown: Vec<f32> = m.values.iter().map(|&v| -(1.0 - v).max(1e-7).log10()).collect();
+            let (min, max) = shown.iter().fold((f32::INFINITY, f32::NEG_INFINITY), |(a, b), &v| (a.min(v), b.max(v)));
+            let max = if max > min { max } else { min + 1.0 };
             for py in 0..PANEL {
                 for px in 0..PANEL {
                     let (r, c) = ((py as usize * m.size) / PANEL as usize, (px as usize * m.size) / PANEL as usize);
-                    let v = m.values.get(r * m.size + c).copied().unwrap_or(0.0);
-                    let colour: RGBColor = ViridisRGB.get_color_normalized(v, 0.0, max);
+                    let v = shown.get(r * m.size + c).copied().unwrap_or(min);
+                    let colour: RGBColor = ViridisRGB.get_color_normalized(v, min, max);
                     area.draw_pixel(((x + px) as i32, (y + py) as i32), &colour)?;
                 }
             }
@@ -350,7 +378,7 @@ pub(crate) fn heatmaps(path: &Path, title: &str, xray: &Image, points: &[Heatmap
             }
             let error = p.found.map_or("not found".to_string(), |f| format!("{:.1} px", (f - p.truth).norm()));
             let peak = m.peak().map_or(0.0, |(_, v)| v);
-            let text = format!("point {}: max {peak:.3}, {error}", m.point);
+            let text = format!("point {}: max {peak:.5}, {error}", m.point);
             area.draw(&Text::new(text, label_at(k), ("sans-serif", 14).into_font()))?;
         }
         Ok(())
@@ -446,6 +474,15 @@ mod tests {
         // The label under the panel was rendered.
         let text = (y0 + 260..y0 + 280).flat_map(|y| (x0..x0 + 256).map(move |x| (x, y)));
         assert!(text.filter(|&(x, y)| img.get_pixel(x, y)[0] < 100).count() > 50, "no label ink");
+    }
+
+    #[test]
+    fn box_whiskers_stop_at_the_last_value_inside_the_log_fences() {
+        let [w0, q1, q2, q3, w1] = log_box(&[0.1, 0.2, 0.3, 0.4, 100.0]).unwrap();
+        assert!((w0 - 0.1).abs() < 1e-9 && (q2 - 0.3).abs() < 1e-9, "{w0} {q2}");
+        assert!(q1 > 0.1 && q1 < q2 && q3 > q2 && q3 < 100.0, "{q1} {q3}");
+        assert!((w1 - 0.4).abs() < 1e-9, "100 mm is an outlier, drawn as a dot only: whisker {w1}");
+        assert_eq!(log_box(&[0.0, f64::NAN]), None);
     }
 
     #[test]
