@@ -101,7 +101,7 @@ fn main() -> Result<(), rayemb_dev::DevError> {
         let ms = t.elapsed().as_secs_f64() * 1e3;
         times.push(ms);
         // A view the pipeline cannot register counts as a gross failure, as in the paper.
-        let RegisteredView { result: r, pnp: at_pnp, registered: at_end, found_px, true_px } = match view {
+        let RegisteredView { result: r, pnp: at_pnp, registered: at_end, found_px, true_px, .. } = match view {
             Ok(v) => v,
             Err(e) => {
                 println!("{}", serde_json::json!({"case": case.name, "error": e.to_string(), "ms": ms}));

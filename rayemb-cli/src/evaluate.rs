@@ -124,16 +124,14 @@ pub(crate) fn evaluate(args: EvaluateArgs) -> Result<(), CliError> {
                 line["rayemb_refined"]["agreement"] = v.result.agreement.into();
                 line["ms"] = total.into();
                 if let Some(dir) = &args.figures {
-                    for l in &v.result.landmarks {
-                        if let Some(uv) = case.camera.project(&registration.points()[l.point]) {
-                            similarity_errors.push((l.similarity, (l.pixel - uv).norm()));
-                        }
+                    for (&i, (found, truth)) in v.seen.iter().zip(v.found_px.iter().zip(&v.true_px)) {
+                        similarity_errors.push((v.result.landmarks[i].similarity, (found - truth).norm()));
                     }
                     let xray = Xray::new(case.image.clone());
                     let overlay = dir.join("overlays").join(format!("{}.png", case.name));
                     crate::overlay::write(&overlay, &registration, &xray, &v.result).map_err(failed("overlay"))?;
                     if !heatmap_drawn {
-                        heatmap_figure(&dir.join("heatmaps.png"), &registration, &case, &xray, &v.result)?;
+                        heatmap_figure(&dir.join("heatmaps.png"), &registration, &case.name, &xray, &v)?;
                         heatmap_drawn = true;
                     }
                 }
@@ -303,30 +301,27 @@ fn fixed_landmarks(args: &EvaluateArgs, set: &Benchmark) -> Result<Option<FixedL
 fn heatmap_figure(
     path: &std::path::Path,
     registration: &Registration,
-    case: &rayemb::benchmark::BenchmarkCase,
+    case: &str,
     xray: &Xray,
-    result: &rayemb::RegistrationResult,
+    view: &RegisteredView,
 ) -> Result<(), CliError> {
-    let mut seen: Vec<&rayemb::landmarks::Landmark> =
-        result.landmarks.iter().filter(|l| case.camera.project(&registration.points()[l.point]).is_some()).collect();
-    seen.sort_by(|a, b| b.similarity.total_cmp(&a.similarity));
+    // (landmark, true projection) of the landmarks whose points are in view, best first.
+    let mut seen: Vec<(&rayemb::landmarks::Landmark, nalgebra::Point2<f64>)> =
+        view.seen.iter().zip(&view.true_px).map(|(&i, t)| (&view.result.landmarks[i], *t)).collect();
+    seen.sort_by(|a, b| b.0.similarity.total_cmp(&a.0.similarity));
     if seen.is_empty() {
         return Ok(());
     }
     let k = HEATMAP_POINTS.min(seen.len());
-    let chosen: Vec<&rayemb::landmarks::Landmark> =
-        (0..k).map(|i| seen[if k == 1 { 0 } else { i * (seen.len() - 1) / (k - 1) }]).collect();
-    let indices: Vec<usize> = chosen.iter().map(|l| l.point).collect();
+    let chosen: Vec<_> = (0..k).map(|i| seen[if k == 1 { 0 } else { i * (seen.len() - 1) / (k - 1) }]).collect();
+    let indices: Vec<usize> = chosen.iter().map(|(l, _)| l.point).collect();
     let maps = registration.similarity_maps(xray, &indices).map_err(failed("similarity maps"))?;
     let points: Vec<crate::figures::HeatmapPoint<'_>> = maps
         .iter()
         .zip(&chosen)
-        .filter_map(|(map, l)| {
-            let truth = case.camera.project(&registration.points()[l.point])?;
-            Some(crate::figures::HeatmapPoint { map, truth, found: Some(l.pixel) })
-        })
+        .map(|(map, (l, truth))| crate::figures::HeatmapPoint { map, truth: *truth, found: Some(l.pixel) })
         .collect();
-    let title = format!("{}: similarity maps (green: true projection, red: landmark found)", case.name);
+    let title = format!("{case}: similarity maps (green: true projection, red: landmark found)");
     crate::figures::heatmaps(path, &title, xray.image(), &points).map_err(failed("figure"))
 }
 

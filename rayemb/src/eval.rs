@@ -124,8 +124,11 @@ pub struct RegisteredView {
     pub pnp: ViewMetrics,
     /// The metrics of the final pose.
     pub registered: ViewMetrics,
-    /// The landmarks found (pixel frame of the X-ray) whose points project into the true view,
-    /// and those true projections, pair by pair (what `pnp`'s landmark errors measure).
+    /// The landmarks whose points project into the true view: indices into
+    /// `result.landmarks`, in order; `found_px` and `true_px` follow them.
+    pub seen: Vec<usize>,
+    /// Those landmarks (pixel frame of the X-ray) and their points' true projections, pair by
+    /// pair (what `pnp`'s landmark errors measure).
     pub found_px: Vec<Point2<f64>>,
     /// See [`found_px`](Self::found_px).
     pub true_px: Vec<Point2<f64>>,
@@ -150,15 +153,16 @@ impl RegisteredView {
         landmarks: &[Point3<f64>],
     ) -> Result<Self, RayembError> {
         let result = registration.register(&case.image)?;
-        let (found_px, true_px): (Vec<_>, Vec<_>) = result
+        let ((seen, found_px), true_px): ((Vec<_>, Vec<_>), Vec<_>) = result
             .landmarks
             .iter()
-            .filter_map(|l| case.camera.project(&registration.points()[l.point]).map(|uv| (l.pixel, uv)))
+            .enumerate()
+            .filter_map(|(i, l)| case.camera.project(&registration.points()[l.point]).map(|uv| ((i, l.pixel), uv)))
             .unzip();
         let pnp =
             ViewMetrics::new(landmarks, &case.camera, &result.pnp.pose)?.with_landmark_errors(&found_px, &true_px)?;
         let registered = ViewMetrics::new(landmarks, &case.camera, &result.pose)?;
-        Ok(Self { result, pnp, registered, found_px, true_px })
+        Ok(Self { result, pnp, registered, seen, found_px, true_px })
     }
 }
 
