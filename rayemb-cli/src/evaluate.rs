@@ -55,6 +55,9 @@ pub(crate) struct EvaluateArgs {
     figures: Option<PathBuf>,
 }
 
+/// One method's name, its views' metrics (`None`: not registered) and its times (ms).
+type MethodRun<'a> = (&'static str, &'a [Option<ViewMetrics>], &'a [f64]);
+
 /// How many points the heatmap figure shows.
 const HEATMAP_POINTS: usize = 4;
 
@@ -204,16 +207,18 @@ pub(crate) fn evaluate(args: EvaluateArgs) -> Result<(), CliError> {
     let summary = |views: &[Option<ViewMetrics>], times: &[f64]| {
         MethodSummary::new(views, mean(times)).map_err(|e| CliError::Failed(e.to_string()))
     };
-    let mut table = Table::new()
-        .with_method("rayemb", summary(&pnp, &pnp_ms)?)
-        .with_method("rayemb_refined", summary(&refined, &refined_ms)?);
+    // Every method that ran: its views and times, in the tables' and the figures' order.
+    let mut methods: Vec<MethodRun<'_>> = vec![("rayemb", &pnp, &pnp_ms), ("rayemb_refined", &refined, &refined_ms)];
     if fixed.is_some() {
-        table = table
-            .with_method("fixed_landmark", summary(&fixed_pnp, &fixed_pnp_ms)?)
-            .with_method("fixed_landmark_refined", summary(&fixed_refined, &fixed_ms)?);
+        methods.push(("fixed_landmark", &fixed_pnp, &fixed_pnp_ms));
+        methods.push(("fixed_landmark_refined", &fixed_refined, &fixed_ms));
     }
     if baseline.is_some() {
-        table = table.with_method("refine_only_ap", summary(&ap, &ap_ms)?);
+        methods.push(("refine_only_ap", &ap, &ap_ms));
+    }
+    let mut table = Table::new();
+    for (name, views, times) in &methods {
+        table = table.with_method(*name, summary(views, times)?);
     }
     let markdown = format!(
         "Table 1 (mTRE), {n} views of {}:\n\n{}\nTable 2 (mPD):\n\n{}",
@@ -229,22 +234,16 @@ pub(crate) fn evaluate(args: EvaluateArgs) -> Result<(), CliError> {
         .map_err(input(format!("--tables {}", path.display())))?;
     }
     if let Some(dir) = &args.figures {
-        let mtre = |views: &[Option<ViewMetrics>]| views.iter().map(|v| v.as_ref().map(|m| m.mtre_mm)).collect();
-        let mut methods: Vec<(String, Vec<Option<f64>>)> =
-            vec![("rayemb".into(), mtre(&pnp)), ("rayemb_refined".into(), mtre(&refined))];
-        if fixed.is_some() {
-            methods.push(("fixed_landmark".into(), mtre(&fixed_pnp)));
-            methods.push(("fixed_landmark_refined".into(), mtre(&fixed_refined)));
-        }
-        if baseline.is_some() {
-            methods.push(("refine_only_ap".into(), mtre(&ap)));
-        }
+        let mtre: Vec<(String, Vec<Option<f64>>)> = methods
+            .iter()
+            .map(|(name, views, _)| (name.to_string(), views.iter().map(|v| v.as_ref().map(|m| m.mtre_mm)).collect()))
+            .collect();
         let name =
             args.dataset.file_name().map_or_else(|| args.dataset.display().to_string(), |f| f.to_string_lossy().into());
         crate::figures::mtre_boxplot(
             &dir.join("mtre_boxplot.png"),
             &format!("mTRE per method, {n} views of {name}"),
-            &methods,
+            &mtre,
         )
         .map_err(failed("figure"))?;
         crate::figures::similarity_vs_error(

@@ -321,22 +321,14 @@ fn a_benchmark_is_evaluated_by_every_method_with_the_papers_tables() {
     let out =
         rayemb(&["train", "--fixed-landmarks", &landmarks, "--steps", "2", "--validate-every", "0", "--out", &fixed]);
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
-    let out = rayemb(&[
-        "evaluate",
-        &bench,
-        &s.path("ct.nii"),
-        &s.path("bone.nii"),
-        "--weights",
-        &weights(),
-        "--fixed-weights",
-        &fixed,
-        "--config",
-        &config,
-        "--tables",
-        &tables,
-        "--figures",
-        &figures,
-    ]);
+    let (ct, bone, w) = (s.path("ct.nii"), s.path("bone.nii"), weights());
+    // The benchmark, its CT and mask, the phantom weights and the coarse config, then `extra`.
+    let evaluate = |extra: &[&str]| {
+        let mut args = vec!["evaluate", &bench, &ct, &bone, "--weights", &w, "--config", &config];
+        args.extend_from_slice(extra);
+        rayemb(&args)
+    };
+    let out = evaluate(&["--fixed-weights", &fixed, "--tables", &tables, "--figures", &figures]);
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(out.status.success(), "{stderr}");
     let lines: Vec<serde_json::Value> =
@@ -390,19 +382,7 @@ fn a_benchmark_is_evaluated_by_every_method_with_the_papers_tables() {
     }
     // Without --fixed-weights the embedded network is the example CT's: not this benchmark's
     // landmarks, so its methods are left out, saying why.
-    let out = rayemb(&[
-        "evaluate",
-        &bench,
-        &s.path("ct.nii"),
-        &s.path("bone.nii"),
-        "--weights",
-        &weights(),
-        "--config",
-        &config,
-        "--cases",
-        "1",
-        "--no-baseline",
-    ]);
+    let out = evaluate(&["--cases", "1", "--no-baseline"]);
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(out.status.success(), "{stderr}");
     let last: serde_json::Value =
