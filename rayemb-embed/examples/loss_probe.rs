@@ -20,7 +20,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let basis = rayemb_embed::gram_schmidt(&f, &mask)?;
     let raw = Var::from_tensor(&Tensor::from_vec(near_one(h * h * d), (h, h, d), &dev)?)?;
     let targets: Vec<u32> = (0..n as u32).map(|i| i * 300).collect();
-    for _ in 0..3 {
+    for _ in 0..std::env::var("REPS").ok().and_then(|s| s.parse().ok()).unwrap_or(3) {
         let t0 = Instant::now();
         let l =
             rayemb_embed::subspace_info_nce_cells(&basis, raw.as_tensor(), (128, 128), &targets, 1e-4)?.sum_all()?;

@@ -6,7 +6,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::ensemble::{ShiftEnsemble, add_shifted_back, shifted};
 use crate::error::EmbedError;
-use crate::layers::{ConvBlock, Dense, Params, Patchify, Residual, interpolation_matrix, upsample2};
+use crate::layers::{ConvBlock, Dense, Params, Patchify, Residual, add_upsampled, interpolation_matrix};
 
 /// The hyper-parameters that define an encoder's weights. Defaults: D = 32 embeddings from
 /// 128 x 128 inputs, widths 16-32-64-128-128 over strides 1-2-4-8-16, a 64-wide feature pyramid
@@ -250,12 +250,12 @@ impl Encoder {
         }
         // levels: strides 2, 4, 8, 16. Top-down: 16 -> 8 -> 4.
         let p16 = self.lateral[2].forward(&levels[3])?;
-        let p8 = (self.lateral[1].forward(&levels[2])? + upsample2(&p16)?)?;
-        let p4 = (self.lateral[0].forward(&levels[1])? + upsample2(&p8)?)?;
+        let p8 = add_upsampled(&self.lateral[1].forward(&levels[2])?, &p16)?;
+        let p4 = add_upsampled(&self.lateral[0].forward(&levels[1])?, &p8)?;
         let h4 = self.head.forward(&p4)?;
         match &self.fine {
             Some(fine) => {
-                let p2 = (fine.lateral.forward(&levels[0])? + upsample2(&h4)?)?;
+                let p2 = add_upsampled(&fine.lateral.forward(&levels[0])?, &h4)?;
                 self.out.forward(&fine.block.forward(&p2)?)
             }
             None => self.out.forward(&h4),

@@ -14,7 +14,7 @@ use candle_core::{Device, Result, Tensor, Var};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
-use crate::ops::{ConvOp, GroupNormOp, Window};
+use crate::ops::{AddRelu, AddUpsampled, ConvOp, DenseOp, GroupNormOp, Window};
 
 /// Named parameters, in name order (the safetensors keys).
 #[derive(Debug, Clone)]
@@ -77,6 +77,9 @@ impl Dense {
 
     /// `x`: `... x in` -> `... x out`.
     pub(crate) fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        if let Some(b) = &self.b {
+            return x.contiguous()?.apply_op3(&self.w, b, DenseOp);
+        }
         let dims = x.dims().to_vec();
         let (rows, cin) = (dims[..dims.len() - 1].iter().product::<usize>(), dims[dims.len() - 1]);
         let y = x.reshape((rows, cin))?.matmul(&self.w)?;
@@ -142,7 +145,7 @@ impl GroupNorm {
     }
 
     pub(crate) fn forward(&self, x: &Tensor, relu: bool) -> Result<Tensor> {
-        x.contiguous()?.apply_op3(&self.gamma, &self.beta, GroupNormOp { groups: self.groups, eps: 1e-5, relu })
+        x.contiguous()?.apply_op3(&self.gamma, &self.beta, GroupNormOp::new(self.groups, 1e-5, relu))
     }
 }
 
@@ -185,14 +188,14 @@ impl Residual {
 
     pub(crate) fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let y = self.norm.forward(&self.conv.forward(&self.first.forward(x)?)?, false)?;
-        (x + y)?.relu()
+        x.apply_op2(&y, AddRelu)
     }
 }
 
-/// Nearest-neighbour upsampling by 2 (a broadcast, whose backward is a sum).
-pub(crate) fn upsample2(x: &Tensor) -> Result<Tensor> {
-    let (b, h, w, c) = x.dims4()?;
-    x.reshape((b, h, 1, w, 1, c))?.broadcast_as((b, h, 2, w, 2, c))?.reshape((b, 2 * h, 2 * w, c))
+/// `a + up(p)`, `up` the nearest-neighbour upsampling by 2: the feature pyramid's top-down
+/// merge.
+pub(crate) fn add_upsampled(a: &Tensor, p: &Tensor) -> Result<Tensor> {
+    a.contiguous()?.apply_op2(&p.contiguous()?, AddUpsampled)
 }
 
 /// The `out x inp` matrix of 1D linear interpolation from `inp` samples to `out`, with sample

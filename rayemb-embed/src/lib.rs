@@ -68,7 +68,8 @@ pub use encoder::{Encoder, EncoderConfig};
 pub use ensemble::ShiftEnsemble;
 pub use error::EmbedError;
 pub use loss::{
-    bilinear_sampling_matrix, gram_schmidt, info_nce, subspace_info_nce, subspace_info_nce_cells, subspace_similarity,
+    bilinear_sampling_matrix, gram_schmidt, info_nce, subspace_info_nce, subspace_info_nce_cells,
+    subspace_info_nce_queries, subspace_similarity,
 };
 pub use manifest::{SceneEntry, SceneManifest};
 pub use ops::{KernelTimes, take_kernel_times};

@@ -110,11 +110,10 @@ pub fn subspace_info_nce(basis: &Tensor, pixels: &Tensor, targets: &[u32], tempe
 }
 
 /// [`subspace_info_nce`] on pixel embeddings interpolated bilinearly from the encoder's raw
-/// cells, without forming them: `raw` is one image's `h x w x D` cells (as
-/// [`crate::Encoder::forward`] gives per image) and `pixels` the `(H, W)` grid that
-/// [`crate::Encoder::upsample_to_pixels`] would produce. The same values and gradients as
-/// `subspace_info_nce(basis, upsample_to_pixels(raw, H, W), ..)` at a fraction of the cost: the
-/// product with the bases is taken per cell, not per pixel.
+/// cells: `raw` is one image's `h x w x D` cells (as [`crate::Encoder::forward`] gives per image)
+/// and `pixels` the `(H, W)` grid that [`crate::Encoder::upsample_to_pixels`] would produce. The
+/// same values and gradients as `subspace_info_nce(basis, upsample_to_pixels(raw, H, W), ..)`;
+/// [`subspace_info_nce_queries`] with every point in the one image.
 ///
 /// ```
 /// use candle_core::{Device, Tensor};
@@ -133,7 +132,41 @@ pub fn subspace_info_nce_cells(
     targets: &[u32],
     temperature: f64,
 ) -> Result<Tensor> {
-    let op = crate::ops::RawSubspaceInfoNce { targets: targets.to_vec(), temperature: temperature as f32, pixels };
+    let slots = vec![0u32; targets.len()];
+    subspace_info_nce_queries(basis, &raw.unsqueeze(0)?, &slots, pixels, targets, temperature)
+}
+
+/// The InfoNCE of every point of a batch of queries in one op: point `i` (basis `basis[i]`,
+/// `N x T x D`) is scored over the pixels of query `slots[i]` of `raw` (`B x h x w x D` cells,
+/// upsampled to `pixels` = `(H, W)`) with its true projection at pixel `targets[i]`
+/// (row-major). Returns the `N` per-point losses. One graph node, where a loop over queries
+/// would select each query's cells with a `narrow` whose backward is a zero-filled gradient of
+/// the whole batch.
+///
+/// ```
+/// use candle_core::{Device, Tensor};
+/// let u = Tensor::new(&[[[1f32, 0.0]], [[0.0, 1.0]]], &Device::Cpu)?; // two points
+/// let raw = Tensor::new(&[[[[2f32, 0.0], [0.0, 1.0]]], [[[0.0, 1.0], [2.0, 0.0]]]], &Device::Cpu)?;
+/// // Point 0 in query 0 (basis e1: its best pixel is 0), point 1 in query 1 (e2: also pixel 0).
+/// let l = rayemb_embed::subspace_info_nce_queries(&u, &raw, &[0, 1], (1, 8), &[0, 0], 0.1)?;
+/// let swapped = rayemb_embed::subspace_info_nce_queries(&u, &raw, &[1, 0], (1, 8), &[0, 0], 0.1)?;
+/// assert!(l.sum_all()?.to_scalar::<f32>()? < swapped.sum_all()?.to_scalar::<f32>()?);
+/// # Ok::<(), Box<dyn std::error::Error>>(())
+/// ```
+pub fn subspace_info_nce_queries(
+    basis: &Tensor,
+    raw: &Tensor,
+    slots: &[u32],
+    pixels: (usize, usize),
+    targets: &[u32],
+    temperature: f64,
+) -> Result<Tensor> {
+    let op = crate::ops::RawSubspaceInfoNce {
+        slots: slots.to_vec(),
+        targets: targets.to_vec(),
+        temperature: temperature as f32,
+        pixels,
+    };
     basis.contiguous()?.apply_op2(&raw.contiguous()?, op)
 }
 

@@ -18,7 +18,8 @@ use crate::anatomy::AnatomyAugmentation;
 use crate::augment::{Augmentation, degrade, random_view, uniform};
 use crate::encoder::{Encoder, EncoderConfig};
 use crate::error::EmbedError;
-use crate::loss::{bilinear_sampling_matrix, gram_schmidt, subspace_info_nce_cells, subspace_similarity};
+use crate::loss::{gram_schmidt, subspace_info_nce_queries, subspace_similarity};
+use crate::ops::SampleCells;
 use crate::preprocess::Preprocess;
 use crate::scene::TrainingScene;
 use crate::weights::Weights;
@@ -647,48 +648,56 @@ impl Trainer {
         let raw = self.embed_batch(&images)?;
         let (_, h, w, d) = raw.dims4()?;
         let stride = (s / h) as f64;
-        let nq = samples.len();
-        let tpl = self.config.templates;
-        let mut losses = Vec::with_capacity(nq);
-        let mut sims = Vec::with_capacity(nq);
+        let (nq, tpl) = (samples.len(), self.config.templates);
+        // Every query's points in one batch: their template reads, bases and losses are each
+        // one graph node (per-query narrows of `raw` each cost a zero-filled gradient of it).
+        let total_points: usize = samples.iter().map(|x| x.targets.len()).sum();
+        let mut reads = Vec::with_capacity(total_points * tpl);
+        let mut mask = Vec::with_capacity(total_points * tpl);
+        let (mut slots, mut targets, mut weights) = (vec![], vec![], vec![]);
         for (q, x) in samples.iter().enumerate() {
-            let cells = raw.narrow(0, q, 1)?.squeeze(0)?; // h x w x D
-            let n = x.targets.len();
-            let mut per_template = Vec::with_capacity(tpl);
-            let mut mask = vec![0f32; n * tpl];
-            for (k, t) in x.templates.iter().enumerate() {
-                let uv: Vec<(f64, f64)> = x.template_uv.iter().map(|p| p[k].unwrap_or((0.0, 0.0))).collect();
-                for (i, p) in x.template_uv.iter().enumerate() {
-                    mask[i * tpl + k] = f32::from(u8::from(p[k].is_some()));
-                }
-                let sm = bilinear_sampling_matrix(&uv, h, w, stride, &self.device)?;
-                let slot = nq
-                    + distinct
-                        .binary_search(&(x.source, t.index, t.origin))
-                        .map_err(|_| EmbedError::Training { reason: "template index".into() })?;
-                let map = raw.narrow(0, slot, 1)?.reshape((h * w, d))?;
-                per_template.push(sm.matmul(&map)?); // N x D
-            }
-            let f = Tensor::stack(&per_template, 1)?; // N x T x D
-            let mask_t = Tensor::from_vec(mask.clone(), (n, tpl), &self.device)?;
-            let basis = gram_schmidt(&f, &mask_t)?;
-            let targets: Vec<u32> = x
-                .targets
+            let template_slots = x
+                .templates
                 .iter()
-                .map(|(u, v)| ((v.floor() as usize).min(s - 1) * s + (u.floor() as usize).min(s - 1)) as u32)
-                .collect();
-            let weights: Vec<f32> =
-                (0..n).map(|i| f32::from(u8::from(mask[i * tpl..(i + 1) * tpl].iter().any(|m| *m > 0.0)))).collect();
-            let per_point = subspace_info_nce_cells(&basis, &cells, (s, s), &targets, self.config.temperature)?;
-            let total: f32 = weights.iter().sum();
-            let w = Tensor::from_vec(weights, n, &self.device)?;
-            losses.push((per_point * w)?.sum_all()?.affine(1.0 / f64::from(total.max(1.0)), 0.0)?);
-            if with_similarity {
-                let query = Encoder::upsample_to_pixels(&cells.unsqueeze(0)?, s, s)?.reshape((s * s, d))?;
-                sims.push(subspace_similarity(&basis, &query)?);
+                .map(|t| {
+                    distinct
+                        .binary_search(&(x.source, t.index, t.origin))
+                        .map(|i| nq + i)
+                        .map_err(|_| EmbedError::Training { reason: "template index".into() })
+                })
+                .collect::<Result<Vec<_>, _>>()?;
+            let visible: Vec<bool> = x.template_uv.iter().map(|p| p.iter().any(Option::is_some)).collect();
+            let count = visible.iter().filter(|v| **v).count().max(1) as f32;
+            for (p, vis) in x.template_uv.iter().zip(&visible) {
+                for k in 0..tpl {
+                    let read = template_slots.get(k).zip(p.get(k).copied().flatten());
+                    mask.push(f32::from(u8::from(read.is_some())));
+                    reads.push(read.map(|(slot, uv)| (*slot, uv)));
+                }
+                weights.push(f32::from(u8::from(*vis)) / (count * nq as f32));
+            }
+            slots.extend(std::iter::repeat_n(q as u32, x.targets.len()));
+            targets.extend(
+                x.targets
+                    .iter()
+                    .map(|(u, v)| ((v.floor() as usize).min(s - 1) * s + (u.floor() as usize).min(s - 1)) as u32),
+            );
+        }
+        let n = targets.len();
+        let f = raw.apply_op1(SampleCells::new(&reads, (n, tpl), (h, w), stride))?; // N x T x D
+        let basis = gram_schmidt(&f, &Tensor::from_vec(mask, (n, tpl), &self.device)?)?;
+        let per_point = subspace_info_nce_queries(&basis, &raw, &slots, (s, s), &targets, self.config.temperature)?;
+        let total = (per_point * Tensor::from_vec(weights, n, &self.device)?)?.sum_all()?;
+        let mut sims = Vec::new();
+        if with_similarity {
+            let mut start = 0;
+            for (q, x) in samples.iter().enumerate() {
+                let cells = raw.narrow(0, q, 1)?;
+                let query = Encoder::upsample_to_pixels(&cells, s, s)?.reshape((s * s, d))?;
+                sims.push(subspace_similarity(&basis.narrow(0, start, x.targets.len())?, &query)?);
+                start += x.targets.len();
             }
         }
-        let total = (Tensor::stack(&losses, 0)?.sum_all()? / nq as f64)?;
         Ok((total, sims))
     }
 
@@ -888,6 +897,47 @@ impl Trainer {
             if last {
                 break;
             }
+        }
+        Ok(log)
+    }
+
+    /// Times the training step alone: draws one step's queries and templates, then runs the
+    /// forward pass, the backward pass and the optimiser on them `repeats` times (updating the
+    /// weights each time), with nothing drawn meanwhile, so the records' `forward_ms`,
+    /// `backward_ms` and `optimizer_ms` are the step's own cost on an otherwise idle machine
+    /// (in [`run`](Self::run) the next step's rendering shares the cores). For comparing the
+    /// step with other implementations (`scripts/step-time-vs-torch`); not for training.
+    ///
+    /// ```no_run
+    /// # use rayemb_drr::Phantom;
+    /// # use rayemb_embed::{EncoderConfig, TrainConfig, Trainer, TrainingScene};
+    /// # let p = Phantom::builder().build()?;
+    /// # let scene = TrainingScene::new(&p.attenuation()?, &p.bone_mask(), 20_000, 0)?;
+    /// let mut t = Trainer::new(EncoderConfig::default(), TrainConfig::default(), [scene])?;
+    /// let records = t.time_steps(5)?;
+    /// assert!(records.iter().all(|r| r.forward_ms > 0.0 && r.backward_ms > 0.0));
+    /// # Ok::<(), Box<dyn std::error::Error>>(())
+    /// ```
+    pub fn time_steps(&mut self, repeats: usize) -> Result<Vec<StepRecord>, EmbedError> {
+        let start = Instant::now();
+        self.started = Some(start);
+        let (samples, render_ms) = self.draw(self.step)?;
+        let mut log = Vec::with_capacity(repeats);
+        for _ in 0..repeats {
+            let (loss, grads, [forward_ms, backward_ms]) = self.passes(&samples)?;
+            let optimizer_ms = self.apply(&grads)?;
+            log.push(StepRecord {
+                step: self.step,
+                loss,
+                val_median_px: None,
+                val_within_5px: None,
+                elapsed_s: start.elapsed().as_secs_f64(),
+                render_ms,
+                forward_ms,
+                backward_ms,
+                optimizer_ms,
+                learning_rate: self.adam.lr,
+            });
         }
         Ok(log)
     }
