@@ -34,18 +34,52 @@ macro_rules! multiversion {
                 fn avx512($($arg: $ty),*) $(-> $ret)? { imp($($arg),*) }
                 #[target_feature(enable = "avx2,fma")]
                 fn avx2($($arg: $ty),*) $(-> $ret)? { imp($($arg),*) }
-                if std::is_x86_feature_detected!("avx512f") {
-                    // SAFETY: the CPU has the features `avx512` was compiled for.
-                    return unsafe { avx512($($arg),*) };
-                }
-                if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
+                match simd_level() {
+                    // SAFETY: `simd_level` checked that the CPU has the features `avx512` was
+                    // compiled for.
+                    SimdLevel::Avx512 => return unsafe { avx512($($arg),*) },
                     // SAFETY: as above, for `avx2`.
-                    return unsafe { avx2($($arg),*) };
+                    SimdLevel::Avx2 => return unsafe { avx2($($arg),*) },
+                    SimdLevel::Baseline => {}
                 }
             }
             imp($($arg),*)
         }
     };
+}
+
+/// The instruction sets [`multiversion!`] functions may use.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
+enum SimdLevel {
+    Baseline,
+    Avx2,
+    Avx512,
+}
+
+/// The best instruction set this CPU has, capped by the environment variable `RAYEMB_SIMD`
+/// (`baseline`, `avx2` or `avx512`; for measuring what a CPU without the wider ones would do).
+/// Decided once per process.
+#[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
+fn simd_level() -> SimdLevel {
+    static LEVEL: std::sync::OnceLock<SimdLevel> = std::sync::OnceLock::new();
+    *LEVEL.get_or_init(|| {
+        #[cfg(target_arch = "x86_64")]
+        let found = if std::is_x86_feature_detected!("avx512f") {
+            SimdLevel::Avx512
+        } else if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
+            SimdLevel::Avx2
+        } else {
+            SimdLevel::Baseline
+        };
+        #[cfg(not(target_arch = "x86_64"))]
+        let found = SimdLevel::Baseline;
+        let cap = match std::env::var("RAYEMB_SIMD").as_deref() {
+            Ok("baseline") => SimdLevel::Baseline,
+            Ok("avx2") => SimdLevel::Avx2,
+            _ => SimdLevel::Avx512,
+        };
+        found.min(cap)
+    })
 }
 
 /// Tests set it to run the baseline versions of [`multiversion!`] functions.
