@@ -37,13 +37,18 @@
 //! learned far more slowly than on whole views (see `README.md`), so the shipped weights use
 //! whole views.
 //!
-//! A training step (6 queries + 4 templates at 128 x 128, 0.85 M parameters) takes about 0.75 s
-//! on this project's 2-core machine when it is otherwise idle (4 x 4 x 2 CT: rendering 0.07 s,
-//! forward 0.16 s, backward 0.5 s; a 2 x 2 x 1 CT renders in 0.15 s). The loss is evaluated at the
-//! encoder's cell resolution with the bilinear upsampling folded in ([`subspace_info_nce_cells`])
-//! and a vectorised exponential: with the per-pixel loss and glibc's `expf` the same step took
-//! 1.5 s. `StepRecord` logs the split per step; `RAYEMB_PROFILE=1` makes `rayemb train` print
-//! the time of each kernel.
+//! A training step's passes (6 queries + 4 templates at 128 x 128, 40 points, 0.85 M parameters)
+//! take a median 0.28 s on this project's 2-core machine, against 0.37 s for the same step in
+//! PyTorch 2.5 on the same cores (`scripts/step-time-vs-torch`); rendering the next step's queries
+//! runs beside them. What made them fast, each a hand-written op with its backward in `ops`:
+//! convolutions as GEMMs over a few rows' gathered windows at a time (the input gradient is the
+//! convolution of the output gradient with the flipped weights), group norm in one pass to
+//! gather moments and one to write, the whole step's loss as one op that scores each query's
+//! pixels with one GEMM ([`subspace_info_nce_queries`]), element-wise loops compiled for AVX-512
+//! and AVX2 as well and picked at run time (`RAYEMB_SIMD=avx2` or `baseline` caps them), and few
+//! graph nodes: each costs a zero-filled gradient and an add in candle's backward.
+//! `StepRecord` logs the split per step; `RAYEMB_PROFILE=1` makes `rayemb train` print the time
+//! of each kernel.
 #![deny(missing_docs)]
 
 mod anatomy;
