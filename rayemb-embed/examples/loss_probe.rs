@@ -1,9 +1,11 @@
-//! Times the fused cell-resolution subspace InfoNCE (`subspace_info_nce_cells`) at training
-//! sizes: 40 points, 4 templates, D = 32, 32 x 32 cells scored at 128 x 128 pixels, τ = 1e-4.
+//! Times the fused subspace InfoNCE of one query (`subspace_info_nce_cells`) at training sizes:
+//! 40 points, 4 templates, D = 32, 32 x 32 cells scored at 128 x 128 pixels, τ = 1e-4; a
+//! training step runs it for 6 queries at once.
 //!
 //! `cargo run --release -p rayemb-embed --example loss_probe -- [SPREAD]`: embeddings are
 //! `1 + SPREAD · u` with `u` seeded uniform in [-1, 1]; a small spread (0.01) makes the logits
-//! nearly equal, as early in training, so that every pixel's exponential counts.
+//! nearly equal, as early in training, so that every pixel's exponential counts. `REPS` (default
+//! 3) sets the number of timed passes (more for a profiler).
 use candle_core::{Device, Tensor, Var};
 use rand::{Rng, SeedableRng};
 use std::time::Instant;

@@ -1,8 +1,11 @@
 //! Hand-written CPU kernels, as candle custom ops with their backward passes, for the layers
 //! whose composition from candle's generic ops was slow: convolutions (candle's strided copies
-//! and concatenations for the im2col took most of a training step, and every recorded node costs
-//! a zero-fill and an add in backward) and group normalisation (ten broadcasting passes over the
-//! activations, twice as many backwards). Measured with `examples/encoder_probe`.
+//! and concatenations for the im2col took most of a training step), group normalisation (ten
+//! broadcasting passes over the activations, twice as many backwards), the subspace InfoNCE of a
+//! whole step, the template reads, and the small element-wise joins (residual add + ReLU, the
+//! pyramid's upsample + add, dense layers) because every node candle records costs a zero-filled
+//! gradient and an add in backward. Element-wise loops are compiled for AVX-512 and AVX2 too
+//! (`multiversion!`). Measured with `examples/step_time` and `examples/encoder_probe`.
 
 use candle_core::{CpuStorage, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor};
 use faer::linalg::matmul::matmul;
@@ -48,7 +51,7 @@ macro_rules! multiversion {
     };
 }
 
-/// The instruction sets [`multiversion!`] functions may use.
+/// The instruction sets `multiversion!` functions may use.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
 enum SimdLevel {
     Baseline,
@@ -82,7 +85,7 @@ fn simd_level() -> SimdLevel {
     })
 }
 
-/// Tests set it to run the baseline versions of [`multiversion!`] functions.
+/// Tests set it to run the baseline versions of `multiversion!` functions.
 #[cfg(test)]
 static BASELINE_ONLY: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
 
@@ -354,6 +357,8 @@ impl CustomOp2 for ConvOp {
         let t0 = std::time::Instant::now();
         let dims = l1.shape().dims4()?;
         let (k, co) = l2.shape().dims2()?;
+        non_empty(l1, "conv")?;
+        non_empty(l2, "conv")?;
         let (ho, wo) = self.out_hw(dims.1, dims.2);
         let fits = match self.0 {
             Window::Same3x3 => true,
@@ -595,8 +600,9 @@ impl CustomOp3 for GroupNormOp {
     ) -> Result<(CpuStorage, Shape)> {
         let t0 = std::time::Instant::now();
         let (b, h, w, c) = l1.shape().dims4()?;
+        non_empty(l1, "group_norm")?;
         let (x, gamma, beta) = (slice(s1, l1)?, slice(s2, l2)?, slice(s3, l3)?);
-        if c % self.groups != 0 || gamma.len() != c || beta.len() != c {
+        if self.groups == 0 || c % self.groups != 0 || gamma.len() != c || beta.len() != c {
             return Err(candle_core::Error::Msg("group_norm: channels, groups and affine parameters disagree".into()));
         }
         let hw = h * w;
@@ -693,6 +699,16 @@ impl CustomOp3 for GroupNormOp {
     }
 }
 
+/// An error for an input with no elements: the kernels split their work into chunks of rows,
+/// which a zero-sized dimension would make empty.
+fn non_empty(l: &Layout, what: &str) -> Result<()> {
+    if l.shape().elem_count() == 0 {
+        Err(candle_core::Error::Msg(format!("{what}: empty input {:?}", l.shape())))
+    } else {
+        Ok(())
+    }
+}
+
 fn same_shape(l1: &Layout, l2: &Layout, what: &str) -> Result<()> {
     if l1.shape() == l2.shape() {
         Ok(())
@@ -767,6 +783,7 @@ impl CustomOp2 for AddUpsampled {
 
     fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
         let (b, h, w, c) = l1.shape().dims4()?;
+        non_empty(l1, "add_upsampled")?;
         if l2.shape().dims4()? != (b, h / 2, w / 2, c) || h % 2 != 0 || w % 2 != 0 {
             return Err(candle_core::Error::Msg("add_upsampled: the coarse map is not half the fine one".into()));
         }
@@ -823,6 +840,8 @@ impl CustomOp3 for DenseOp {
         l3: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
         let (cin, cout) = l2.shape().dims2()?;
+        non_empty(l1, "dense")?;
+        non_empty(l2, "dense")?;
         let dims = l1.shape().dims();
         if dims.last() != Some(&cin) || l3.shape().dims1()? != cout {
             return Err(candle_core::Error::Msg("dense: input, weights and bias disagree".into()));
@@ -1179,7 +1198,7 @@ impl RawSubspaceInfoNce {
         let p = self.pixels.0 * self.pixels.1;
         let bad_target = self.targets.iter().any(|x| *x as usize >= p);
         let bad_slot = self.slots.iter().any(|x| *x as usize >= b);
-        if d != d2 || self.targets.len() != n || self.slots.len() != n || bad_target || bad_slot || h * w == 0 {
+        if d != d2 || self.targets.len() != n || self.slots.len() != n || bad_target || bad_slot || h * w * t * d == 0 {
             return Err(candle_core::Error::Msg("raw_subspace_info_nce: mismatched shapes, slots or targets".into()));
         }
         Ok((n, t, d, b, h, w))
@@ -1643,6 +1662,12 @@ mod tests {
         };
         same_as_reference(|t| &t[0] + up(&t[1])?, |t| t[0].apply_op2(&t[1], AddUpsampled), &[a.clone(), p.clone()]);
         assert!(a.apply_op2(&a, AddUpsampled).is_err());
+        // Empty inputs are errors, not panics in the kernels' chunking.
+        let empty = Tensor::zeros((0, 4, 4, 5), candle_core::DType::F32, &Device::Cpu).unwrap();
+        assert!(empty.apply_op2(&uniform(-1f32, 1f32, (45, 3), 30), ConvOp(Window::Same3x3)).is_err());
+        assert!(empty.apply_op2(&uniform(-1f32, 1f32, (20, 3), 31), ConvOp(Window::Patch(2))).is_err());
+        let (g, b) = (uniform(0.5f32, 1.5f32, 5, 32), uniform(-1f32, 1f32, 5, 33));
+        assert!(empty.apply_op3(&g, &b, GroupNormOp::new(1, 1e-5, true)).is_err());
         let w = uniform(-1f32, 1f32, (5, 7), 28);
         let bias = uniform(-1f32, 1f32, 7, 29);
         same_as_reference(
