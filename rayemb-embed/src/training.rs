@@ -868,18 +868,7 @@ impl Trainer {
             let ((loss, grads, [forward_ms, backward_ms]), next) = self.passes_drawing_next(&samples)?;
             drawn = next;
             let optimizer_ms = self.apply(&grads)?;
-            let mut rec = StepRecord {
-                step: self.step,
-                loss,
-                val_median_px: None,
-                val_within_5px: None,
-                elapsed_s: start.elapsed().as_secs_f64(),
-                render_ms,
-                forward_ms,
-                backward_ms,
-                optimizer_ms,
-                learning_rate: self.adam.lr,
-            };
+            let mut rec = self.record(start, loss, [render_ms, forward_ms, backward_ms, optimizer_ms]);
             let last = self.config.ends_at(self.step, start);
             if self.config.validates_at(self.step, last) {
                 let (m, w) = self.validate()?;
@@ -899,6 +888,28 @@ impl Trainer {
             }
         }
         Ok(log)
+    }
+
+    /// The record of the step just applied, without validation: `ms` are the rendering,
+    /// forward, backward and optimiser times.
+    fn record(
+        &self,
+        start: Instant,
+        loss: f64,
+        [render_ms, forward_ms, backward_ms, optimizer_ms]: [f64; 4],
+    ) -> StepRecord {
+        StepRecord {
+            step: self.step,
+            loss,
+            val_median_px: None,
+            val_within_5px: None,
+            elapsed_s: start.elapsed().as_secs_f64(),
+            render_ms,
+            forward_ms,
+            backward_ms,
+            optimizer_ms,
+            learning_rate: self.adam.lr,
+        }
     }
 
     /// Times the training step alone: draws one step's queries and templates, then runs the
@@ -926,18 +937,7 @@ impl Trainer {
         for _ in 0..repeats {
             let (loss, grads, [forward_ms, backward_ms]) = self.passes(&samples)?;
             let optimizer_ms = self.apply(&grads)?;
-            log.push(StepRecord {
-                step: self.step,
-                loss,
-                val_median_px: None,
-                val_within_5px: None,
-                elapsed_s: start.elapsed().as_secs_f64(),
-                render_ms,
-                forward_ms,
-                backward_ms,
-                optimizer_ms,
-                learning_rate: self.adam.lr,
-            });
+            log.push(self.record(start, loss, [render_ms, forward_ms, backward_ms, optimizer_ms]));
         }
         Ok(log)
     }
