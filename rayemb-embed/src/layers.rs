@@ -1,12 +1,12 @@
-//! The encoder's building blocks, written with candle's basic tensor ops in channels-last
-//! (`B x H x W x C`) layout so that every layer is a matrix product whose backward pass is a
-//! matrix product too.
+//! The encoder's building blocks in channels-last (`B x H x W x C`) layout, each a hand-written
+//! candle op with its backward ([`crate::ops`]): convolutions as GEMMs over gathered windows,
+//! group norm (with an optional ReLU), dense layers, the residual's add + ReLU and the feature
+//! pyramid's upsample + add.
 //!
 //! candle's own `conv2d` backpropagates to its input through `conv_transpose2d`, which is slow on
-//! CPU, and its fused layer norm and softmax pass no gradient at all (see PITFALLS). Here a 3x3
-//! convolution is "im2col by concatenation" (nine shifted views side by side, then one matmul), a
-//! strided convolution is a space-to-depth reshape and a matmul, and the im2col and group norm
-//! are hand-written kernels ([`crate::ops`]).
+//! CPU, and its fused layer norm and softmax pass no gradient at all (see PITFALLS); composed
+//! from candle's basic ops the same layers recorded many nodes, each costing a zero-filled
+//! gradient and an add in backward.
 
 use std::collections::BTreeMap;
 
@@ -64,33 +64,20 @@ impl Params {
 #[derive(Debug, Clone)]
 pub(crate) struct Dense {
     w: Tensor,
-    b: Option<Tensor>,
+    b: Tensor,
 }
 
 impl Dense {
     /// He-initialised (`fan_in` inputs feed each output), with a zero bias.
     pub(crate) fn new(p: &mut Params, name: &str, fan_in: usize, out: usize) -> Result<Self> {
         let w = p.normal(format!("{name}.weight"), &[fan_in, out], (2.0 / fan_in as f64).sqrt())?;
-        let b = Some(p.constant(format!("{name}.bias"), &[out], 0.0)?);
+        let b = p.constant(format!("{name}.bias"), &[out], 0.0)?;
         Ok(Self { w, b })
     }
 
     /// `x`: `... x in` -> `... x out`.
     pub(crate) fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        if let Some(b) = &self.b {
-            return x.contiguous()?.apply_op3(&self.w, b, DenseOp);
-        }
-        let dims = x.dims().to_vec();
-        let (rows, cin) = (dims[..dims.len() - 1].iter().product::<usize>(), dims[dims.len() - 1]);
-        let y = x.reshape((rows, cin))?.matmul(&self.w)?;
-        let y = match &self.b {
-            Some(b) => y.broadcast_add(b)?,
-            None => y,
-        };
-        let mut out = dims;
-        let last = out.len() - 1;
-        out[last] = self.w.dim(1)?;
-        y.reshape(out)
+        x.contiguous()?.apply_op3(&self.w, &self.b, DenseOp)
     }
 }
 
@@ -188,7 +175,7 @@ impl Residual {
 
     pub(crate) fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let y = self.norm.forward(&self.conv.forward(&self.first.forward(x)?)?, false)?;
-        x.apply_op2(&y, AddRelu)
+        x.contiguous()?.apply_op2(&y.contiguous()?, AddRelu)
     }
 }
 
