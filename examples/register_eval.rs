@@ -45,6 +45,10 @@ struct Args {
     /// Stop at the PnP pose.
     #[arg(long)]
     no_refine: bool,
+    /// Refine at the X-ray's full working resolution too (`RefineConfig::full_resolution`: a
+    /// fourth level on the unbinned image and the full CT; about 4x the time per view).
+    #[arg(long, conflicts_with = "no_refine")]
+    full_resolution: bool,
     /// PnP inlier threshold (px of the X-ray); default: the paper's 10.
     #[arg(long)]
     threshold_px: Option<f64>,
@@ -77,6 +81,9 @@ fn main() -> Result<(), rayemb_dev::DevError> {
     }
     if args.no_refine {
         config = config.without_refinement();
+    }
+    if args.full_resolution {
+        config = config.with_refine(Some(rayemb::refine::RefineConfig::full_resolution()));
     }
     if args.print_config {
         println!("{}", serde_json::to_string_pretty(&config)?);

@@ -31,6 +31,7 @@ use rayemb::embed::Weights;
 use rayemb::geom::{CArmPose, Camera, Detector, Pose};
 use rayemb::image::{Circle, FieldOfView, Image, IntensityModel, PngOptions, Window, XrayFile, XrayMeta};
 use rayemb::prepared::PreparedCt;
+use rayemb::refine::RefineConfig;
 use rayemb::{RayembError, Registration, RegistrationConfig, Xray};
 
 #[global_allocator]
@@ -147,6 +148,11 @@ struct SetupArgs {
     /// Seed of every random choice (overrides the config's).
     #[arg(long)]
     seed: Option<u64>,
+    /// Refine at the X-ray's full working resolution too (`RefineConfig::full_resolution`: a
+    /// fourth level on the unbinned image and the full CT, about 4x the time per view; replaces
+    /// the config's refinement; a prepared CT must have been prepared with it).
+    #[arg(long)]
+    full_resolution: bool,
 }
 
 #[derive(clap::Args)]
@@ -351,7 +357,7 @@ fn load_weights(path: Option<&Path>) -> Result<Weights, CliError> {
     }
 }
 
-/// `--config` (or `base`), then `--seed` over it.
+/// `--config` (or `base`), then `--seed` and `--full-resolution` over it.
 fn config_for(setup: &SetupArgs, base: RegistrationConfig) -> Result<RegistrationConfig, CliError> {
     let config = match &setup.config {
         Some(p) => {
@@ -360,10 +366,11 @@ fn config_for(setup: &SetupArgs, base: RegistrationConfig) -> Result<Registratio
         }
         None => base,
     };
-    Ok(match setup.seed {
+    let config = match setup.seed {
         Some(seed) => config.with_seed(seed),
         None => config,
-    })
+    };
+    Ok(if setup.full_resolution { config.with_refine(Some(RefineConfig::full_resolution())) } else { config })
 }
 
 fn rows(pose: &Pose) -> [[f64; 4]; 4] {

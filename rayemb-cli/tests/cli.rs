@@ -256,6 +256,12 @@ fn a_prepared_ct_registers_from_the_command_line_and_refuses_what_it_was_not_mad
         &["register", "--prepared", &prepared, "--weights", &w, "--xray", &xray, "--sdd", "900"],
         "other detector",
     );
+    // A prepared CT holds the volumes of the refinement it was prepared with: not the full CT
+    // that --full-resolution's fourth level integrates.
+    fails_with_input_error(
+        &["register", "--prepared", &prepared, "--weights", &w, "--xray", &xray, "--full-resolution"],
+        "refinement volumes",
+    );
     fails_with_input_error(&["register", "--prepared", &w, "--weights", &w, "--xray", &xray], "not a prepared CT");
     let bytes = std::fs::read(&prepared).unwrap();
     std::fs::write(s.path("cut.safetensors"), &bytes[..bytes.len() / 2]).unwrap();

@@ -175,6 +175,29 @@ impl RefineConfig {
         c
     }
 
+    /// [`precise`](Self::precise) with a fourth level at the X-ray's own resolution: no binning,
+    /// the full CT, 0.625 mm steps, 15 iterations. A registration's remaining error is mostly
+    /// along the rays (depth), where a DRR changes only by a slight magnification, so it is
+    /// the finest pixels that resolve it. On eval-vhf after a 10-minute fine-tune from
+    /// `patient-wide-without-vhf` (24 views, 256 px) it took the median mTRE from 1.15 to
+    /// 0.83 mm and the views under 2 mm from 79 to 92 %, at 4.7 s per view against 1.0 s on 2
+    /// cores; on eval-dev with the chest CT's weights from 0.32 to 0.22 mm and from 96 to
+    /// 100 %, at 6.6 s against 1.2 s. Smaller learning rates at the finer levels, with or
+    /// without restarting Adam there, did no better (`results/refinement-variants-2026-12-21.jsonl`).
+    ///
+    /// ```
+    /// use rayemb_refine::RefineConfig;
+    /// let c = RefineConfig::full_resolution();
+    /// assert_eq!(&c.levels()[..3], RefineConfig::precise().levels());
+    /// let last = c.levels()[3];
+    /// assert_eq!((last.image_binning, last.volume_downsample, last.iterations), (1, [1, 1, 1], 15));
+    /// ```
+    pub fn full_resolution() -> Self {
+        let mut c = Self::precise();
+        c.levels.push(Level { image_binning: 1, volume_downsample: [1, 1, 1], step_mm: 0.625, iterations: 15 });
+        c
+    }
+
     /// The paper's "DiffDRR-only" baseline: the same optimiser run for 150 iterations (the
     /// default schedule's levels stretched by 1.5), meant to start from a standard AP pose
     /// rather than from a landmark-based estimate.
