@@ -150,7 +150,8 @@ struct SetupArgs {
     seed: Option<u64>,
     /// Refine at the X-ray's full working resolution too (`RefineConfig::full_resolution`: a
     /// fourth level on the unbinned image and the full CT, about 4x the time per view; replaces
-    /// the config's refinement; a prepared CT must have been prepared with it).
+    /// the config's refinement; a prepared CT must have been prepared with it; `--no-refine`
+    /// still stops at PnP).
     #[arg(long)]
     full_resolution: bool,
 }

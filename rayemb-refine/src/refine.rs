@@ -175,8 +175,9 @@ impl RefineConfig {
         c
     }
 
-    /// [`precise`](Self::precise) with a fourth level at the X-ray's own resolution: no binning,
-    /// the full CT, 0.625 mm steps, 15 iterations. A registration's remaining error is mostly
+    /// [`precise`](Self::precise) with a fourth level at the resolution of the image it is
+    /// given (`rayemb::Registration`'s working image): no binning, the full CT, 0.625 mm
+    /// steps, 15 iterations. A registration's remaining error is mostly
     /// along the rays (depth), where a DRR changes only by a slight magnification, so it is
     /// the finest pixels that resolve it. On eval-vhf after a 10-minute fine-tune from
     /// `patient-wide-without-vhf` (24 views, 256 px) it took the median mTRE from 1.15 to
