@@ -128,7 +128,8 @@ fn main() -> Result<(), rayemb_dev::DevError> {
                 "landmark_median_px": median(&at_pnp.landmark_errors_px).ok(),
                 // Where PnP's error lies: along the viewing axis or across it (camera frame).
                 "pnp_depth_err_mm": at_pnp.depth_err_mm, "pnp_lateral_err_mm": at_pnp.lateral_err_mm,
-                "landmark_scale": scale,
+                "landmark_scale": scale, "agreement": r.agreement,
+                "refine_similarity": r.refinement.as_ref().map(|f| f.similarity),
                 "ms": ms, "landmarks_ms": r.timings.landmarks_ms, "pnp_ms": r.timings.pnp_ms,
                 "refine_ms": r.timings.refine_ms, "partial_view": case.meta.render.partial_view,
             })

@@ -70,8 +70,9 @@ fn registration_of_a_phantom_xray_recovers_its_pose() {
     let xray = Siddon::default().render(&density, &Camera::new(det, truth)).unwrap();
     let config =
         RegistrationConfig::default().with_templates(TemplateGrid::default().with_steps(6, 6)).with_points(1000);
-    let reg =
-        Registration::new(weights("phantoms.safetensors"), phantom.hu(), &phantom.bone_mask(), &det, config).unwrap();
+    let w = weights("phantoms.safetensors");
+    let prepared = rayemb::prepared::PreparedCt::new(&w, phantom.hu(), &phantom.bone_mask(), &det, &config).unwrap();
+    let reg = Registration::from_prepared(w.clone(), prepared.clone(), &det, config.clone()).unwrap();
     let r = reg.register(&xray).unwrap();
     let check = rayemb::landmarks::sample_points(&phantom.bone_mask(), 100, 7).unwrap();
     let (err, err_pnp) = (mtre(&check, &truth, &r.pose).unwrap(), mtre(&check, &truth, &r.pnp.pose).unwrap());
@@ -79,6 +80,23 @@ fn registration_of_a_phantom_xray_recovers_its_pose() {
     assert!(err < 1.0, "mTRE {err:.2} mm after refinement (PnP {err_pnp:.2} mm)");
     assert!(err < err_pnp, "refinement made it worse: {err_pnp:.2} -> {err:.2} mm");
     assert!(r.agreement > 0.5 && r.warnings.is_empty(), "agreement {}, {:?}", r.agreement, r.warnings);
+
+    // The phantom is 880 mm from the source; a bone depth prior of at most half the 1020 mm
+    // source-to-detector distance leaves the solver no pose there: an error, or a pose within it.
+    let near = config.with_bone_depth(Some([0.0, 0.5])).without_refinement();
+    let reg = Registration::from_prepared(w, prepared, &det, near).unwrap();
+    match reg.register(&xray) {
+        Err(RayembError::Pnp(rayemb::pnp::PnpError::OutsideDepthRange { near_mm, far_mm, .. })) => {
+            assert_eq!((near_mm, far_mm), (0.0, 510.0));
+        }
+        Ok(r) => {
+            let points: Vec<_> = r.landmarks.iter().map(|l| reg.points()[l.point].coords).collect();
+            let centroid = points.iter().sum::<rayemb::pnp::nalgebra::Vector3<f64>>() / points.len() as f64;
+            let depth = r.pose.apply(&centroid.into()).z;
+            assert!((0.0..=510.0).contains(&depth), "the PnP pose puts the bone {depth:.0} mm deep");
+        }
+        Err(e) => panic!("{e}"),
+    }
 }
 
 #[test]
@@ -161,6 +179,14 @@ fn bad_registration_settings_are_errors_before_any_rendering() {
     let bad_pnp = RegistrationConfig::default().with_pnp(rayemb::pnp::PnpConfig::default().with_confidence(1.5));
     let e = Registration::new(w.clone(), ct, &phantom.bone_mask(), &det, bad_pnp).unwrap_err();
     assert!(matches!(e, RayembError::Pnp(_)), "{e}");
+    let no_depth = RegistrationConfig::default().with_bone_depth(Some([0.5, f64::NAN]));
+    let e = Registration::new(w.clone(), ct, &phantom.bone_mask(), &det, no_depth).unwrap_err();
+    assert!(matches!(&e, RayembError::Config { what: "bone_depth", .. }), "{e}");
+    let apart = RegistrationConfig::default()
+        .with_bone_depth(Some([0.0, 0.5]))
+        .with_pnp(rayemb::pnp::PnpConfig::default().with_depth_range_mm(Some([600.0, 2000.0])));
+    let e = Registration::new(w.clone(), ct, &phantom.bone_mask(), &det, apart).unwrap_err();
+    assert!(matches!(&e, RayembError::Config { what: "bone_depth", reason } if reason.contains("overlap")), "{e}");
     let nothing = Mask::from_labels(phantom.labels(), &[]);
     let e = Registration::new(w, ct, &nothing, &det, RegistrationConfig::default()).unwrap_err();
     assert!(matches!(&e, RayembError::EmptyMask), "{e}");

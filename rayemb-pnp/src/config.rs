@@ -83,6 +83,14 @@ pub struct PnpConfig {
     pub lm_iterations: usize,
     /// Seed of the sampler's random number generator.
     pub seed: u64,
+    /// `[near, far]` (mm): where along the optical axis the correspondences' 3D centroid may lie,
+    /// as the camera-frame depth `z` a pose gives it; `None` (the default) accepts any depth in
+    /// front of the camera. A prior on the scene, e.g. that the object of an X-ray lies between
+    /// its source and its detector: minimal-sample poses outside are dropped before they are
+    /// scored, and local optimisation and the polish may not leave the range. From few or
+    /// clustered correspondences a pose far too deep (or too close) can gather more inliers
+    /// than the right one, since depth is what a projection constrains least.
+    pub depth_range_mm: Option<[f64; 2]>,
 }
 
 impl Default for PnpConfig {
@@ -98,6 +106,7 @@ impl Default for PnpConfig {
             polish_iterations: 10,
             lm_iterations: 20,
             seed: 0,
+            depth_range_mm: None,
         }
     }
 }
@@ -163,6 +172,18 @@ impl PnpConfig {
         self
     }
 
+    /// Sets [`depth_range_mm`](Self::depth_range_mm) (default `None`).
+    ///
+    /// ```
+    /// use rayemb_pnp::PnpConfig;
+    /// assert!(PnpConfig::default().with_depth_range_mm(Some([0.0, 1020.0])).validate().is_ok());
+    /// assert!(PnpConfig::default().with_depth_range_mm(Some([900.0, 800.0])).validate().is_err());
+    /// ```
+    pub fn with_depth_range_mm(mut self, range: Option<[f64; 2]>) -> Self {
+        self.depth_range_mm = range;
+        self
+    }
+
     /// Checks every setting's range.
     ///
     /// ```
@@ -183,6 +204,14 @@ impl PnpConfig {
         }
         if self.sample_size < 4 {
             return bad("sample_size", self.sample_size as f64, "must be >= 4");
+        }
+        if let Some([near, far]) = self.depth_range_mm {
+            if !(near.is_finite() && far.is_finite()) {
+                return bad("depth_range_mm", if near.is_finite() { far } else { near }, "must be finite");
+            }
+            if near >= far {
+                return bad("depth_range_mm", near, "near must be below far");
+            }
         }
         Ok(())
     }

@@ -94,6 +94,23 @@ pub enum PnpError {
         /// Which solver.
         solver: &'static str,
     },
+    /// The only poses with a consensus put the correspondences' centroid outside the configured
+    /// depth range ([`PnpConfig::depth_range_mm`](crate::PnpConfig::depth_range_mm)).
+    #[error(
+        "no pose with the points' centroid {near_mm:.0}-{far_mm:.0} mm deep explains the correspondences; \
+         the best pose outside that range explains {outside_inliers} ({rejected} poses dropped): is the \
+         camera's geometry (source-to-detector distance, pixel spacing) right?"
+    )]
+    OutsideDepthRange {
+        /// Minimal-sample poses dropped.
+        rejected: usize,
+        /// Inliers of the best pose dropped.
+        outside_inliers: usize,
+        /// The range's near end (mm).
+        near_mm: f64,
+        /// Its far end (mm).
+        far_mm: f64,
+    },
     /// No pose explains enough correspondences within the threshold.
     #[error(
         "no consensus: the best pose has {inliers} inliers within the threshold, {required} needed, after {iterations} iterations"

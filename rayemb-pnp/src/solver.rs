@@ -193,6 +193,9 @@ impl PnpSolver {
         let (mut iterations, mut local_optimisations) = (0, 0);
         // The best explanation with every point behind the camera, to recognise mirrored input.
         let mut behind: Option<Scored> = None;
+        // The best pose the depth range dropped, and how many it dropped.
+        let mut outside: Option<Scored> = None;
+        let mut out_of_range = 0;
         while iterations < max_iterations {
             iterations += 1;
             sampler.sample(&mut rng, &mut sample);
@@ -200,6 +203,15 @@ impl PnpSolver {
                 continue;
             }
             let pose = match solve_kernel(problem, sample.iter().map(|&i| (i, 1.0)), true) {
+                Ok(pose) if !in_depth_range(problem, &pose, cfg.depth_range_mm) => {
+                    out_of_range += 1;
+                    // Scored only to tell mirrored input and a wrong range apart at the end.
+                    let bound = outside.map_or(f64::INFINITY, |b| b.loss);
+                    if let Some(s) = score(&points, problem, &magsac, &pose, bound, None, 1.0) {
+                        outside = Some(s);
+                    }
+                    continue;
+                }
                 Ok(pose) => pose,
                 Err(EpnpFailure::Mirrored(pose)) => {
                     let bound = behind.map_or(f64::INFINITY, |b| b.loss);
@@ -223,6 +235,7 @@ impl PnpSolver {
                     candidate,
                     &mut weights,
                     cfg.local_optimisation_iterations,
+                    cfg.depth_range_mm,
                 );
             }
             best = Some(candidate);
@@ -239,14 +252,27 @@ impl PnpSolver {
             }
         }
 
-        let in_front = best.map_or(0, |b| b.inliers);
-        let front_loss = best.map_or(f64::INFINITY, |f| f.loss);
+        // Mirrored input is judged against every pose in front, the range's or not.
+        let front = [best, outside].into_iter().flatten().min_by(|a, b| a.loss.total_cmp(&b.loss));
+        let in_front = front.map_or(0, |b| b.inliers);
+        let front_loss = front.map_or(f64::INFINITY, |f| f.loss);
         if let Some(b) = behind.filter(|b| b.inliers >= m && b.loss < front_loss) {
             return Err(PnpError::BehindCamera { behind: b.inliers, in_front });
         }
-        let found = match best {
-            Some(found) if found.inliers >= m => found,
-            _ => return Err(PnpError::NoConsensus { inliers: in_front, required: m, iterations }),
+        let found = match (best, outside, cfg.depth_range_mm) {
+            (Some(found), _, _) if found.inliers >= m => found,
+            (_, Some(o), Some([near_mm, far_mm])) if o.inliers >= m => {
+                return Err(PnpError::OutsideDepthRange {
+                    rejected: out_of_range,
+                    outside_inliers: o.inliers,
+                    near_mm,
+                    far_mm,
+                });
+            }
+            (best, _, _) => {
+                let inliers = best.map_or(0, |b| b.inliers);
+                return Err(PnpError::NoConsensus { inliers, required: m, iterations });
+            }
         };
         let (polished, num_inliers, rmse_px) = match cfg.final_fit {
             FinalFit::MaximumLikelihood => {
@@ -257,6 +283,13 @@ impl PnpSolver {
                 let (count, rmse) = fill_weights(problem, &magsac, &p.pose, &mut weights);
                 (p, count, rmse)
             }
+        };
+        let (polished, num_inliers, rmse_px) = if in_depth_range(problem, &polished.pose, cfg.depth_range_mm) {
+            (polished, num_inliers, rmse_px)
+        } else {
+            // The polish left the range: keep the consensus pose.
+            let (count, rmse) = fill_weights(problem, &magsac, &found.pose, &mut weights);
+            (found, count, rmse)
         };
         Ok(PnpResult {
             pose: polished.pose,
@@ -306,6 +339,16 @@ fn flat_sample(problem: &Problem, sample: &[usize]) -> bool {
     let volume = (b - a).cross(&(c - a)).dot(&(d - a)).abs();
     let s = &problem.frame.spread;
     !(volume > FLAT_SAMPLE_RATIO * s[0] * s[1] * s[2])
+}
+
+/// Whether `pose` puts the points' centroid at a camera-frame depth within `range` (mm); any
+/// depth is when there is no range.
+fn in_depth_range(problem: &Problem, pose: &Pose, range: Option<[f64; 2]>) -> bool {
+    range.is_none_or(|[near, far]| {
+        let [x, y, z] = problem.frame.cw[0];
+        let depth = pose.apply(&nalgebra::Point3::new(x, y, z)).z;
+        (near..=far).contains(&depth)
+    })
 }
 
 /// The points in a seeded random order, structure of arrays: the sequential test below is only
@@ -436,6 +479,7 @@ fn local_optimisation(
     start: Scored,
     weights: &mut [f64],
     iterations: usize,
+    depth_range: Option<[f64; 2]>,
 ) -> Scored {
     let mut current = start;
     for it in 0..iterations {
@@ -449,6 +493,9 @@ fn local_optimisation(
             current.pose
         };
         let refined = refine_kernel(problem, from, weighted(weights), LO_LM_STEPS);
+        if !in_depth_range(problem, &refined.pose, depth_range) {
+            break;
+        }
         let Some(next) = score(points, problem, magsac, &refined.pose, current.loss, None, 1.0) else {
             break;
         };
@@ -774,6 +821,57 @@ mod tests {
             let err = PnpSolver::new(cfg)?.solve(&Correspondences::new(&behind, &px)?, &intr).unwrap_err();
             assert!(matches!(err, PnpError::BehindCamera { behind: 200, .. }), "{err:?}");
         }
+        Ok(())
+    }
+
+    #[test]
+    fn the_depth_range_drops_a_deeper_pose_with_more_inliers() -> Result<(), PnpError> {
+        // 40 % of the pixels fit the truth, 50 % a pose 1 m deeper (the same points seen from twice
+        // as far, a shrunken copy of the view): unconstrained, the deeper pose wins on inliers.
+        let (c, intr, truth, _) = scene(400, 1.0, 0.5, false, 11);
+        let decoy =
+            Pose::from_axis_angle(Vector3::new(0.1, 0.5, 0.0), *truth.translation() + Vector3::new(0.0, 0.0, 1000.0));
+        let mut rng = ChaCha8Rng::seed_from_u64(12);
+        let pixels: Vec<_> = c
+            .points()
+            .iter()
+            .zip(c.pixels())
+            .map(|(p, seen)| match rng.random_range(0.0..1.0) {
+                r if r < 0.4 => *seen,
+                r if r < 0.9 => intr.project(&decoy.apply(p)).unwrap_or(*seen),
+                _ => Point2::new(rng.random_range(0.0..224.0), rng.random_range(0.0..224.0)),
+            })
+            .collect();
+        let c = Correspondences::new(c.points(), &pixels)?;
+        let free = PnpSolver::new(PnpConfig::default().with_threshold_px(3.0))?.solve(&c, &intr)?;
+        assert!(
+            mtre(&c, &decoy, &free.pose) < 1.5,
+            "unconstrained: {} mm from the decoy",
+            mtre(&c, &decoy, &free.pose)
+        );
+        let cfg = PnpConfig::default().with_threshold_px(3.0).with_depth_range_mm(Some([0.0, 1020.0]));
+        let bounded = PnpSolver::new(cfg)?.solve(&c, &intr)?;
+        assert!(
+            mtre(&c, &truth, &bounded.pose) < 1.5,
+            "bounded: {} mm from the truth",
+            mtre(&c, &truth, &bounded.pose)
+        );
+        assert!(bounded.num_inliers < free.num_inliers);
+        Ok(())
+    }
+
+    #[test]
+    fn a_depth_range_no_pose_reaches_is_reported() -> Result<(), PnpError> {
+        // Exact data 780-920 mm deep; every sample gives that pose, none is nearer than 500 mm.
+        let (c, intr, _, _) = scene(100, 1.0, 0.0, false, 13);
+        let cfg = PnpConfig::default().with_depth_range_mm(Some([0.0, 500.0])).with_max_iterations(200);
+        let err = PnpSolver::new(cfg)?.solve(&c, &intr).unwrap_err();
+        // Flat samples are skipped before a pose is solved.
+        assert!(matches!(err, PnpError::OutsideDepthRange { rejected, .. } if rejected > 150), "{err:?}");
+        assert!(matches!(err, PnpError::OutsideDepthRange { outside_inliers: 100, .. }), "{err:?}");
+        assert!(err.to_string().contains("0-500 mm"), "{err}");
+        let cfg = PnpConfig::default().with_depth_range_mm(Some([700.0, 1000.0]));
+        assert_eq!(PnpSolver::new(cfg)?.solve(&c, &intr)?.num_inliers, 100);
         Ok(())
     }
 

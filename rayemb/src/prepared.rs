@@ -313,6 +313,7 @@ impl PreparedCt {
         let mut preparation = config.clone();
         preparation.tta = self.info.config.tta.clone();
         preparation.pnp = self.info.config.pnp;
+        preparation.bone_depth = self.info.config.bone_depth;
         preparation.refine = self.info.config.refine.clone();
         if let Some(rc) = &config.refine {
             let missing: Vec<[usize; 3]> =

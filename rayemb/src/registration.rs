@@ -24,7 +24,8 @@ use crate::xray::{WorkingXray, Xray};
 
 /// Settings of [`Registration`]. The defaults are the paper's: the 18 x 18 template grid, 3000
 /// points in the bone mask, the top 600 by similarity over 10 test-time-augmentation rounds of 4
-/// templates, MAGSAC++ with a 10 px threshold, 10000 iterations and confidence 0.9999; then the
+/// templates, MAGSAC++ with a 10 px threshold, 10000 iterations and confidence 0.9999 (with the
+/// bone kept between the source and the detector, [`bone_depth`](Self::bone_depth)); then the
 /// paper's multi-scale NCC refinement on a schedule of ours, [`RefineConfig::precise`] (32, 64
 /// and 128 px levels of the 256 px working image every X-ray is resampled to).
 ///
@@ -67,6 +68,14 @@ pub struct RegistrationConfig {
     /// aspect ratio kept; a smaller X-ray is used as it is). The refinement's levels bin the
     /// working image, so they are the same in pixels whatever the C-arm's resolution.
     pub working_size: usize,
+    /// `[near, far]`, as fractions of the detector's source-to-detector distance: where along
+    /// the beam the solved pose may put the centroid of the bone points that have landmarks.
+    /// The default `[0, 1]` is the geometry of every X-ray: the patient lies between the source
+    /// and the detector. The solver drops poses outside it ([`PnpConfig::depth_range_mm`],
+    /// intersected with the range [`pnp`](Self::pnp) has of its own), which from few inlying
+    /// landmarks can otherwise win with the CT a metre behind the detector; `None` leaves
+    /// [`pnp`](Self::pnp)'s as it is.
+    pub bone_depth: Option<[f64; 2]>,
     /// Seed of the bone points' draw. [`with_seed`](Self::with_seed) sets it and the seeds of
     /// [`tta`](Self::tta) and [`pnp`](Self::pnp); each is used as it stands, none overwrites another.
     pub seed: u64,
@@ -83,6 +92,7 @@ impl Default for RegistrationConfig {
             refine: Some(RefineConfig::precise()),
             bone_multiplier: 2.0,
             working_size: 256,
+            bone_depth: Some([0.0, 1.0]),
             seed: 0,
         }
     }
@@ -119,9 +129,60 @@ impl RegistrationConfig {
                 reason: format!("must be at least 16 px, got {}", self.working_size),
             });
         }
+        if let Some([near, far]) = self.bone_depth
+            && !(near.is_finite() && far.is_finite() && near < far)
+        {
+            return Err(RayembError::Config {
+                what: "bone_depth",
+                reason: format!("must be finite with near < far, got [{near}, {far}]"),
+            });
+        }
         self.pnp.validate()?;
         self.tta.search.validate()?;
         Ok(())
+    }
+
+    /// The depth range (mm, camera frame) the solver allows the bone points' centroid for X-rays
+    /// of `detector`: [`bone_depth`](Self::bone_depth) scaled by its source-to-detector distance,
+    /// intersected with [`pnp`](Self::pnp)'s own range; an error when they do not overlap.
+    ///
+    /// ```
+    /// use rayemb::RegistrationConfig;
+    /// use rayemb::geom::Detector;
+    /// let detector = Detector::square(256, 300.0, 1020.0)?;
+    /// let c = RegistrationConfig::default();
+    /// assert_eq!(c.pnp_depth_range_mm(&detector)?, Some([0.0, 1020.0]));
+    /// let pnp = c.pnp.with_depth_range_mm(Some([600.0, 2000.0]));
+    /// let c = c.with_pnp(pnp);
+    /// assert_eq!(c.pnp_depth_range_mm(&detector)?, Some([600.0, 1020.0]));
+    /// assert_eq!(c.clone().with_bone_depth(None).pnp_depth_range_mm(&detector)?, Some([600.0, 2000.0]));
+    /// assert!(c.with_bone_depth(Some([0.0, 0.5])).pnp_depth_range_mm(&detector).is_err());
+    /// # Ok::<(), Box<dyn std::error::Error>>(())
+    /// ```
+    pub fn pnp_depth_range_mm(&self, detector: &Detector) -> Result<Option<[f64; 2]>, RayembError> {
+        let scaled = self.bone_depth.map(|[near, far]| [near * detector.sdd(), far * detector.sdd()]);
+        match (scaled, self.pnp.depth_range_mm) {
+            (Some([a0, a1]), Some([b0, b1])) => {
+                let (near, far) = (a0.max(b0), a1.min(b1));
+                if near < far {
+                    Ok(Some([near, far]))
+                } else {
+                    Err(RayembError::Config {
+                        what: "bone_depth",
+                        reason: format!(
+                            "[{a0:.0}, {a1:.0}] mm for this detector does not overlap pnp.depth_range_mm [{b0:.0}, {b1:.0}]"
+                        ),
+                    })
+                }
+            }
+            (a, b) => Ok(a.or(b)),
+        }
+    }
+
+    /// Sets [`bone_depth`](Self::bone_depth) (default `Some([0.0, 1.0])`).
+    pub fn with_bone_depth(mut self, bone_depth: Option<[f64; 2]>) -> Self {
+        self.bone_depth = bone_depth;
+        self
     }
 
     /// Sets [`templates`](Self::templates) (default `TemplateGrid::default()`).
@@ -413,6 +474,8 @@ impl Registration {
         detector: &Detector,
         config: RegistrationConfig,
     ) -> Result<Self, RayembError> {
+        // A depth range that cannot be met fails before the templates are rendered.
+        config.pnp_depth_range_mm(detector)?;
         let prepared = PreparedCt::new(&weights, ct, bone, detector, &config)?;
         Self::from_prepared(weights, prepared, detector, config)
     }
@@ -433,7 +496,7 @@ impl Registration {
         config.validate()?;
         prepared.check(&weights, detector, &config)?;
         // A bad solver config fails here, not at the first X-ray.
-        let solver = PnpSolver::new(config.pnp)?;
+        let solver = PnpSolver::new(config.pnp.with_depth_range_mm(config.pnp_depth_range_mm(detector)?))?;
         let tta = config.tta.clone();
         let working = prepared.info.working_detector;
         let templates = Templates::from_raw(
