@@ -81,6 +81,18 @@ fn registration_of_a_phantom_xray_recovers_its_pose() {
     assert!(err < err_pnp, "refinement made it worse: {err_pnp:.2} -> {err:.2} mm");
     assert!(r.agreement > 0.5 && r.warnings.is_empty(), "agreement {}, {:?}", r.agreement, r.warnings);
 
+    // The second hypothesis is solved from the first one's outliers only, and the pose is the
+    // one of the two that agrees better with the X-ray.
+    if let Some(second) = &r.second_pnp {
+        assert_eq!(second.weights.len(), r.landmarks.len());
+        assert!((0..r.landmarks.len()).all(|i| !(r.pnp.is_inlier(i) && second.is_inlier(i))));
+    }
+    let single = config.clone().with_second_hypothesis(false);
+    let one = Registration::from_prepared(w.clone(), prepared.clone(), &det, single).unwrap().register(&xray).unwrap();
+    assert!(one.second_pnp.is_none() && one.hypothesis == 0);
+    assert_eq!(one.pnp.pose, r.pnp.pose);
+    assert!(r.agreement >= one.agreement, "{} < {}", r.agreement, one.agreement);
+
     // The phantom is 880 mm from the source; a bone depth prior of at most half the 1020 mm
     // source-to-detector distance leaves the solver no pose there: an error, or a pose within it.
     let near = config.with_bone_depth(Some([0.0, 0.5])).without_refinement();

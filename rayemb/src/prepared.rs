@@ -314,6 +314,7 @@ impl PreparedCt {
         preparation.tta = self.info.config.tta.clone();
         preparation.pnp = self.info.config.pnp;
         preparation.bone_depth = self.info.config.bone_depth;
+        preparation.second_hypothesis = self.info.config.second_hypothesis;
         preparation.refine = self.info.config.refine.clone();
         if let Some(rc) = &config.refine {
             let missing: Vec<[usize; 3]> =

@@ -34,6 +34,7 @@ use crate::xray::{WorkingXray, Xray};
 /// let c = RegistrationConfig::default();
 /// assert_eq!((c.points, c.tta.top_k, c.tta.rounds, c.pnp.threshold_px), (3000, 600, 10, 10.0));
 /// assert_eq!(c.refine, Some(rayemb::refine::RefineConfig::precise()));
+/// assert!(c.second_hypothesis && c.bone_depth == Some([0.0, 1.0]));
 /// let fast = c.with_points(1000).with_seed(7).without_refinement();
 /// assert!(fast.refine.is_none() && fast.points == 1000 && fast.seed == 7);
 /// // Stored as JSON; missing fields read as the defaults.
@@ -76,6 +77,14 @@ pub struct RegistrationConfig {
     /// landmarks can otherwise win with the CT a metre behind the detector; `None` leaves
     /// [`pnp`](Self::pnp)'s as it is.
     pub bone_depth: Option<[f64; 2]>,
+    /// Whether to solve PnP a second time on the landmarks the first pose leaves out, refine
+    /// that pose too, and keep whichever agrees better with the X-ray (the
+    /// [`agreement`](RegistrationResult::agreement) check's NCC). A consensus of a few hundred
+    /// landmarks can still be a wrong pose, tens of degrees off, from which no refinement
+    /// recovers; the right pose's landmarks are then among the outliers. Zero-shot on eval-vhf
+    /// it took the gross failures from 3 of 24 views to none, for about 0.6 s more per view
+    /// (a second refinement). Default `true`.
+    pub second_hypothesis: bool,
     /// Seed of the bone points' draw. [`with_seed`](Self::with_seed) sets it and the seeds of
     /// [`tta`](Self::tta) and [`pnp`](Self::pnp); each is used as it stands, none overwrites another.
     pub seed: u64,
@@ -93,6 +102,7 @@ impl Default for RegistrationConfig {
             bone_multiplier: 2.0,
             working_size: 256,
             bone_depth: Some([0.0, 1.0]),
+            second_hypothesis: true,
             seed: 0,
         }
     }
@@ -177,6 +187,12 @@ impl RegistrationConfig {
             }
             (a, b) => Ok(a.or(b)),
         }
+    }
+
+    /// Sets [`second_hypothesis`](Self::second_hypothesis) (default `true`).
+    pub fn with_second_hypothesis(mut self, second_hypothesis: bool) -> Self {
+        self.second_hypothesis = second_hypothesis;
+        self
     }
 
     /// Sets [`bone_depth`](Self::bone_depth) (default `Some([0.0, 1.0])`).
@@ -322,8 +338,16 @@ pub struct RegistrationResult {
     /// the pixel frame of the X-ray as given; `landmarks[i]` is correspondence `i` of
     /// [`pnp`](Self::pnp)'s weights, and its `point` indexes [`Registration::points`].
     pub landmarks: Vec<Landmark>,
-    /// The PnP solve (its pose is the refinement's start).
+    /// The PnP solve on all the landmarks (PnP alone; the refinement's start unless
+    /// [`hypothesis`](Self::hypothesis) is 1).
     pub pnp: PnpResult,
+    /// The second PnP solve, on the landmarks outside [`pnp`](Self::pnp)'s consensus
+    /// ([`RegistrationConfig::second_hypothesis`]; its weights in landmark order, 0 for
+    /// the first solve's inliers); `None` when not asked for or when no consensus was found.
+    pub second_pnp: Option<PnpResult>,
+    /// Which PnP solve the pose comes from: 0, [`pnp`](Self::pnp); 1,
+    /// [`second_pnp`](Self::second_pnp), when its pose agrees better with the X-ray.
+    pub hypothesis: usize,
     /// The refinement, when configured.
     pub refinement: Option<Refinement>,
     /// How well the X-ray agrees with a DRR of the CT at the found pose: their NCC inside the
@@ -370,6 +394,24 @@ pub enum Warning {
         /// Landmarks found.
         landmarks: usize,
     },
+}
+
+/// A PnP start carried through refinement and the agreement check.
+struct Hypothesis {
+    refinement: Option<Refinement>,
+    pose: Pose,
+    agreement: f64,
+}
+
+/// `result`, a solve on the landmarks `subset` (indices into `n` landmarks), with its weights
+/// spread back to landmark order.
+fn in_landmark_order(mut result: PnpResult, subset: &[usize], n: usize) -> PnpResult {
+    let mut weights = vec![0.0; n];
+    for (w, &i) in result.weights.iter().zip(subset) {
+        weights[i] = *w;
+    }
+    result.weights = weights;
+    result
 }
 
 /// Agreement below this is a [`Warning::NegativeAgreement`].
@@ -560,27 +602,60 @@ impl Registration {
         let points: Vec<Point3<f64>> = landmarks.iter().map(|l| self.points[l.point]).collect();
         let pixels: Vec<_> = landmarks.iter().map(|l| l.pixel).collect();
         let scores: Vec<f64> = landmarks.iter().map(|l| f64::from(l.similarity)).collect();
+        let intrinsics = Intrinsics::from_detector(&working.detector);
         let correspondences = Correspondences::new(&points, &pixels)?.with_scores(&scores)?;
-        let pnp = self.solver.solve(&correspondences, &Intrinsics::from_detector(&working.detector))?;
+        let pnp = self.solver.solve(&correspondences, &intrinsics)?;
+        // The second consensus: PnP again on the landmarks the first pose leaves out.
+        let second = if self.config.second_hypothesis {
+            let rest: Vec<usize> = (0..landmarks.len()).filter(|&i| !pnp.is_inlier(i)).collect();
+            let p: Vec<_> = rest.iter().map(|&i| points[i]).collect();
+            let x: Vec<_> = rest.iter().map(|&i| pixels[i]).collect();
+            let s: Vec<_> = rest.iter().map(|&i| scores[i]).collect();
+            // Too few or degenerate leftovers, or no consensus among them: no second hypothesis.
+            Correspondences::new(&p, &x)
+                .and_then(|c| c.with_scores(&s))
+                .and_then(|c| self.solver.solve(&c, &intrinsics))
+                .ok()
+                .map(|r| in_landmark_order(r, &rest, landmarks.len()))
+        } else {
+            None
+        };
         let pnp_ms = ms_since(t);
 
-        let t = Instant::now();
-        let refinement = match &self.refiner {
-            Some(r) => {
-                Some(r.refine_masked(&working.image, working.fov.as_ref(), &Camera::new(working.detector, pnp.pose))?)
-            }
-            None => None,
+        let (mut refine_ms, mut check_ms) = (0.0, 0.0);
+        let mut finish = |pnp: &PnpResult| -> Result<Hypothesis, RayembError> {
+            let t = Instant::now();
+            let refinement = match &self.refiner {
+                Some(r) => Some(r.refine_masked(
+                    &working.image,
+                    working.fov.as_ref(),
+                    &Camera::new(working.detector, pnp.pose),
+                )?),
+                None => None,
+            };
+            refine_ms += if refinement.is_some() { ms_since(t) } else { 0.0 };
+            let pose = refinement.as_ref().map_or(pnp.pose, |r| r.pose);
+            let t = Instant::now();
+            let agreement = self.agreement(&working, &pose)?;
+            check_ms += ms_since(t);
+            Ok(Hypothesis { refinement, pose, agreement })
         };
-        let refine_ms = if refinement.is_some() { ms_since(t) } else { 0.0 };
-        let pose = refinement.as_ref().map_or(pnp.pose, |r| r.pose);
+        let mut chosen = finish(&pnp)?;
+        let mut hypothesis = 0;
+        if let Some(second) = &second {
+            let other = finish(second)?;
+            if other.agreement > chosen.agreement {
+                chosen = other;
+                hypothesis = 1;
+            }
+        }
+        let Hypothesis { refinement, pose, agreement } = chosen;
 
-        let t = Instant::now();
-        let agreement = self.agreement(&working, &pose)?;
-        let check_ms = ms_since(t);
         let mut warnings = Vec::new();
         if agreement < AGREEMENT_WARNING {
             warnings.push(Warning::NegativeAgreement { ncc: agreement });
         }
+        // Judged on the solve from all the landmarks: a second hypothesis has few by construction.
         if (pnp.num_inliers as f64) < INLIER_WARNING * landmarks.len() as f64 {
             warnings.push(Warning::FewInliers { inliers: pnp.num_inliers, landmarks: landmarks.len() });
         }
@@ -596,6 +671,8 @@ impl Registration {
             pose,
             landmarks,
             pnp,
+            second_pnp: second,
+            hypothesis,
             refinement,
             agreement,
             warnings,
