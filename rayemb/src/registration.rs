@@ -403,6 +403,16 @@ struct Hypothesis {
     agreement: f64,
 }
 
+/// Whether hypothesis `a` fits the X-ray better than `b`: by the similarity of their refined
+/// poses at the finest refinement level (the objective itself, at a finer resolution than the
+/// agreement check's), by agreement when not refined.
+fn better(a: &Hypothesis, b: &Hypothesis) -> bool {
+    match (&a.refinement, &b.refinement) {
+        (Some(ra), Some(rb)) => ra.similarity > rb.similarity,
+        _ => a.agreement > b.agreement,
+    }
+}
+
 /// `result`, a solve on the landmarks `subset` (indices into `n` landmarks), with its weights
 /// spread back to landmark order.
 fn in_landmark_order(mut result: PnpResult, subset: &[usize], n: usize) -> PnpResult {
@@ -643,8 +653,11 @@ impl Registration {
         let mut chosen = finish(&pnp)?;
         let mut hypothesis = 0;
         if let Some(second) = &second {
-            let other = finish(second)?;
-            if other.agreement > chosen.agreement {
+            // A second start the refinement cannot take (a pose far off, whose DRR misses the
+            // field of view) is dropped: the first hypothesis stands.
+            if let Ok(other) = finish(second)
+                && better(&other, &chosen)
+            {
                 chosen = other;
                 hypothesis = 1;
             }
