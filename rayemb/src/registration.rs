@@ -78,12 +78,13 @@ pub struct RegistrationConfig {
     /// [`pnp`](Self::pnp)'s as it is.
     pub bone_depth: Option<[f64; 2]>,
     /// Whether to solve PnP a second time on the landmarks the first pose leaves out, refine
-    /// that pose too, and keep whichever agrees better with the X-ray (the
-    /// [`agreement`](RegistrationResult::agreement) check's NCC). A consensus of a few hundred
-    /// landmarks can still be a wrong pose, tens of degrees off, from which no refinement
-    /// recovers; the right pose's landmarks are then among the outliers. Zero-shot on eval-vhf
-    /// it took the gross failures from 3 of 24 views to none, for about 0.6 s more per view
-    /// (a second refinement). Default `true`.
+    /// that pose too, and keep whichever the refinement scores higher at its finest level
+    /// (without refinement, whichever has the higher
+    /// [`agreement`](RegistrationResult::agreement)). A consensus of a few hundred landmarks
+    /// can still be a wrong pose, tens of degrees off, from which no refinement recovers; the
+    /// right pose's landmarks are then among the outliers. Zero-shot on eval-vhf it took the
+    /// gross failures from 3 of 24 views to none, for 0.6-1.1 s more per view on 2 cores (a
+    /// second refinement). Default `true`.
     pub second_hypothesis: bool,
     /// Seed of the bone points' draw. [`with_seed`](Self::with_seed) sets it and the seeds of
     /// [`tta`](Self::tta) and [`pnp`](Self::pnp); each is used as it stands, none overwrites another.
@@ -346,7 +347,8 @@ pub struct RegistrationResult {
     /// the first solve's inliers); `None` when not asked for or when no consensus was found.
     pub second_pnp: Option<PnpResult>,
     /// Which PnP solve the pose comes from: 0, [`pnp`](Self::pnp); 1,
-    /// [`second_pnp`](Self::second_pnp), when its pose agrees better with the X-ray.
+    /// [`second_pnp`](Self::second_pnp), when the refinement scores its refined pose higher
+    /// (by [`agreement`](Self::agreement) without refinement).
     pub hypothesis: usize,
     /// The refinement, when configured.
     pub refinement: Option<Refinement>,
