@@ -91,7 +91,9 @@ fn registration_of_a_phantom_xray_recovers_its_pose() {
     let one = Registration::from_prepared(w.clone(), prepared.clone(), &det, single).unwrap().register(&xray).unwrap();
     assert!(one.second_pnp.is_none() && one.hypothesis == 0);
     assert_eq!(one.pnp.pose, r.pnp.pose);
-    assert!(r.agreement >= one.agreement, "{} < {}", r.agreement, one.agreement);
+    // The first start's refinement is the same, so the pose kept scores at least as high.
+    let similarity = |r: &rayemb::RegistrationResult| r.refinement.as_ref().map_or(f64::NAN, |f| f.similarity);
+    assert!(similarity(&r) >= similarity(&one), "{} < {}", similarity(&r), similarity(&one));
 
     // The phantom is 880 mm from the source; a bone depth prior of at most half the 1020 mm
     // source-to-detector distance leaves the solver no pose there: an error, or a pose within it.

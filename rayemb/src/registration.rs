@@ -83,7 +83,7 @@ pub struct RegistrationConfig {
     /// [`agreement`](RegistrationResult::agreement)). A consensus of a few hundred landmarks
     /// can still be a wrong pose, tens of degrees off, from which no refinement recovers; the
     /// right pose's landmarks are then among the outliers. Zero-shot on eval-vhf it took the
-    /// gross failures from 3 of 24 views to none, for 0.6-1.1 s more per view on 2 cores (a
+    /// gross failures from 3 of 24 views to none, for 0.8-1.1 s more per view on 2 cores (a
     /// second refinement). Default `true`.
     pub second_hypothesis: bool,
     /// Seed of the bone points' draw. [`with_seed`](Self::with_seed) sets it and the seeds of
@@ -398,11 +398,13 @@ pub enum Warning {
     },
 }
 
-/// A PnP start carried through refinement and the agreement check.
+/// A PnP start carried through refinement.
 struct Hypothesis {
     refinement: Option<Refinement>,
     pose: Pose,
-    agreement: f64,
+    /// The agreement check, run at once only when there is no refinement to judge the pose by
+    /// (otherwise only for the pose chosen).
+    agreement: Option<f64>,
 }
 
 /// Whether hypothesis `a` fits the X-ray better than `b`: by the similarity of their refined
@@ -647,9 +649,14 @@ impl Registration {
             };
             refine_ms += if refinement.is_some() { ms_since(t) } else { 0.0 };
             let pose = refinement.as_ref().map_or(pnp.pose, |r| r.pose);
-            let t = Instant::now();
-            let agreement = self.agreement(&working, &pose)?;
-            check_ms += ms_since(t);
+            let agreement = if refinement.is_some() {
+                None
+            } else {
+                let t = Instant::now();
+                let a = self.agreement(&working, &pose)?;
+                check_ms += ms_since(t);
+                Some(a)
+            };
             Ok(Hypothesis { refinement, pose, agreement })
         };
         let mut chosen = finish(&pnp)?;
@@ -665,6 +672,15 @@ impl Registration {
             }
         }
         let Hypothesis { refinement, pose, agreement } = chosen;
+        let agreement = match agreement {
+            Some(a) => a,
+            None => {
+                let t = Instant::now();
+                let a = self.agreement(&working, &pose)?;
+                check_ms += ms_since(t);
+                a
+            }
+        };
 
         let mut warnings = Vec::new();
         if agreement < AGREEMENT_WARNING {
