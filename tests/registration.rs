@@ -114,6 +114,51 @@ fn registration_of_a_phantom_xray_recovers_its_pose() {
 }
 
 #[test]
+fn correspondences_from_two_poses_register_to_the_one_the_xray_shows() {
+    // Correspondences from elsewhere (fiducials, the Fixed Landmark network): 12 consistent with
+    // a wrong pose, 8 with the X-ray's. The first consensus is the wrong pose's; the second
+    // hypothesis, solved from its outliers, is the X-ray's, and the refinement scores it higher.
+    use rayemb::drr::{HuConversion, Renderer, Siddon};
+    use rayemb::geom::{CArmPose, Camera};
+    let phantom = Phantom::builder().build().unwrap();
+    let density = HuConversion::diffdrr().with_bone_multiplier(2.0).apply(phantom.hu()).unwrap();
+    let det = Detector::square(128, 300.0, 1020.0).unwrap();
+    let truth = CArmPose::new(0.2, -0.1, 0.0, 880.0, density.center()).world_to_camera();
+    let decoy = CArmPose::new(0.75, 0.2, 0.0, 880.0, density.center()).world_to_camera();
+    let xray = rayemb::Xray::new(Siddon::default().render(&density, &Camera::new(det, truth)).unwrap());
+    let config = RegistrationConfig::default().with_templates(TemplateGrid::default().with_steps(2, 2)).with_points(60);
+    let w = weights("phantoms.safetensors");
+    let prepared = rayemb::prepared::PreparedCt::new(&w, phantom.hu(), &phantom.bone_mask(), &det, &config).unwrap();
+    let reg = Registration::from_prepared(w.clone(), prepared.clone(), &det, config.clone()).unwrap();
+    let points: Vec<_> = reg.points()[..20].to_vec();
+    let pixels: Vec<_> = points
+        .iter()
+        .enumerate()
+        .map(|(i, p)| Camera::new(det, if i < 12 { decoy } else { truth }).project(p).unwrap())
+        .collect();
+    let scores = [1.0; 20];
+    let found = reg.register_correspondences(&xray, &points, &pixels, &scores).unwrap();
+    assert!((0..12).all(|i| found.pnp.is_inlier(i)) && (12..20).all(|i| !found.pnp.is_inlier(i)));
+    let second = found.second_pnp.as_ref().expect("a second solve on the 8 outliers");
+    assert!((12..20).all(|i| second.is_inlier(i)));
+    let check = rayemb::landmarks::sample_points(&phantom.bone_mask(), 100, 7).unwrap();
+    let err = mtre(&check, &truth, &found.pose).unwrap();
+    assert_eq!(found.hypothesis, 1, "mTRE {err:.2} mm");
+    assert!(err < 1.0, "mTRE {err:.2} mm");
+    // Without the second hypothesis the refinement starts from the wrong pose's consensus only
+    // (on this simple phantom it may still get close), and scores no higher than the kept pose.
+    let single = config.with_second_hypothesis(false);
+    let reg = Registration::from_prepared(w, prepared, &det, single).unwrap();
+    let one = reg.register_correspondences(&xray, &points, &pixels, &scores).unwrap();
+    assert!(one.second_pnp.is_none() && one.hypothesis == 0 && one.pnp.pose == found.pnp.pose);
+    let similarity = |e: &rayemb::PoseEstimate| e.refinement.as_ref().map_or(f64::NAN, |r| r.similarity);
+    assert!(similarity(&found) > similarity(&one), "{} <= {}", similarity(&found), similarity(&one));
+    // Correspondences it cannot use are errors, not panics.
+    assert!(reg.register_correspondences(&xray, &points[..3], &pixels[..3], &scores[..3]).is_err());
+    assert!(reg.register_correspondences(&xray, &points, &pixels[..19], &scores).is_err());
+}
+
+#[test]
 fn a_c_arm_style_xray_registers_like_its_line_integrals() {
     // The same view as a C-arm delivers it: 4x the pixels, raw intensities with noise, a
     // circular collimator (no photons outside); and the 256 px line integrals it came from.

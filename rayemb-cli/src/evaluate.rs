@@ -125,6 +125,8 @@ pub(crate) fn evaluate(args: EvaluateArgs) -> Result<(), CliError> {
                 line["rayemb"]["landmark_median_px"] = percentile(&v.pnp.landmark_errors_px, 50.0).ok().into();
                 line["rayemb_refined"] = view_json(&v.registered);
                 line["rayemb_refined"]["agreement"] = v.result.agreement.into();
+                line["rayemb_refined"]["hypothesis"] = v.result.hypothesis.into();
+                line["rayemb_refined"]["similarity"] = v.result.refinement.as_ref().map(|r| r.similarity).into();
                 line["ms"] = total.into();
                 if let Some(dir) = &args.figures {
                     for (&i, (found, truth)) in v.seen.iter().zip(v.found_px.iter().zip(&v.true_px)) {
@@ -174,6 +176,9 @@ pub(crate) fn evaluate(args: EvaluateArgs) -> Result<(), CliError> {
                         .collect();
                     line["fixed_landmark"]["landmark_median_px"] = percentile(&errors, 50.0).ok().into();
                     line["fixed_landmark_refined"] = view_json(&at_end);
+                    line["fixed_landmark_refined"]["agreement"] = r.agreement.into();
+                    line["fixed_landmark_refined"]["hypothesis"] = r.hypothesis.into();
+                    line["fixed_landmark_refined"]["similarity"] = r.refinement.as_ref().map(|r| r.similarity).into();
                     fixed_pnp_ms.push(r.pnp_ms);
                     fixed_ms.push(r.total_ms);
                     fixed_pnp.push(Some(at_pnp));

@@ -19,8 +19,8 @@ use nalgebra::Point3;
 
 use crate::embed::{FixedDetection, FixedLandmarkDetector, Weights};
 use crate::error::RayembError;
-use crate::geom::{Camera, Pose};
-use crate::pnp::{Correspondences, Intrinsics, PnpResult};
+use crate::geom::Pose;
+use crate::pnp::PnpResult;
 use crate::refine::Refinement;
 use crate::registration::Registration;
 use crate::xray::Xray;
@@ -36,11 +36,22 @@ pub struct FixedLandmarkResult {
     pub pose: Pose,
     /// The landmarks found, in the X-ray's pixel frame; `detections[i]` is PnP correspondence `i`.
     pub detections: Vec<FixedDetection>,
-    /// The PnP solve.
+    /// The PnP solve on every detection.
     pub pnp: PnpResult,
-    /// The refinement, when the registration has one.
+    /// The second solve, on the detections outside [`pnp`](Self::pnp)'s consensus, as
+    /// [`RegistrationResult::second_pnp`](crate::RegistrationResult::second_pnp): the same
+    /// rule as the ray-embedding method's ([`crate::RegistrationConfig::second_hypothesis`]);
+    /// `None` when it is off or the leftovers have no consensus.
+    pub second_pnp: Option<PnpResult>,
+    /// 0 when [`pose`](Self::pose) comes from [`pnp`](Self::pnp), 1 from
+    /// [`second_pnp`](Self::second_pnp).
+    pub hypothesis: usize,
+    /// The refinement of the start kept, when the registration has one.
     pub refinement: Option<Refinement>,
-    /// Milliseconds to the PnP pose (conversion, detection, PnP) and in all.
+    /// The NCC of the X-ray and a DRR at [`pose`](Self::pose), as
+    /// [`RegistrationResult::agreement`](crate::RegistrationResult::agreement).
+    pub agreement: f64,
+    /// Milliseconds to the PnP poses (conversion, detection, PnP).
     pub pnp_ms: f64,
     /// Milliseconds in all.
     pub total_ms: f64,
@@ -75,7 +86,8 @@ impl FixedLandmarks {
     }
 
     /// The pose of `xray` (an X-ray of `registration`'s detector): its working image, the
-    /// network's confident landmarks, `registration`'s PnP solver on them, then its refinement.
+    /// network's confident landmarks, then the pose from them as `registration` finds one from
+    /// its own landmarks (its PnP solver, second hypothesis, refinement and agreement check).
     /// Fewer than 4 confident landmarks is an error (a gross failure in the paper's counting).
     pub fn register(&self, registration: &Registration, xray: &Xray) -> Result<FixedLandmarkResult, RayembError> {
         let t = Instant::now();
@@ -85,16 +97,8 @@ impl FixedLandmarks {
         let points: Vec<Point3<f64>> = detections.iter().map(|d| self.points[d.landmark]).collect();
         let pixels: Vec<_> = detections.iter().map(|d| d.pixel).collect();
         let scores: Vec<f64> = detections.iter().map(|d| f64::from(d.confidence)).collect();
-        let correspondences = Correspondences::new(&points, &pixels)?.with_scores(&scores)?;
-        let pnp = registration.solver().solve(&correspondences, &Intrinsics::from_detector(&working.detector))?;
-        let pnp_ms = t.elapsed().as_secs_f64() * 1e3;
-        let refinement = match registration.refiner() {
-            Some(r) => {
-                Some(r.refine_masked(&working.image, working.fov.as_ref(), &Camera::new(working.detector, pnp.pose))?)
-            }
-            None => None,
-        };
-        let pose = refinement.as_ref().map_or(pnp.pose, |r| r.pose);
+        let found = registration.pose_from_correspondences(&working, &points, &pixels, &scores)?;
+        let pnp_ms = t.elapsed().as_secs_f64() * 1e3 - found.refine_ms - found.check_ms;
         // Detections are reported in the pixels of the X-ray as given.
         let det = registration.detector();
         let (sx, sy) = (
@@ -104,6 +108,16 @@ impl FixedLandmarks {
         for d in &mut detections {
             d.pixel = nalgebra::Point2::new(d.pixel.x * sx, d.pixel.y * sy);
         }
-        Ok(FixedLandmarkResult { pose, detections, pnp, refinement, pnp_ms, total_ms: t.elapsed().as_secs_f64() * 1e3 })
+        Ok(FixedLandmarkResult {
+            pose: found.pose,
+            detections,
+            pnp: found.pnp,
+            second_pnp: found.second_pnp,
+            hypothesis: found.hypothesis,
+            refinement: found.refinement,
+            agreement: found.agreement,
+            pnp_ms,
+            total_ms: t.elapsed().as_secs_f64() * 1e3,
+        })
     }
 }

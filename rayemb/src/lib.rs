@@ -51,5 +51,5 @@ pub use rayemb_image as image;
 pub use rayemb_pnp as pnp;
 pub use rayemb_refine as refine;
 pub use rayemb_subspace as subspace;
-pub use registration::{Registration, RegistrationConfig, RegistrationResult, Warning};
+pub use registration::{PoseEstimate, Registration, RegistrationConfig, RegistrationResult, Warning};
 pub use xray::Xray;

@@ -84,7 +84,8 @@ pub struct RegistrationConfig {
     /// can still be a wrong pose, tens of degrees off, from which no refinement recovers; the
     /// right pose's landmarks are then among the outliers. Zero-shot on eval-vhf it took the
     /// gross failures from 3 of 24 views to none, for 0.8-1.1 s more per view on 2 cores (a
-    /// second refinement). Default `true`.
+    /// second refinement). The Fixed Landmark baseline ([`crate::fixed_landmark`]) follows the
+    /// same rule with its own landmarks. Default `true`.
     pub second_hypothesis: bool,
     /// Seed of the bone points' draw. [`with_seed`](Self::with_seed) sets it and the seeds of
     /// [`tta`](Self::tta) and [`pnp`](Self::pnp); each is used as it stands, none overwrites another.
@@ -398,6 +399,37 @@ pub enum Warning {
     },
 }
 
+/// The pose [`Registration`] finds from 2D/3D correspondences
+/// ([`Registration::register_correspondences`]; [`Registration::register`] finds its own
+/// landmarks first): the solves, the start kept, its refinement, pose and agreement.
+#[derive(Debug, Clone)]
+#[non_exhaustive]
+pub struct PoseEstimate {
+    /// The found pose (CT world -> camera): the refined pose of the start kept, or that start
+    /// without refinement.
+    pub pose: Pose,
+    /// The robust PnP solve on every correspondence.
+    pub pnp: PnpResult,
+    /// The second solve, on the correspondences outside [`pnp`](Self::pnp)'s consensus
+    /// ([`RegistrationConfig::second_hypothesis`]; its weights in correspondence order, 0 for
+    /// those it was not given); `None` when off or when the leftovers have no consensus.
+    pub second_pnp: Option<PnpResult>,
+    /// 0 when [`pose`](Self::pose) starts from [`pnp`](Self::pnp), 1 from
+    /// [`second_pnp`](Self::second_pnp).
+    pub hypothesis: usize,
+    /// The refinement of the start kept, when the config has refinement.
+    pub refinement: Option<Refinement>,
+    /// The NCC of the X-ray and a DRR at [`pose`](Self::pose), inside the field of view, at a
+    /// quarter of the working resolution, as [`RegistrationResult::agreement`].
+    pub agreement: f64,
+    /// Milliseconds in PnP (both solves), refinement (every start) and the agreement check.
+    pub pnp_ms: f64,
+    /// See [`pnp_ms`](Self::pnp_ms).
+    pub refine_ms: f64,
+    /// See [`pnp_ms`](Self::pnp_ms).
+    pub check_ms: f64,
+}
+
 /// A PnP start carried through refinement.
 struct Hypothesis {
     refinement: Option<Refinement>,
@@ -612,16 +644,112 @@ impl Registration {
         landmarks.retain(|l| working.sees(l.pixel.x, l.pixel.y));
         let landmarks_ms = ms_since(t);
 
-        let t = Instant::now();
         let points: Vec<Point3<f64>> = landmarks.iter().map(|l| self.points[l.point]).collect();
         let pixels: Vec<_> = landmarks.iter().map(|l| l.pixel).collect();
         let scores: Vec<f64> = landmarks.iter().map(|l| f64::from(l.similarity)).collect();
+        let PoseEstimate { pnp, second_pnp, hypothesis, refinement, pose, agreement, pnp_ms, refine_ms, check_ms } =
+            self.pose_from_correspondences(&working, &points, &pixels, &scores)?;
+
+        let mut warnings = Vec::new();
+        if agreement < AGREEMENT_WARNING {
+            warnings.push(Warning::NegativeAgreement { ncc: agreement });
+        }
+        // Judged on the solve from all the landmarks: a second hypothesis has few by construction.
+        if (pnp.num_inliers as f64) < INLIER_WARNING * landmarks.len() as f64 {
+            warnings.push(Warning::FewInliers { inliers: pnp.num_inliers, landmarks: landmarks.len() });
+        }
+        // Landmarks are reported in the pixels of the X-ray as given.
+        let (sx, sy) = (
+            self.detector.width() as f64 / working.detector.width() as f64,
+            self.detector.height() as f64 / working.detector.height() as f64,
+        );
+        for l in &mut landmarks {
+            l.pixel = Point2::new(l.pixel.x * sx, l.pixel.y * sy);
+        }
+        Ok(RegistrationResult {
+            pose,
+            landmarks,
+            pnp,
+            second_pnp,
+            hypothesis,
+            refinement,
+            agreement,
+            warnings,
+            timings: Timings { input_ms, landmarks_ms, pnp_ms, refine_ms, check_ms },
+        })
+    }
+
+    /// The pose of `xray` from correspondences found some other way (fiducials, another
+    /// detector's landmarks): `points[i]` (CT world, mm) is seen at `pixels[i]` (the X-ray's
+    /// pixel frame, as given), weighted in the solve by `scores[i]` (higher: more trusted). The
+    /// pose is found as [`register_xray`](Self::register_xray) finds it from its ray-embedding
+    /// landmarks: robust PnP, the second hypothesis, refinement against the X-ray and the
+    /// agreement check. Errors: fewer than 4 correspondences, mismatched lengths, non-finite
+    /// values, no consensus, an X-ray of the wrong size.
+    ///
+    /// ```
+    /// use rayemb::drr::{HuConversion, Phantom, Renderer, Siddon};
+    /// use rayemb::embed::Weights;
+    /// use rayemb::geom::{CArmPose, Camera, Detector, TemplateGrid, mtre};
+    /// use rayemb::{Registration, RegistrationConfig, Xray};
+    ///
+    /// let phantom = Phantom::builder().build()?;
+    /// let weights = Weights::load("../weights/phantoms.safetensors", &candle_core::Device::Cpu)?;
+    /// let detector = Detector::square(128, 300.0, 1020.0)?;
+    /// let config = RegistrationConfig::default().with_templates(TemplateGrid::default().with_steps(2, 2)).with_points(50);
+    /// let reg = Registration::new(weights, phantom.hu(), &phantom.bone_mask(), &detector, config)?;
+    /// let density = HuConversion::diffdrr().with_bone_multiplier(2.0).apply(phantom.hu())?;
+    /// let truth = CArmPose::new(0.2, -0.1, 0.0, 880.0, density.center()).world_to_camera();
+    /// let camera = Camera::new(detector, truth);
+    /// let xray = Xray::new(Siddon::default().render(&density, &camera)?);
+    ///
+    /// // Ten markers seen 1.5 px off, and three mismatched.
+    /// let points: Vec<_> = reg.points()[..13].to_vec();
+    /// let mut pixels: Vec<_> = points.iter().map(|p| camera.project(p).unwrap() + nalgebra::Vector2::new(1.5, -1.0)).collect();
+    /// pixels.swap(10, 12);
+    /// pixels[11].x += 40.0;
+    /// let found = reg.register_correspondences(&xray, &points, &pixels, &[1.0; 13])?;
+    /// assert!(found.pnp.num_inliers >= 10);
+    /// assert!(mtre(reg.points(), &truth, &found.pose)? < 2.0);
+    /// # Ok::<(), Box<dyn std::error::Error>>(())
+    /// ```
+    pub fn register_correspondences(
+        &self,
+        xray: &Xray,
+        points: &[Point3<f64>],
+        pixels: &[Point2<f64>],
+        scores: &[f64],
+    ) -> Result<PoseEstimate, RayembError> {
+        let working = self.working_xray(xray)?;
+        let (sx, sy) = (
+            working.detector.width() as f64 / self.detector.width() as f64,
+            working.detector.height() as f64 / self.detector.height() as f64,
+        );
+        let at_working: Vec<Point2<f64>> = pixels.iter().map(|p| Point2::new(p.x * sx, p.y * sy)).collect();
+        self.pose_from_correspondences(&working, points, &at_working, scores)
+    }
+
+    /// The pose from correspondences between bone points (CT world, mm) and pixels of `working`
+    /// (its working resolution), each with a score that weights it in the solve: robust PnP on
+    /// all of them, PnP again on those its consensus leaves out
+    /// ([`RegistrationConfig::second_hypothesis`]), each start refined, the better kept, and the
+    /// agreement check on the pose kept. [`register_xray`](Self::register_xray) calls it with its
+    /// ray-embedding landmarks, [`crate::fixed_landmark`] with a heatmap network's, so both
+    /// methods find the pose from their landmarks the same way.
+    pub(crate) fn pose_from_correspondences(
+        &self,
+        working: &WorkingXray,
+        points: &[Point3<f64>],
+        pixels: &[Point2<f64>],
+        scores: &[f64],
+    ) -> Result<PoseEstimate, RayembError> {
+        let t = Instant::now();
         let intrinsics = Intrinsics::from_detector(&working.detector);
-        let correspondences = Correspondences::new(&points, &pixels)?.with_scores(&scores)?;
+        let correspondences = Correspondences::new(points, pixels)?.with_scores(scores)?;
         let pnp = self.solver.solve(&correspondences, &intrinsics)?;
-        // The second consensus: PnP again on the landmarks the first pose leaves out.
-        let second = if self.config.second_hypothesis {
-            let rest: Vec<usize> = (0..landmarks.len()).filter(|&i| !pnp.is_inlier(i)).collect();
+        // The second consensus: PnP again on the correspondences the first pose leaves out.
+        let second_pnp = if self.config.second_hypothesis {
+            let rest: Vec<usize> = (0..points.len()).filter(|&i| !pnp.is_inlier(i)).collect();
             let p: Vec<_> = rest.iter().map(|&i| points[i]).collect();
             let x: Vec<_> = rest.iter().map(|&i| pixels[i]).collect();
             let s: Vec<_> = rest.iter().map(|&i| scores[i]).collect();
@@ -630,7 +758,7 @@ impl Registration {
                 .and_then(|c| c.with_scores(&s))
                 .and_then(|c| self.solver.solve(&c, &intrinsics))
                 .ok()
-                .map(|r| in_landmark_order(r, &rest, landmarks.len()))
+                .map(|r| in_landmark_order(r, &rest, points.len()))
         } else {
             None
         };
@@ -653,7 +781,7 @@ impl Registration {
                 None
             } else {
                 let t = Instant::now();
-                let a = self.agreement(&working, &pose)?;
+                let a = self.agreement(working, &pose)?;
                 check_ms += ms_since(t);
                 Some(a)
             };
@@ -661,7 +789,7 @@ impl Registration {
         };
         let mut chosen = finish(&pnp)?;
         let mut hypothesis = 0;
-        if let Some(second) = &second {
+        if let Some(second) = &second_pnp {
             // A second start the refinement cannot take (a pose far off, whose DRR misses the
             // field of view) is dropped: the first hypothesis stands.
             if let Ok(other) = finish(second)
@@ -676,39 +804,12 @@ impl Registration {
             Some(a) => a,
             None => {
                 let t = Instant::now();
-                let a = self.agreement(&working, &pose)?;
+                let a = self.agreement(working, &pose)?;
                 check_ms += ms_since(t);
                 a
             }
         };
-
-        let mut warnings = Vec::new();
-        if agreement < AGREEMENT_WARNING {
-            warnings.push(Warning::NegativeAgreement { ncc: agreement });
-        }
-        // Judged on the solve from all the landmarks: a second hypothesis has few by construction.
-        if (pnp.num_inliers as f64) < INLIER_WARNING * landmarks.len() as f64 {
-            warnings.push(Warning::FewInliers { inliers: pnp.num_inliers, landmarks: landmarks.len() });
-        }
-        // Landmarks are reported in the pixels of the X-ray as given.
-        let (sx, sy) = (
-            self.detector.width() as f64 / working.detector.width() as f64,
-            self.detector.height() as f64 / working.detector.height() as f64,
-        );
-        for l in &mut landmarks {
-            l.pixel = Point2::new(l.pixel.x * sx, l.pixel.y * sy);
-        }
-        Ok(RegistrationResult {
-            pose,
-            landmarks,
-            pnp,
-            second_pnp: second,
-            hypothesis,
-            refinement,
-            agreement,
-            warnings,
-            timings: Timings { input_ms, landmarks_ms, pnp_ms, refine_ms, check_ms },
-        })
+        Ok(PoseEstimate { pnp, second_pnp, hypothesis, refinement, pose, agreement, pnp_ms, refine_ms, check_ms })
     }
 
     /// `xray` as registration sees it: line integrals at the working resolution, with its
@@ -799,16 +900,6 @@ impl Registration {
             m.to_image = (m.to_image.0 * sx, m.to_image.1 * sy);
         }
         Ok(maps)
-    }
-
-    /// The robust PnP solver, built once (shared with [`crate::fixed_landmark`]).
-    pub(crate) fn solver(&self) -> &PnpSolver {
-        &self.solver
-    }
-
-    /// The refiner, when the config has refinement.
-    pub(crate) fn refiner(&self) -> Option<&Refiner> {
-        self.refiner.as_ref()
     }
 
     /// The settings.
