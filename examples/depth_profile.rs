@@ -43,6 +43,11 @@ struct Args {
     /// Render with each view's recorded bone multiplier (diagnostic).
     #[arg(long)]
     true_multiplier: bool,
+    /// Straighten the X-ray's intensities first by the response curve (`ResponseCurve`) fitted
+    /// to a DRR at the true pose moved this far along the ray (mm), as a refinement level with
+    /// intensity matching does at the pose it starts from.
+    #[arg(long)]
+    match_intensity_at: Option<f64>,
 }
 
 /// Samples each side of the true depth, and their spacing (mm).
@@ -63,6 +68,7 @@ fn main() -> Result<(), rayemb_dev::DevError> {
             .collect::<Result<_, _>>()?)
     };
     let default_refiners = refiners_for(2.0)?;
+    let density2 = HuConversion::diffdrr().with_bone_multiplier(2.0).apply(&ct)?;
     let center = ct.center();
     let n = args.cases.map_or(set.len(), |c| c.min(set.len()));
     let mut peaks: Vec<Vec<f64>> = vec![Vec::new(); levels.len()];
@@ -81,6 +87,13 @@ fn main() -> Result<(), rayemb_dev::DevError> {
         };
         let truth = *case.camera.world_to_camera();
         let ray = truth.apply(&center).coords.normalize();
+        if let Some(d) = args.match_intensity_at {
+            use rayemb::drr::Renderer;
+            let pose = truth.then(&RigidTransform::new(Default::default(), ray * d));
+            let drr = rayemb::drr::Siddon::default().render(&density2, &case.camera.with_pose(pose))?;
+            let curve = rayemb::refine::ResponseCurve::fit(case.image.data(), drr.data(), None)?;
+            case.image.data_mut().iter_mut().for_each(|v| *v = curve.apply(*v));
+        }
         let mut out = Vec::new();
         for ((level, refiner), found) in levels.iter().zip(refiners).zip(&mut peaks) {
             let mut scores = Vec::new();

@@ -49,6 +49,10 @@ struct Args {
     /// fourth level on the unbinned image and the full CT; about 4x the time per view).
     #[arg(long, conflicts_with = "no_refine")]
     full_resolution: bool,
+    /// Straighten the X-ray's intensity curve before a last level
+    /// (`RefineConfig::intensity_matched`).
+    #[arg(long, conflicts_with_all = ["no_refine", "full_resolution"])]
+    match_intensity: bool,
     /// PnP inlier threshold (px of the X-ray); default: the paper's 10.
     #[arg(long)]
     threshold_px: Option<f64>,
@@ -84,6 +88,9 @@ fn main() -> Result<(), rayemb_dev::DevError> {
     }
     if args.full_resolution {
         config = config.with_refine(Some(rayemb::refine::RefineConfig::full_resolution()));
+    }
+    if args.match_intensity {
+        config = config.with_refine(Some(rayemb::refine::RefineConfig::intensity_matched()));
     }
     if args.print_config {
         println!("{}", serde_json::to_string_pretty(&config)?);

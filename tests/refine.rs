@@ -108,6 +108,49 @@ fn refinement_recovers_a_perturbed_pose_on_the_phantom() {
 }
 
 #[test]
+fn intensity_matching_undoes_an_xray_response_curve() {
+    // An X-ray whose grey levels went through a gamma curve after min-max scaling, as a
+    // detector's response or a display LUT would bend them.
+    let mu = phantom();
+    let truth = Camera::new(
+        Detector::square(64, 300.0, 1020.0).unwrap(),
+        CArmPose::new(0.3, -0.1, 0.05, 850.0, mu.center()).world_to_camera(),
+    );
+    let xray = Siddon::default().render(&mu, &truth).unwrap();
+    let (lo, hi) = (xray.min(), xray.max());
+    let curved = Image::new(64, 64, xray.data().iter().map(|v| ((v - lo) / (hi - lo)).powf(2.5)).collect()).unwrap();
+    // One iteration: the score at the pose the level starts from.
+    let score = |image: &Image, matching: bool, start: &Camera| {
+        let level = Level::new(1, [1, 1, 1], 1.0, 1).unwrap().with_intensity_matching(matching);
+        let refiner = Refiner::new(&mu, RefineConfig::default().with_levels(vec![level]).unwrap()).unwrap();
+        refiner.refine(image, start).unwrap().similarity
+    };
+    let (straight, bent, matched) =
+        (score(&xray, false, &truth), score(&curved, false, &truth), score(&curved, true, &truth));
+    assert!(straight > 0.99, "{straight}");
+    assert!(bent < straight - 0.01, "the curve costs NCC: {bent} against {straight}");
+    assert!(matched > straight - 0.002, "matched {matched} against {straight}");
+    // Where the similarity peaks along the ray through the centre: with the curved X-ray off
+    // the true depth, with the X-ray straightened by a curve fitted 2 mm off nearer to it.
+    let pivot = truth.world_to_camera().apply(&mu.center());
+    let ray = pivot.coords.normalize();
+    let at = |d: f64| {
+        truth.with_pose(truth.world_to_camera().then(&rayemb::geom::RigidTransform::new(Default::default(), ray * d)))
+    };
+    let drr_off = Siddon::default().render(&mu, &at(2.0)).unwrap();
+    let curve = rayemb::refine::ResponseCurve::fit(curved.data(), drr_off.data(), None).unwrap();
+    let straightened = Image::new(64, 64, curved.data().iter().map(|v| curve.apply(*v)).collect()).unwrap();
+    let peak = |image: &Image| {
+        let samples: Vec<(f64, f64)> =
+            (-12..=12).map(|k| f64::from(k) * 0.5).map(|d| (d, score(image, false, &at(d)))).collect();
+        samples.iter().max_by(|a, b| a.1.total_cmp(&b.1)).map_or(f64::NAN, |s| s.0)
+    };
+    let (plain, straight) = (peak(&curved), peak(&straightened));
+    eprintln!("peak: {plain} mm curved, {straight} mm straightened, gamma {}", curve.gamma());
+    assert!(straight.abs() < plain.abs(), "peak {plain} mm curved, {straight} mm straightened");
+}
+
+#[test]
 fn sparse_refinement_also_converges() {
     let mu = phantom();
     let truth = Camera::new(

@@ -154,6 +154,11 @@ struct SetupArgs {
     /// still stops at PnP).
     #[arg(long)]
     full_resolution: bool,
+    /// Straighten the X-ray's intensity curve onto the DRR's before a last refinement level
+    /// (`RefineConfig::intensity_matched`: a fourth level at the third's resolution, 0.8-1.5 s
+    /// more per view; replaces the config's refinement; a prepared CT needs no other volumes).
+    #[arg(long, conflicts_with = "full_resolution")]
+    match_intensity: bool,
 }
 
 #[derive(clap::Args)]
@@ -358,7 +363,7 @@ fn load_weights(path: Option<&Path>) -> Result<Weights, CliError> {
     }
 }
 
-/// `--config` (or `base`), then `--seed` and `--full-resolution` over it.
+/// `--config` (or `base`), then `--seed` and `--full-resolution` or `--match-intensity` over it.
 fn config_for(setup: &SetupArgs, base: RegistrationConfig) -> Result<RegistrationConfig, CliError> {
     let config = match &setup.config {
         Some(p) => {
@@ -371,7 +376,13 @@ fn config_for(setup: &SetupArgs, base: RegistrationConfig) -> Result<Registratio
         Some(seed) => config.with_seed(seed),
         None => config,
     };
-    Ok(if setup.full_resolution { config.with_refine(Some(RefineConfig::full_resolution())) } else { config })
+    Ok(if setup.full_resolution {
+        config.with_refine(Some(RefineConfig::full_resolution()))
+    } else if setup.match_intensity {
+        config.with_refine(Some(RefineConfig::intensity_matched()))
+    } else {
+        config
+    })
 }
 
 fn rows(pose: &Pose) -> [[f64; 4]; 4] {

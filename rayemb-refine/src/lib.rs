@@ -43,12 +43,14 @@
 
 mod adam;
 mod error;
+mod intensity;
 mod ncc;
 mod ray_march;
 mod refine;
 
 pub use adam::{Adam, StepLr};
 pub use error::RefineError;
+pub use intensity::ResponseCurve;
 pub use ncc::{PatchSize, Similarity, SimilarityWorkspace, global_ncc, global_ncc_masked, local_ncc};
 pub use ray_march::{MarchVolume, RayMarcher, perturb, pose_gradient};
 pub use refine::{EarlyStop, Level, RefineConfig, RefinePyramid, Refinement, Refiner, Sparse};

@@ -10,6 +10,7 @@ use rayemb_image::Image;
 
 use crate::adam::{Adam, StepLr};
 use crate::error::{RefineError, check_finite, check_weights};
+use crate::intensity::ResponseCurve;
 use crate::ncc::{Similarity, SimilarityWorkspace, global_ncc, global_ncc_drawn, std_of};
 use crate::ray_march::{MarchVolume, RayMarcher, perturb, pose_gradient};
 
@@ -33,6 +34,11 @@ pub struct Level {
     pub step_mm: f64,
     /// At most this many iterations (early stopping may end the level sooner).
     pub iterations: usize,
+    /// Whether the level first maps the X-ray's intensities onto the DRR at the pose it starts
+    /// from ([`ResponseCurve`]), so that an unknown intensity curve of the X-ray does not bias the
+    /// pose; see [`with_intensity_matching`](Self::with_intensity_matching). Default `false`.
+    #[serde(default)]
+    pub match_intensity: bool,
 }
 
 impl Level {
@@ -47,9 +53,24 @@ impl Level {
         step_mm: f64,
         iterations: usize,
     ) -> Result<Self, RefineError> {
-        let l = Self { image_binning, volume_downsample, step_mm, iterations };
+        let l = Self { image_binning, volume_downsample, step_mm, iterations, match_intensity: false };
         l.validate()?;
         Ok(l)
+    }
+
+    /// Sets [`match_intensity`](Self::match_intensity): before its first iteration the level
+    /// renders the DRR at its starting pose and replaces its X-ray by the power law of the
+    /// min-max scaled X-ray that correlates best with that DRR ([`ResponseCurve`], fitted inside
+    /// the field of view). Meant for fine levels, whose start is already close.
+    ///
+    /// ```
+    /// let l = rayemb_refine::Level::new(2, [2, 2, 1], 1.25, 15)?.with_intensity_matching(true);
+    /// assert!(l.match_intensity);
+    /// # Ok::<(), rayemb_refine::RefineError>(())
+    /// ```
+    pub fn with_intensity_matching(mut self, match_intensity: bool) -> Self {
+        self.match_intensity = match_intensity;
+        self
     }
 
     fn validate(&self) -> Result<(), RefineError> {
@@ -140,8 +161,20 @@ impl Default for RefineConfig {
     fn default() -> Self {
         Self {
             levels: vec![
-                Level { image_binning: 8, volume_downsample: [8, 8, 4], step_mm: 5.0, iterations: 40 },
-                Level { image_binning: 4, volume_downsample: [4, 4, 2], step_mm: 2.5, iterations: 60 },
+                Level {
+                    image_binning: 8,
+                    volume_downsample: [8, 8, 4],
+                    step_mm: 5.0,
+                    iterations: 40,
+                    match_intensity: false,
+                },
+                Level {
+                    image_binning: 4,
+                    volume_downsample: [4, 4, 2],
+                    step_mm: 2.5,
+                    iterations: 60,
+                    match_intensity: false,
+                },
             ],
             similarity: Similarity::default(),
             lr_rotation: 7e-3,
@@ -171,7 +204,13 @@ impl RefineConfig {
     /// ```
     pub fn precise() -> Self {
         let mut c = Self::default();
-        c.levels.push(Level { image_binning: 2, volume_downsample: [2, 2, 1], step_mm: 1.25, iterations: 15 });
+        c.levels.push(Level {
+            image_binning: 2,
+            volume_downsample: [2, 2, 1],
+            step_mm: 1.25,
+            iterations: 15,
+            match_intensity: false,
+        });
         c
     }
 
@@ -195,7 +234,42 @@ impl RefineConfig {
     /// ```
     pub fn full_resolution() -> Self {
         let mut c = Self::precise();
-        c.levels.push(Level { image_binning: 1, volume_downsample: [1, 1, 1], step_mm: 0.625, iterations: 15 });
+        c.levels.push(Level {
+            image_binning: 1,
+            volume_downsample: [1, 1, 1],
+            step_mm: 0.625,
+            iterations: 15,
+            match_intensity: false,
+        });
+        c
+    }
+
+    /// [`precise`](Self::precise) with a fourth level like its third (the X-ray binned 2 x 2,
+    /// the volume 2 x 2 x 1, 1.25 mm steps, 15 iterations) that first straightens the X-ray's
+    /// intensities onto the DRR at the third level's pose ([`Level::with_intensity_matching`],
+    /// [`ResponseCurve`]). A registration's remaining error is mostly depth, and an X-ray
+    /// whose grey levels went through a response curve moves the similarity's optimum along
+    /// the rays: on eval-vhf's first 12 views (gamma 0.8-1.25 after min-max scaling) it lay
+    /// 0.75 mm from the true depth on average at the full working resolution, 0.56 mm with the
+    /// curve fitted 2 mm off. Registered with it (`register_eval --match-intensity`,
+    /// 2026-12-21, 2 cores): eval-dev with the chest weights 0.28 mm median, p95 1.05, 100 %
+    /// under 2 mm against 0.32, 1.16 and 96 % (its 25th percentile 0.18 against 0.14 mm);
+    /// eval-vhf zero-shot with `patient-wide-without-vhf` 1.13 mm, p95 2.46, 83 % against 1.21,
+    /// 3.37 and 71 %; after a 10-minute fine-tune 1.04 mm, p95 2.22, 92 % against 1.11, 2.98
+    /// and 75 %; 0.8-1.5 s more per view (with the second hypothesis, each start gets the
+    /// level). The benchmarks' X-rays were curved by exactly such a power law, so these gains
+    /// are an upper bound for a C-arm whose response is another curve.
+    ///
+    /// ```
+    /// let c = rayemb_refine::RefineConfig::intensity_matched();
+    /// let levels = c.levels();
+    /// assert_eq!(&levels[..3], rayemb_refine::RefineConfig::precise().levels());
+    /// assert_eq!(levels[3], levels[2].with_intensity_matching(true));
+    /// ```
+    pub fn intensity_matched() -> Self {
+        let mut c = Self::precise();
+        let last = c.levels[c.levels.len() - 1];
+        c.levels.push(last.with_intensity_matching(true));
         c
     }
 
@@ -793,6 +867,20 @@ impl Refiner {
             // for its best pose from the previous level's best.
             xi = best.1;
             best = (f64::NEG_INFINITY, xi);
+            let matched;
+            let image = if level.match_intensity {
+                matched = match_intensity(
+                    &marcher,
+                    volume,
+                    &Camera::new(detector, perturb(&p0, &pivot, &xi)),
+                    &pivot,
+                    image,
+                    mask,
+                )?;
+                &matched
+            } else {
+                image
+            };
             let mut since_best = 0usize;
             for _ in 0..level.iterations {
                 let pose = perturb(&p0, &pivot, &xi);
@@ -831,6 +919,24 @@ impl Refiner {
         }
         Ok(Refinement { pose: perturb(&p0, &pivot, &best.1), similarity: best.0, iterations: history.len(), history })
     }
+}
+
+/// `image` (a level's X-ray) through the response curve fitted to the DRR of `camera`'s pose
+/// inside `mask` ([`Level::with_intensity_matching`]); pixels outside keep their values.
+fn match_intensity(
+    marcher: &RayMarcher,
+    volume: &MarchVolume,
+    camera: &Camera,
+    pivot: &Point3<f64>,
+    image: &Image,
+    mask: Option<&Image>,
+) -> Result<Image, RefineError> {
+    let mut drr = vec![0.0f32; image.data().len()];
+    marcher.render_into(volume, camera, pivot, None, &mut drr, None)?;
+    let curve = ResponseCurve::fit(image.data(), &drr, mask.map(Image::data))?;
+    let inside = |i: usize| mask.is_none_or(|m| m.data()[i] > 0.0);
+    let data = image.data().iter().enumerate().map(|(i, &v)| if inside(i) { curve.apply(v) } else { v }).collect();
+    Ok(Image::new(image.height(), image.width(), data)?)
 }
 
 /// The left Jacobian of SE(3)'s exponential at `xi`: `exp(xi + d) = exp(J d) exp(xi)` to first
