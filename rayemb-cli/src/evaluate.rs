@@ -155,15 +155,15 @@ pub(crate) fn evaluate(args: EvaluateArgs) -> Result<(), CliError> {
         if let Some(f) = &fixed {
             let found = f.register(&registration, &Xray::new(case.image.clone()));
             let measured = found.and_then(|r| {
-                let at_pnp = ViewMetrics::new(&landmarks, &case.camera, &r.pnp.pose)?;
-                let at_end = ViewMetrics::new(&landmarks, &case.camera, &r.pose)?;
+                let at_pnp = ViewMetrics::new(&landmarks, &case.camera, &r.estimate.pnp.pose)?;
+                let at_end = ViewMetrics::new(&landmarks, &case.camera, &r.estimate.pose)?;
                 Ok((r, at_pnp, at_end))
             });
             match measured {
                 Ok((r, at_pnp, at_end)) => {
                     line["fixed_landmark"] = view_json(&at_pnp);
                     line["fixed_landmark"]["found"] = r.detections.len().into();
-                    line["fixed_landmark"]["pnp_inliers"] = r.pnp.num_inliers.into();
+                    line["fixed_landmark"]["pnp_inliers"] = r.estimate.pnp.num_inliers.into();
                     // Each detection against its landmark's true projection (px of the X-ray).
                     let errors: Vec<f64> = r
                         .detections
@@ -176,9 +176,10 @@ pub(crate) fn evaluate(args: EvaluateArgs) -> Result<(), CliError> {
                         .collect();
                     line["fixed_landmark"]["landmark_median_px"] = percentile(&errors, 50.0).ok().into();
                     line["fixed_landmark_refined"] = view_json(&at_end);
-                    line["fixed_landmark_refined"]["agreement"] = r.agreement.into();
-                    line["fixed_landmark_refined"]["hypothesis"] = r.hypothesis.into();
-                    line["fixed_landmark_refined"]["similarity"] = r.refinement.as_ref().map(|r| r.similarity).into();
+                    line["fixed_landmark_refined"]["agreement"] = r.estimate.agreement.into();
+                    line["fixed_landmark_refined"]["hypothesis"] = r.estimate.hypothesis.into();
+                    line["fixed_landmark_refined"]["similarity"] =
+                        r.estimate.refinement.as_ref().map(|r| r.similarity).into();
                     fixed_pnp_ms.push(r.pnp_ms);
                     fixed_ms.push(r.total_ms);
                     fixed_pnp.push(Some(at_pnp));

@@ -85,6 +85,12 @@ impl Level {
     }
 }
 
+/// A level of the built-in schedules (valid by construction, so no [`Level::new`] check), without
+/// intensity matching.
+const fn level(image_binning: usize, volume_downsample: [usize; 3], step_mm: f64, iterations: usize) -> Level {
+    Level { image_binning, volume_downsample, step_mm, iterations, match_intensity: false }
+}
+
 /// When a level stops early: after `patience` iterations without the best score improving by
 /// more than `min_improvement`.
 ///
@@ -160,22 +166,7 @@ pub struct RefineConfig {
 impl Default for RefineConfig {
     fn default() -> Self {
         Self {
-            levels: vec![
-                Level {
-                    image_binning: 8,
-                    volume_downsample: [8, 8, 4],
-                    step_mm: 5.0,
-                    iterations: 40,
-                    match_intensity: false,
-                },
-                Level {
-                    image_binning: 4,
-                    volume_downsample: [4, 4, 2],
-                    step_mm: 2.5,
-                    iterations: 60,
-                    match_intensity: false,
-                },
-            ],
+            levels: vec![level(8, [8, 8, 4], 5.0, 40), level(4, [4, 4, 2], 2.5, 60)],
             similarity: Similarity::default(),
             lr_rotation: 7e-3,
             lr_translation: 7.0,
@@ -204,13 +195,7 @@ impl RefineConfig {
     /// ```
     pub fn precise() -> Self {
         let mut c = Self::default();
-        c.levels.push(Level {
-            image_binning: 2,
-            volume_downsample: [2, 2, 1],
-            step_mm: 1.25,
-            iterations: 15,
-            match_intensity: false,
-        });
+        c.levels.push(level(2, [2, 2, 1], 1.25, 15));
         c
     }
 
@@ -234,13 +219,7 @@ impl RefineConfig {
     /// ```
     pub fn full_resolution() -> Self {
         let mut c = Self::precise();
-        c.levels.push(Level {
-            image_binning: 1,
-            volume_downsample: [1, 1, 1],
-            step_mm: 0.625,
-            iterations: 15,
-            match_intensity: false,
-        });
+        c.levels.push(level(1, [1, 1, 1], 0.625, 15));
         c
     }
 

@@ -19,10 +19,7 @@ use nalgebra::Point3;
 
 use crate::embed::{FixedDetection, FixedLandmarkDetector, Weights};
 use crate::error::RayembError;
-use crate::geom::Pose;
-use crate::pnp::PnpResult;
-use crate::refine::Refinement;
-use crate::registration::Registration;
+use crate::registration::{PoseEstimate, Registration};
 use crate::xray::Xray;
 
 /// The confidence (probability of the 3 x 3 cells around a heatmap's peak) below which a
@@ -32,25 +29,12 @@ pub const MIN_CONFIDENCE: f32 = 0.2;
 /// What [`FixedLandmarks::register`] found.
 #[derive(Debug, Clone)]
 pub struct FixedLandmarkResult {
-    /// The refined pose (CT world -> camera), or the PnP pose without refinement.
-    pub pose: Pose,
-    /// The landmarks found, in the X-ray's pixel frame; `detections[i]` is PnP correspondence `i`.
+    /// The landmarks found, in the X-ray's pixel frame; `detections[i]` is correspondence `i`
+    /// of the solves.
     pub detections: Vec<FixedDetection>,
-    /// The PnP solve on every detection.
-    pub pnp: PnpResult,
-    /// The second solve, on the detections outside [`pnp`](Self::pnp)'s consensus, as
-    /// [`RegistrationResult::second_pnp`](crate::RegistrationResult::second_pnp): the same
-    /// rule as the ray-embedding method's ([`crate::RegistrationConfig::second_hypothesis`]);
-    /// `None` when it is off or the leftovers have no consensus.
-    pub second_pnp: Option<PnpResult>,
-    /// 0 when [`pose`](Self::pose) comes from [`pnp`](Self::pnp), 1 from
-    /// [`second_pnp`](Self::second_pnp).
-    pub hypothesis: usize,
-    /// The refinement of the start kept, when the registration has one.
-    pub refinement: Option<Refinement>,
-    /// The NCC of the X-ray and a DRR at [`pose`](Self::pose), as
-    /// [`RegistrationResult::agreement`](crate::RegistrationResult::agreement).
-    pub agreement: f64,
+    /// The pose from them, found as the ray-embedding method finds its own: the PnP solves, the
+    /// start kept, its refinement, the pose (CT world -> camera) and its agreement.
+    pub estimate: PoseEstimate,
     /// Milliseconds to the PnP poses (conversion, detection, PnP).
     pub pnp_ms: f64,
     /// Milliseconds in all.
@@ -108,16 +92,6 @@ impl FixedLandmarks {
         for d in &mut detections {
             d.pixel = nalgebra::Point2::new(d.pixel.x * sx, d.pixel.y * sy);
         }
-        Ok(FixedLandmarkResult {
-            pose: found.pose,
-            detections,
-            pnp: found.pnp,
-            second_pnp: found.second_pnp,
-            hypothesis: found.hypothesis,
-            refinement: found.refinement,
-            agreement: found.agreement,
-            pnp_ms,
-            total_ms: t.elapsed().as_secs_f64() * 1e3,
-        })
+        Ok(FixedLandmarkResult { detections, estimate: found, pnp_ms, total_ms: t.elapsed().as_secs_f64() * 1e3 })
     }
 }

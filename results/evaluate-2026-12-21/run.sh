@@ -16,4 +16,17 @@ $R evaluate ../shared/eval-dev data/cxr.nii.gz data/mask.nii.gz --weights weight
 $R evaluate ../shared/eval-vhf ../shared/data/vhf.nii.gz ../shared/data/vhf_bone.nii.gz --weights weights/vhf.safetensors \
   --fixed-weights weights/fixed-landmark-vhf.safetensors --no-baseline --config $D/single-start.json \
   --tables $D/eval-vhf-same-budget-single-start.md > $D/eval-vhf-same-budget-single-start.jsonl 2> $D/eval-vhf-same-budget-single-start.log
-echo done > $D/DONE
+# Both methods with the intensity-matched refinement (RefineConfig::intensity_matched).
+$R evaluate ../shared/eval-vhf ../shared/data/vhf.nii.gz ../shared/data/vhf_bone.nii.gz --weights weights/vhf.safetensors \
+  --fixed-weights weights/fixed-landmark-vhf.safetensors --no-baseline --match-intensity \
+  --tables $D/eval-vhf-same-budget-match-intensity.md > $D/eval-vhf-same-budget-match-intensity.jsonl 2> $D/eval-vhf-same-budget-match-intensity.log
+$R evaluate ../shared/eval-dev data/cxr.nii.gz data/mask.nii.gz --weights weights/cxr.safetensors --no-baseline --match-intensity \
+  --tables $D/eval-dev-match-intensity.md > $D/eval-dev-match-intensity.jsonl 2> $D/eval-dev-match-intensity.log
+# Where the objective peaks in depth (examples/depth_profile), into depth-profiles/.
+P=target/release/examples/depth_profile
+A="../shared/eval-vhf ../shared/data/vhf.nii.gz --cases 12"
+$P $A > $D/depth-profiles/eval-vhf-12.jsonl
+$P $A --ungamma > $D/depth-profiles/eval-vhf-12-ungamma.jsonl
+$P $A --true-multiplier > $D/depth-profiles/eval-vhf-12-true-multiplier.jsonl
+$P $A --ungamma --true-multiplier > $D/depth-profiles/eval-vhf-12-ungamma-true-multiplier.jsonl
+$P $A --match-intensity-at 2 > $D/depth-profiles/eval-vhf-12-matched-at-2mm.jsonl
