@@ -84,11 +84,7 @@ impl FixedLandmarks {
         let found = registration.pose_from_correspondences(&working, &points, &pixels, &scores)?;
         let pnp_ms = t.elapsed().as_secs_f64() * 1e3 - found.refine_ms - found.check_ms;
         // Detections are reported in the pixels of the X-ray as given.
-        let det = registration.detector();
-        let (sx, sy) = (
-            det.width() as f64 / working.detector.width() as f64,
-            det.height() as f64 / working.detector.height() as f64,
-        );
+        let (sx, sy) = working.scale_to(registration.detector());
         for d in &mut detections {
             d.pixel = nalgebra::Point2::new(d.pixel.x * sx, d.pixel.y * sy);
         }

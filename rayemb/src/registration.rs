@@ -659,10 +659,7 @@ impl Registration {
             warnings.push(Warning::FewInliers { inliers: pnp.num_inliers, landmarks: landmarks.len() });
         }
         // Landmarks are reported in the pixels of the X-ray as given.
-        let (sx, sy) = (
-            self.detector.width() as f64 / working.detector.width() as f64,
-            self.detector.height() as f64 / working.detector.height() as f64,
-        );
+        let (sx, sy) = working.scale_to(&self.detector);
         for l in &mut landmarks {
             l.pixel = Point2::new(l.pixel.x * sx, l.pixel.y * sy);
         }
@@ -721,11 +718,8 @@ impl Registration {
         scores: &[f64],
     ) -> Result<PoseEstimate, RayembError> {
         let working = self.working_xray(xray)?;
-        let (sx, sy) = (
-            working.detector.width() as f64 / self.detector.width() as f64,
-            working.detector.height() as f64 / self.detector.height() as f64,
-        );
-        let at_working: Vec<Point2<f64>> = pixels.iter().map(|p| Point2::new(p.x * sx, p.y * sy)).collect();
+        let (sx, sy) = working.scale_to(&self.detector);
+        let at_working: Vec<Point2<f64>> = pixels.iter().map(|p| Point2::new(p.x / sx, p.y / sy)).collect();
         self.pose_from_correspondences(&working, points, &at_working, scores)
     }
 
@@ -892,10 +886,7 @@ impl Registration {
         let working = self.working_xray(xray)?;
         let mut maps =
             similarity_maps(&self.weights, &self.bank, &working.image, &working.detector, &self.tta, points)?;
-        let (sx, sy) = (
-            self.detector.width() as f64 / working.detector.width() as f64,
-            self.detector.height() as f64 / working.detector.height() as f64,
-        );
+        let (sx, sy) = working.scale_to(&self.detector);
         for m in &mut maps {
             m.to_image = (m.to_image.0 * sx, m.to_image.1 * sy);
         }

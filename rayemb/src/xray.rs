@@ -131,6 +131,23 @@ impl WorkingXray {
         Ok(Self { image, fov, detector: working })
     }
 
+    /// The factors `(x, y)` that take a point of the working image's pixel frame to the pixel
+    /// frame of `given`, the detector of the X-ray as given: its size over the working size.
+    ///
+    /// ```
+    /// use rayemb::geom::Detector;
+    /// use rayemb::image::Image;
+    /// use rayemb::xray::{WorkingXray, Xray};
+    /// let given = Detector::new(512, 384, 1020.0, 0.6, 0.6)?;
+    /// let xray = Xray::new(Image::new(512, 384, (0..512 * 384).map(|i| (i % 97) as f32).collect())?);
+    /// let working = WorkingXray::new(&xray, &given, 256)?;
+    /// assert_eq!(working.scale_to(&given), (2.0, 2.0));
+    /// # Ok::<(), Box<dyn std::error::Error>>(())
+    /// ```
+    pub fn scale_to(&self, given: &Detector) -> (f64, f64) {
+        (given.width() as f64 / self.detector.width() as f64, given.height() as f64 / self.detector.height() as f64)
+    }
+
     /// Whether the point `(u, v)` (pixel frame of the working image) is inside the field of
     /// view.
     pub fn sees(&self, u: f64, v: f64) -> bool {
