@@ -235,8 +235,9 @@ impl RefineConfig {
     /// under 2 mm against 0.32, 1.16 and 96 % (its 25th percentile 0.18 against 0.14 mm);
     /// eval-vhf zero-shot with `patient-wide-without-vhf` 1.13 mm, p95 2.46, 83 % against 1.21,
     /// 3.37 and 71 %; after a 10-minute fine-tune 1.04 mm, p95 2.22, 92 % against 1.11, 2.98
-    /// and 75 %; 0.8-1.5 s more per view (with the second hypothesis, each start gets the
-    /// level). The benchmarks' X-rays were curved by exactly such a power law, so these gains
+    /// and 75 %; but eval-abdomen-pelvis (3 mm voxels, `patient-wide`) 0.71 mm median, 25th
+    /// percentile 0.39, p95 1.83, 96 % against 0.58, 0.21, 2.08 and 92 %. 0.8-1.5 s more per
+    /// view (with the second hypothesis, each start gets the level). The benchmarks' X-rays were curved by exactly such a power law, so these gains
     /// are an upper bound for a C-arm whose response is another curve.
     ///
     /// ```
