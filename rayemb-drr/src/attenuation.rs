@@ -107,33 +107,8 @@ impl HuConversion {
         hu.check_finite()?;
         match *self {
             Self::DiffDrr { bone_multiplier } => {
-                finite_param("bone_multiplier", bone_multiplier)?;
-                let soft_min =
-                    hu.data().iter().filter(|v| **v > -800.0 && **v <= BONE_HU).fold(f32::INFINITY, |a, v| a.min(*v));
-                if !soft_min.is_finite() {
-                    return Err(DrrError::InvalidParameter {
-                        what: "CT for DiffDRR density",
-                        reason: "no voxel in (-800, 350] HU (soft tissue)".into(),
-                    });
-                }
-                let raw = hu.map(|v| {
-                    if v <= -800.0 {
-                        soft_min
-                    } else if v <= BONE_HU {
-                        v
-                    } else {
-                        v * bone_multiplier
-                    }
-                });
-                let (lo, hi) = raw.min_max();
-                if hi <= lo || hi.is_nan() || lo.is_nan() {
-                    return Err(DrrError::InvalidParameter {
-                        what: "CT for DiffDRR density",
-                        reason: format!("constant after conversion ({lo}); min-max normalisation is undefined"),
-                    });
-                }
+                let (raw, lo, range) = diffdrr_raw(hu, bone_multiplier)?;
                 // DiffDRR subtracts then divides in float32; doing the same keeps us bit-close.
-                let range = hi - lo;
                 Ok(raw.map(|v| (v - lo) / range))
             }
             Self::Physical { mu_water, bone_threshold_hu, bone_multiplier } => {
@@ -147,8 +122,106 @@ impl HuConversion {
             }
         }
     }
+
+    /// The part of [`apply`](Self::apply)'s volume that the bone multiplier scales: the bone
+    /// voxels' share, 0 elsewhere. With `b` this part of the conversion with multiplier `m`,
+    /// the conversion with multiplier `k * m` is `apply + (k - 1) * b`, exactly for
+    /// [`Physical`](Self::Physical) and up to a global scale (DiffDRR's min-max normalisation)
+    /// for [`DiffDrr`](Self::DiffDrr). A scale is what NCC ignores, so a refinement can fit an
+    /// X-ray's unknown bone contrast as one weight on this volume
+    /// (`rayemb_refine::Level::with_bone_matching`) instead of converting the CT again.
+    ///
+    /// ```
+    /// use rayemb_drr::{HuConversion, Volume};
+    /// use rayemb_drr::nalgebra::Matrix4;
+    /// let ct = Volume::new([4, 1, 1], vec![-1000.0f32, 0.0, 300.0, 1000.0], Matrix4::identity())?;
+    /// let c = HuConversion::physical().with_bone_multiplier(2.0);
+    /// let (mu, bone) = (c.apply(&ct)?, c.bone_part(&ct)?);
+    /// let tripled = HuConversion::physical().with_bone_multiplier(6.0).apply(&ct)?;
+    /// for i in 0..4 {
+    ///     assert!((mu.get(i, 0, 0) + 2.0 * bone.get(i, 0, 0) - tripled.get(i, 0, 0)).abs() < 1e-6);
+    /// }
+    /// assert_eq!(bone.get(2, 0, 0), 0.0); // below the bone threshold
+    /// # Ok::<(), rayemb_drr::DrrError>(())
+    /// ```
+    pub fn bone_part(&self, hu: &Volume<f32>) -> Result<Volume<f32>, DrrError> {
+        match *self {
+            Self::DiffDrr { bone_multiplier } => {
+                hu.check_finite()?;
+                let (_, _, range) = diffdrr_raw(hu, bone_multiplier)?;
+                // apply maps a raw value r to (r - lo) / range: the bone part is r / range.
+                Ok(hu.map(|v| if v > BONE_HU { v * bone_multiplier / range } else { 0.0 }))
+            }
+            Self::Physical { bone_threshold_hu, .. } => {
+                let mu = self.apply(hu)?;
+                let mut out = mu;
+                for (o, &v) in out.data_mut().iter_mut().zip(hu.data()) {
+                    if v < bone_threshold_hu {
+                        *o = 0.0;
+                    }
+                }
+                Ok(out)
+            }
+        }
+    }
+}
+
+/// DiffDRR's density before its min-max normalisation, with the normalisation's offset and range.
+fn diffdrr_raw(hu: &Volume<f32>, bone_multiplier: f32) -> Result<(Volume<f32>, f32, f32), DrrError> {
+    finite_param("bone_multiplier", bone_multiplier)?;
+    let soft_min = hu.data().iter().filter(|v| **v > -800.0 && **v <= BONE_HU).fold(f32::INFINITY, |a, v| a.min(*v));
+    if !soft_min.is_finite() {
+        return Err(DrrError::InvalidParameter {
+            what: "CT for DiffDRR density",
+            reason: "no voxel in (-800, 350] HU (soft tissue)".into(),
+        });
+    }
+    let raw = hu.map(|v| {
+        if v <= -800.0 {
+            soft_min
+        } else if v <= BONE_HU {
+            v
+        } else {
+            v * bone_multiplier
+        }
+    });
+    let (lo, hi) = raw.min_max();
+    if hi <= lo || hi.is_nan() || lo.is_nan() {
+        return Err(DrrError::InvalidParameter {
+            what: "CT for DiffDRR density",
+            reason: format!("constant after conversion ({lo}); min-max normalisation is undefined"),
+        });
+    }
+    Ok((raw, lo, hi - lo))
 }
 
 fn finite_param(what: &'static str, v: f32) -> Result<(), DrrError> {
     if v.is_finite() { Ok(()) } else { Err(DrrError::InvalidParameter { what, reason: format!("{v} is not finite") }) }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use nalgebra::Matrix4;
+
+    /// DiffDRR's density at multiplier `k * m` is, up to one scale, the density at `m` plus
+    /// `k - 1` times its bone part: the identity bone-contrast matching relies on.
+    #[test]
+    fn the_bone_part_turns_one_multiplier_into_another_up_to_scale() {
+        let hu: Vec<f32> = (0..64).map(|i| -1100.0 + 47.0 * i as f32).collect();
+        let ct = Volume::new([4, 4, 4], hu, Matrix4::identity()).unwrap();
+        for (m, k) in [(2.0f32, 0.5f32), (2.0, 1.5), (1.0, 3.0)] {
+            let c = HuConversion::diffdrr().with_bone_multiplier(m);
+            let (d, b) = (c.apply(&ct).unwrap(), c.bone_part(&ct).unwrap());
+            let target = HuConversion::diffdrr().with_bone_multiplier(k * m).apply(&ct).unwrap();
+            let mixed: Vec<f32> = d.data().iter().zip(b.data()).map(|(d, b)| d + (k - 1.0) * b).collect();
+            // One scale maps the mix onto the target: fit it at the brightest voxel, check all.
+            let (i, _) = mixed.iter().enumerate().max_by(|a, b| a.1.total_cmp(b.1)).unwrap();
+            let scale = target.data()[i] / mixed[i];
+            for (t, x) in target.data().iter().zip(&mixed) {
+                assert!((t - scale * x).abs() < 1e-5, "m {m}, k {k}: {t} vs {}", scale * x);
+            }
+            assert!(b.data().iter().zip(ct.data()).all(|(b, h)| (*h > BONE_HU) == (*b > 0.0)));
+        }
+    }
 }
