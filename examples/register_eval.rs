@@ -53,6 +53,10 @@ struct Args {
     /// (`RefineConfig::intensity_matched`).
     #[arg(long, conflicts_with_all = ["no_refine", "full_resolution"])]
     match_intensity: bool,
+    /// `--match-intensity` with the X-ray's bone contrast fitted too
+    /// (`RefineConfig::contrast_matched`).
+    #[arg(long, conflicts_with_all = ["no_refine", "full_resolution", "match_intensity"])]
+    match_contrast: bool,
     /// PnP inlier threshold (px of the X-ray); default: the paper's 10.
     #[arg(long)]
     threshold_px: Option<f64>,
@@ -91,6 +95,9 @@ fn main() -> Result<(), rayemb_dev::DevError> {
     }
     if args.match_intensity {
         config = config.with_refine(Some(rayemb::refine::RefineConfig::intensity_matched()));
+    }
+    if args.match_contrast {
+        config = config.with_refine(Some(rayemb::refine::RefineConfig::contrast_matched()));
     }
     if args.print_config {
         println!("{}", serde_json::to_string_pretty(&config)?);
@@ -137,6 +144,9 @@ fn main() -> Result<(), rayemb_dev::DevError> {
                 "pnp_depth_err_mm": at_pnp.depth_err_mm, "pnp_lateral_err_mm": at_pnp.lateral_err_mm,
                 "landmark_scale": scale, "agreement": r.agreement,
                 "refine_similarity": r.refinement.as_ref().map(|f| f.similarity),
+                "fitted_gamma": r.refinement.as_ref().and_then(|f| f.contrast).map(|c| c.gamma),
+                "fitted_bone_factor": r.refinement.as_ref().and_then(|f| f.contrast).and_then(|c| c.bone_factor),
+                "depth_shift_mm": r.refinement.as_ref().and_then(|f| f.depth_shift_mm),
                 "ms": ms, "landmarks_ms": r.timings.landmarks_ms, "pnp_ms": r.timings.pnp_ms,
                 "refine_ms": r.timings.refine_ms, "partial_view": case.meta.render.partial_view,
             })

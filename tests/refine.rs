@@ -151,6 +151,79 @@ fn intensity_matching_undoes_an_xray_response_curve() {
 }
 
 #[test]
+fn bone_matching_recovers_the_xrays_bone_contrast() {
+    // A phantom X-ray whose bone is 2.5 times as dense as in the refiner's volume (DiffDRR's
+    // multiplier 5 against 2), through a response curve: what a harder or softer beam and a
+    // detector would give.
+    let p = Phantom::builder().seed(3).dims([64, 64, 64]).build().unwrap();
+    let conversion = HuConversion::diffdrr().with_bone_multiplier(2.0);
+    let (density, bone) = (conversion.apply(p.hu()).unwrap(), conversion.bone_part(p.hu()).unwrap());
+    let denser = HuConversion::diffdrr().with_bone_multiplier(5.0).apply(p.hu()).unwrap();
+    let truth = Camera::new(
+        Detector::square(64, 300.0, 1020.0).unwrap(),
+        CArmPose::new(0.3, -0.1, 0.05, 850.0, density.center()).world_to_camera(),
+    );
+    let drr = Siddon::default().render(&denser, &truth).unwrap();
+    let (lo, hi) = (drr.min(), drr.max());
+    let xray = Image::new(64, 64, drr.data().iter().map(|v| ((v - lo) / (hi - lo)).powf(1.5)).collect()).unwrap();
+    let refine = |bone_matching: bool, start: &Camera| {
+        let level = Level::new(1, [1, 1, 1], 1.0, 1).unwrap().with_intensity_matching(true);
+        let level = level.with_bone_matching(bone_matching);
+        let config = RefineConfig::default().with_levels(vec![level]).unwrap();
+        Refiner::with_bone_part(&density, &bone, config).unwrap().refine(&xray, start).unwrap()
+    };
+    let (curve_only, both) = (refine(false, &truth), refine(true, &truth));
+    let fitted = both.contrast.and_then(|c| c.bone_factor).unwrap_or(f64::NAN);
+    assert!((fitted - 2.5).abs() < 0.25, "bone factor {fitted}");
+    assert_eq!(curve_only.contrast.and_then(|c| c.bone_factor), None);
+    assert!(both.similarity > curve_only.similarity + 0.01, "{both:?} {curve_only:?}");
+    // Where the similarity peaks along the ray through the centre, from starts along it: at
+    // the truth with the bone matched, off it with the curve alone.
+    let pivot = truth.world_to_camera().apply(&density.center());
+    let ray = pivot.coords.normalize();
+    let at = |d: f64| {
+        truth.with_pose(truth.world_to_camera().then(&rayemb::geom::RigidTransform::new(Default::default(), ray * d)))
+    };
+    let peak = |bone_matching: bool| {
+        let samples: Vec<(f64, f64)> =
+            (-12..=12).map(|k| f64::from(k) * 0.5).map(|d| (d, refine(bone_matching, &at(d)).similarity)).collect();
+        samples.iter().max_by(|a, b| a.1.total_cmp(&b.1)).map_or(f64::NAN, |s| s.0)
+    };
+    let (curve_peak, both_peak) = (peak(false), peak(true));
+    eprintln!("depth peak: {curve_peak} mm with the curve alone, {both_peak} mm with the bone matched");
+    assert!(both_peak.abs() <= 0.5 && both_peak.abs() < curve_peak.abs(), "{curve_peak} vs {both_peak}");
+    // Without the bone part a bone-matching level is refused, not silently dropped.
+    let level = Level::new(1, [1, 1, 1], 1.0, 1).unwrap().with_bone_matching(true);
+    let config = RefineConfig::default().with_levels(vec![level]).unwrap();
+    assert!(matches!(Refiner::new(&density, config), Err(RefineError::InvalidParameter { .. })));
+}
+
+#[test]
+fn the_depth_search_moves_a_pose_back_along_the_ray() {
+    let mu = phantom();
+    let truth = Camera::new(
+        Detector::square(64, 300.0, 1020.0).unwrap(),
+        CArmPose::new(0.3, -0.1, 0.05, 850.0, mu.center()).world_to_camera(),
+    );
+    let xray = Siddon::default().render(&mu, &truth).unwrap();
+    let ray = truth.world_to_camera().apply(&mu.center()).coords.normalize();
+    // 2 mm too far from the source; one iteration, so the level's best pose is the start.
+    let start = truth.world_to_camera().then(&rayemb::geom::RigidTransform::new(Default::default(), ray * 2.0));
+    let level = Level::new(1, [1, 1, 1], 1.0, 1).unwrap();
+    let plain = RefineConfig::default().with_levels(vec![level]).unwrap();
+    let searched = plain.clone().with_depth_search(Some(rayemb::refine::DepthSearch::default())).unwrap();
+    let r0 = Refiner::new(&mu, plain).unwrap().refine(&xray, &truth.with_pose(start)).unwrap();
+    let r = Refiner::new(&mu, searched).unwrap().refine(&xray, &truth.with_pose(start)).unwrap();
+    let depth =
+        |pose: &rayemb::geom::Pose| (pose.apply(&mu.center()) - truth.world_to_camera().apply(&mu.center())).dot(&ray);
+    assert_eq!(r0.depth_shift_mm, None);
+    assert!((depth(&r0.pose) - 2.0).abs() < 1e-6);
+    let shift = r.depth_shift_mm.unwrap_or(f64::NAN);
+    assert!((shift + 2.0).abs() < 0.3 && depth(&r.pose).abs() < 0.3, "shift {shift}, depth {}", depth(&r.pose));
+    assert!(r.similarity > r0.similarity, "{} vs {}", r.similarity, r0.similarity);
+}
+
+#[test]
 fn sparse_refinement_also_converges() {
     let mu = phantom();
     let truth = Camera::new(

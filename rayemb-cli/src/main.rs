@@ -159,6 +159,12 @@ struct SetupArgs {
     /// more per view; replaces the config's refinement; a prepared CT needs no other volumes).
     #[arg(long, conflicts_with = "full_resolution")]
     match_intensity: bool,
+    /// Fit the X-ray's contrast (its intensity curve and how dense its bone looks) before a
+    /// last refinement level at the full working resolution (`RefineConfig::contrast_matched`:
+    /// the most accurate refinement, about 4-5x the time per view; replaces the config's
+    /// refinement; a prepared CT must have been prepared with it).
+    #[arg(long, conflicts_with_all = ["full_resolution", "match_intensity"])]
+    match_contrast: bool,
 }
 
 #[derive(clap::Args)]
@@ -380,6 +386,8 @@ fn config_for(setup: &SetupArgs, base: RegistrationConfig) -> Result<Registratio
         config.with_refine(Some(RefineConfig::full_resolution()))
     } else if setup.match_intensity {
         config.with_refine(Some(RefineConfig::intensity_matched()))
+    } else if setup.match_contrast {
+        config.with_refine(Some(RefineConfig::contrast_matched()))
     } else {
         config
     })

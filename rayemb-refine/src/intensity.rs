@@ -9,6 +9,12 @@
 //! 0.75 mm from the true depth on average at the full working resolution, and 0.56 mm with the
 //! X-ray straightened by a curve fitted 2 mm off (`examples/depth_profile.rs`). A freer map, the
 //! least-squares monotone one, registered no better than none on the views it was tried on.
+//!
+//! The bone contrast is the other unknown: how much darker bone is than soft tissue depends on
+//! the beam, which the CT's conversion cannot know. [`ResponseCurve::fit_with_bone`] fits it
+//! with the curve, as a factor on the DRR of the volume's bone part. With each view's recorded
+//! gamma and bone multiplier the same 12 views' optimum lay 0.33 mm from the true depth at the
+//! full working resolution (0.49 mm at half of it).
 
 use crate::error::RefineError;
 
@@ -19,6 +25,26 @@ const SCALE_PERCENTILES: (f64, f64) = (0.005, 0.995);
 /// The exponents tried, log-spaced: `GAMMA_RANGE.0` to `GAMMA_RANGE.1` in `GAMMA_STEPS`.
 const GAMMA_RANGE: (f64, f64) = (0.4, 2.5);
 const GAMMA_STEPS: usize = 43;
+
+/// The bone factors a joint fit may give ([`ResponseCurve::fit_with_bone`]): with a volume made
+/// at DiffDRR's middle multiplier 2, bone multipliers 0.5 to 8.
+const BONE_FACTOR_RANGE: (f64, f64) = (0.25, 4.0);
+
+/// What a refinement level fitted of its X-ray's contrast before refining
+/// ([`Refinement::contrast`](crate::Refinement::contrast)).
+///
+/// ```
+/// let c = rayemb_refine::FittedContrast { gamma: 0.8, bone_factor: Some(1.5) };
+/// assert_eq!(c.bone_factor, Some(1.5));
+/// ```
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FittedContrast {
+    /// The response curve's exponent on the min-max scaled X-ray ([`ResponseCurve::gamma`]).
+    pub gamma: f64,
+    /// The factor on the volume's bone part ([`ResponseCurve::fit_with_bone`]); `None` when
+    /// the level did not fit it.
+    pub bone_factor: Option<f64>,
+}
 
 /// A response curve `v -> clamp((v - lo) / (hi - lo), 0, 1)^gamma`, fitted so that the curved
 /// X-ray correlates best with a DRR ([`fit`](Self::fit)).
@@ -47,24 +73,47 @@ impl ResponseCurve {
     /// (`None`: all 1; weight 0 takes no part). Errors: lengths that differ, fewer than 2 pairs
     /// of positive weight, a non-finite value among them, an `x` constant there.
     pub fn fit(x: &[f32], y: &[f32], weights: Option<&[f32]>) -> Result<Self, RefineError> {
-        let n = x.len();
-        if y.len() != n || weights.is_some_and(|w| w.len() != n) {
-            return Err(RefineError::SizeMismatch {
-                what: "intensity matching (x, y and weights)",
-                expected: n,
-                got: if y.len() != n { y.len() } else { weights.map_or(n, <[f32]>::len) },
-            });
-        }
-        let weight = |i: usize| weights.map_or(1.0, |w| w[i]);
-        let used: Vec<usize> = (0..n).filter(|&i| weight(i) > 0.0).collect();
-        if let Some(index) =
-            used.iter().copied().find(|&i| !(x[i].is_finite() && y[i].is_finite() && weight(i).is_finite()))
-        {
-            return Err(RefineError::NonFinite { what: "intensity matching input", index });
-        }
-        if used.len() < 2 {
-            return Err(RefineError::Empty { what: "intensity matching (fewer than 2 pixels of positive weight)" });
-        }
+        Ok(Self::fit_inner(x, y, None, weights)?.0)
+    }
+
+    /// [`fit`](Self::fit) with an unknown bone contrast fitted jointly: the exponent and the
+    /// bone factor `k` (within 0.25-4) whose curve of `x` has the highest weighted NCC with
+    /// `y + (k - 1) * bone`, where `bone` is the part of `y` that bone contributes (a DRR of a
+    /// volume's bone part, [`rayemb_drr::HuConversion::bone_part`]). For each exponent the best
+    /// `k` has a closed form (the ratio of the two regression weights of the curve on `y` and
+    /// `bone`), so the search stays one-dimensional. Errors as [`fit`](Self::fit)'s, and on a
+    /// `bone` of another length or with a non-finite value among the pairs used.
+    ///
+    /// ```
+    /// use rayemb_refine::ResponseCurve;
+    /// let soft: Vec<f32> = (0..400).map(|i| 2.0 + (i as f32 * 0.37).sin()).collect();
+    /// let bone: Vec<f32> = (0..400).map(|i| if i % 7 < 3 { 1.0 + (i as f32 * 0.11).cos() } else { 0.0 }).collect();
+    /// let y: Vec<f32> = soft.iter().zip(&bone).map(|(s, b)| s + b).collect();
+    /// // The X-ray shows bone 2.5 times as dense as `y` does, through a gamma of 0.7.
+    /// let shown: Vec<f32> = soft.iter().zip(&bone).map(|(s, b)| s + 2.5 * b).collect();
+    /// let (lo, hi) = shown.iter().fold((f32::MAX, f32::MIN), |(a, b), v| (a.min(*v), b.max(*v)));
+    /// let xray: Vec<f32> = shown.iter().map(|v| ((v - lo) / (hi - lo)).powf(0.7)).collect();
+    /// let (curve, k) = ResponseCurve::fit_with_bone(&xray, &y, &bone, None)?;
+    /// assert!((k - 2.5).abs() < 0.25 && (curve.gamma() * 0.7 - 1.0).abs() < 0.1, "{k} {}", curve.gamma());
+    /// # Ok::<(), rayemb_refine::RefineError>(())
+    /// ```
+    pub fn fit_with_bone(
+        x: &[f32],
+        y: &[f32],
+        bone: &[f32],
+        weights: Option<&[f32]>,
+    ) -> Result<(Self, f64), RefineError> {
+        let (curve, k) = Self::fit_inner(x, y, Some(bone), weights)?;
+        Ok((curve, k.unwrap_or(1.0)))
+    }
+
+    fn fit_inner(
+        x: &[f32],
+        y: &[f32],
+        bone: Option<&[f32]>,
+        weights: Option<&[f32]>,
+    ) -> Result<(Self, Option<f64>), RefineError> {
+        let Pairs { used, weight: w, target: t, bone: b } = Pairs::of(x, y, bone, weights)?;
         let mut sorted: Vec<f32> = used.iter().map(|&i| x[i]).collect();
         sorted.sort_by(f32::total_cmp);
         let at = |q: f64| sorted[((sorted.len() - 1) as f64 * q).round() as usize];
@@ -73,13 +122,23 @@ impl ResponseCurve {
             return Err(RefineError::Constant { what: "X-ray for intensity matching", std: 0.0 });
         }
         let scaled: Vec<f64> = used.iter().map(|&i| f64::from(((x[i] - lo) / (hi - lo)).clamp(0.0, 1.0))).collect();
-        let w: Vec<f64> = used.iter().map(|&i| f64::from(weight(i))).collect();
-        let t: Vec<f64> = used.iter().map(|&i| f64::from(y[i])).collect();
-        let ncc = |gamma: f64| weighted_ncc(scaled.iter().map(|s| s.powf(gamma)), &t, &w);
+        let mut curved = vec![0.0; scaled.len()];
+        let mut score = |gamma: f64| -> (f64, Option<f64>) {
+            for (c, s) in curved.iter_mut().zip(&scaled) {
+                *c = s.powf(gamma);
+            }
+            match &b {
+                Some(b) => {
+                    let (ncc, k) = best_bone_factor(&curved, &t, b, &w);
+                    (ncc, Some(k))
+                }
+                None => (weighted_ncc(&curved, &t, &w), None),
+            }
+        };
         let log = |g: f64| g.ln();
         let step = (log(GAMMA_RANGE.1) - log(GAMMA_RANGE.0)) / (GAMMA_STEPS - 1) as f64;
         let grid: Vec<f64> = (0..GAMMA_STEPS).map(|k| log(GAMMA_RANGE.0) + step * k as f64).collect();
-        let scores: Vec<f64> = grid.iter().map(|l| ncc(l.exp())).collect();
+        let scores: Vec<f64> = grid.iter().map(|l| score(l.exp()).0).collect();
         let best = (0..GAMMA_STEPS).max_by(|&a, &b| scores[a].total_cmp(&scores[b])).unwrap_or(GAMMA_STEPS / 2);
         // The vertex of the parabola through the best and its neighbours, in log gamma.
         let log_gamma = if best == 0 || best + 1 == GAMMA_STEPS {
@@ -89,7 +148,8 @@ impl ResponseCurve {
             let curvature = a - 2.0 * b + c;
             if curvature < 0.0 { grid[best] + 0.5 * step * (a - c) / curvature } else { grid[best] }
         };
-        Ok(Self { lo, hi, gamma: log_gamma.exp() })
+        let gamma = log_gamma.exp();
+        Ok((Self { lo, hi, gamma }, score(gamma).1))
     }
 
     /// The fitted exponent.
@@ -107,12 +167,49 @@ impl ResponseCurve {
     }
 }
 
-/// The weighted NCC of `a` (an iterator over the pairs) and `b`; 0 when either is constant.
-fn weighted_ncc(a: impl Iterator<Item = f64>, b: &[f64], w: &[f64]) -> f64 {
-    let a: Vec<f64> = a.collect();
+/// The bone factor `k` within [`BONE_FACTOR_RANGE`] that maximises the weighted NCC of `z` and
+/// `a + (k - 1) * b`, and that NCC. The NCC of `z` with `a + t * b` is
+/// `(za + t zb) / sqrt(zz (aa + 2 t ab + t^2 bb))` in the weighted (co)variances; its one
+/// stationary point is `t = (za ab - zb aa) / (zb ab - za bb)`, and the range's ends are the
+/// other candidates.
+fn best_bone_factor(z: &[f64], a: &[f64], b: &[f64], w: &[f64]) -> (f64, f64) {
     let total: f64 = w.iter().sum();
     let mean = |v: &[f64]| v.iter().zip(w).map(|(x, w)| x * w).sum::<f64>() / total;
-    let (ma, mb) = (mean(&a), mean(b));
+    let (mz, ma, mb) = (mean(z), mean(a), mean(b));
+    let (mut zz, mut za, mut zb, mut aa, mut ab, mut bb) = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0);
+    for i in 0..z.len() {
+        let (dz, da, db) = (z[i] - mz, a[i] - ma, b[i] - mb);
+        zz += w[i] * dz * dz;
+        za += w[i] * dz * da;
+        zb += w[i] * dz * db;
+        aa += w[i] * da * da;
+        ab += w[i] * da * db;
+        bb += w[i] * db * db;
+    }
+    let ncc = |t: f64| {
+        let var = aa + 2.0 * t * ab + t * t * bb;
+        if zz <= 0.0 || var <= 0.0 { 0.0 } else { (za + t * zb) / (zz * var).sqrt() }
+    };
+    let (t_lo, t_hi) = (BONE_FACTOR_RANGE.0 - 1.0, BONE_FACTOR_RANGE.1 - 1.0);
+    let mut candidates = vec![t_lo, t_hi];
+    let den = zb * ab - za * bb;
+    if den != 0.0 {
+        let t = (za * ab - zb * aa) / den;
+        if t > t_lo && t < t_hi {
+            candidates.push(t);
+        }
+    }
+    candidates
+        .into_iter()
+        .map(|t| (ncc(t), 1.0 + t))
+        .fold((f64::NEG_INFINITY, 1.0), |a, b| if b.0 > a.0 { b } else { a })
+}
+
+/// The weighted NCC of `a` and `b`; 0 when either is constant.
+fn weighted_ncc(a: &[f64], b: &[f64], w: &[f64]) -> f64 {
+    let total: f64 = w.iter().sum();
+    let mean = |v: &[f64]| v.iter().zip(w).map(|(x, w)| x * w).sum::<f64>() / total;
+    let (ma, mb) = (mean(a), mean(b));
     let (mut sab, mut saa, mut sbb) = (0.0, 0.0, 0.0);
     for ((x, y), w) in a.iter().zip(b).zip(w) {
         let (da, db) = (x - ma, y - mb);
@@ -121,6 +218,48 @@ fn weighted_ncc(a: impl Iterator<Item = f64>, b: &[f64], w: &[f64]) -> f64 {
         sbb += w * db * db;
     }
     if saa <= 0.0 || sbb <= 0.0 { 0.0 } else { sab / (saa * sbb).sqrt() }
+}
+
+/// The pairs a fit uses (weight > 0), checked, as f64.
+struct Pairs {
+    used: Vec<usize>,
+    weight: Vec<f64>,
+    target: Vec<f64>,
+    bone: Option<Vec<f64>>,
+}
+
+impl Pairs {
+    fn of(x: &[f32], y: &[f32], bone: Option<&[f32]>, weights: Option<&[f32]>) -> Result<Self, RefineError> {
+        let n = x.len();
+        for (what, len) in [
+            ("intensity matching (DRR)", Some(y.len())),
+            ("intensity matching (bone DRR)", bone.map(<[f32]>::len)),
+            ("intensity matching (weights)", weights.map(<[f32]>::len)),
+        ] {
+            if let Some(got) = len
+                && got != n
+            {
+                return Err(RefineError::SizeMismatch { what, expected: n, got });
+            }
+        }
+        let weight = |i: usize| weights.map_or(1.0, |w| w[i]);
+        let used: Vec<usize> = (0..n).filter(|&i| weight(i) > 0.0).collect();
+        let finite = |i: usize| {
+            x[i].is_finite() && y[i].is_finite() && weight(i).is_finite() && bone.is_none_or(|b| b[i].is_finite())
+        };
+        if let Some(index) = used.iter().copied().find(|&i| !finite(i)) {
+            return Err(RefineError::NonFinite { what: "intensity matching input", index });
+        }
+        if used.len() < 2 {
+            return Err(RefineError::Empty { what: "intensity matching (fewer than 2 pixels of positive weight)" });
+        }
+        Ok(Self {
+            weight: used.iter().map(|&i| f64::from(weight(i))).collect(),
+            target: used.iter().map(|&i| f64::from(y[i])).collect(),
+            bone: bone.map(|b| used.iter().map(|&i| f64::from(b[i])).collect()),
+            used,
+        })
+    }
 }
 
 #[cfg(test)]

@@ -13,7 +13,11 @@
 //!   separate rotation and translation learning rates, StepLR, best-pose tracking, early
 //!   stopping, a coarse-to-fine schedule ([`Level`]) and optional sparse rendering ([`Sparse`]);
 //!   [`Refiner::refine_masked`] scores only the X-ray's field of view (a collimated or circular
-//!   C-arm image).
+//!   C-arm image);
+//! - contrast matching ([`ResponseCurve`], [`Level::with_intensity_matching`],
+//!   [`Level::with_bone_matching`]): a level first fits the X-ray's response curve and bone
+//!   contrast to the DRR at the pose it starts from, and an optional last search along the
+//!   viewing direction ([`DepthSearch`]).
 //!
 //! Frames follow `rayemb_geom`'s crate docs: poses map CT world to camera (mm, rad); images are
 //! row-major `f32` with row 0 at the top. Perturbations ([`perturb`]) are in the camera frame,
@@ -50,7 +54,7 @@ mod refine;
 
 pub use adam::{Adam, StepLr};
 pub use error::RefineError;
-pub use intensity::ResponseCurve;
+pub use intensity::{FittedContrast, ResponseCurve};
 pub use ncc::{PatchSize, Similarity, SimilarityWorkspace, global_ncc, global_ncc_masked, local_ncc};
 pub use ray_march::{MarchVolume, RayMarcher, perturb, pose_gradient};
-pub use refine::{EarlyStop, Level, RefineConfig, RefinePyramid, Refinement, Refiner, Sparse};
+pub use refine::{DepthSearch, EarlyStop, Level, RefineConfig, RefinePyramid, Refinement, Refiner, Sparse};

@@ -60,28 +60,68 @@ impl MarchVolume {
     /// ```
     pub fn new(volume: &Volume<f32>) -> Result<Self, RefineError> {
         volume.check_finite()?;
-        let dims = volume.dims();
-        let src = volume.data();
-        let (mut lo, mut hi) = ([usize::MAX; 3], [0usize; 3]);
-        for k in 0..dims[2] {
-            for j in 0..dims[1] {
-                let row = &src[dims[0] * (j + dims[1] * k)..][..dims[0]];
-                if let (Some(first), Some(last)) =
-                    (row.iter().position(|v| *v != 0.0), row.iter().rposition(|v| *v != 0.0))
-                {
-                    for (a, i) in [(0, first), (1, j), (2, k)] {
-                        lo[a] = lo[a].min(i);
-                    }
-                    for (a, i) in [(0, last), (1, j), (2, k)] {
-                        hi[a] = hi[a].max(i);
-                    }
-                }
+        let (lo, hi) = support(volume).unwrap_or(([0; 3], [0; 3]));
+        Ok(Self::cropped_to(volume, lo, hi))
+    }
+
+    /// `volume` and `part` (on the same grid, e.g. a density and its bone part) cropped to the
+    /// same box, so that [`mixed`](Self::mixed) can add them voxel by voxel.
+    ///
+    /// ```
+    /// use rayemb_drr::{Volume, nalgebra::Matrix4};
+    /// use rayemb_refine::MarchVolume;
+    /// let mut v = Volume::filled([6, 4, 5], 0.0f32, Matrix4::identity())?;
+    /// let mut part = v.clone();
+    /// v.data_mut()[1] = 2.0; // voxel (1, 0, 0)
+    /// part.data_mut()[3] = 1.0; // voxel (3, 0, 0)
+    /// let (a, b) = MarchVolume::pair(&v, &part)?;
+    /// assert_eq!((a.cropped_dims(), b.cropped_dims()), ([3, 1, 1], [3, 1, 1]));
+    /// assert_eq!(a.mixed(&b, 0.5)?.cropped_dims(), [3, 1, 1]);
+    /// assert!(MarchVolume::pair(&v, &Volume::filled([6, 4, 4], 0.0f32, Matrix4::identity())?).is_err());
+    /// # Ok::<(), Box<dyn std::error::Error>>(())
+    /// ```
+    pub fn pair(volume: &Volume<f32>, part: &Volume<f32>) -> Result<(Self, Self), RefineError> {
+        volume.check_finite()?;
+        part.check_finite()?;
+        volume.check_same_grid(part)?;
+        let (lo, hi) = match (support(volume), support(part)) {
+            (Some((a, b)), Some((c, d))) => {
+                (std::array::from_fn(|i| a[i].min(c[i])), std::array::from_fn(|i| b[i].max(d[i])))
             }
+            (Some(s), None) | (None, Some(s)) => s,
+            (None, None) => ([0; 3], [0; 3]),
+        };
+        Ok((Self::cropped_to(volume, lo, hi), Self::cropped_to(part, lo, hi)))
+    }
+
+    /// `self + weight * part`, voxel by voxel: `part` must be cropped like `self` (a
+    /// [`pair`](Self::pair)); otherwise an error.
+    pub fn mixed(&self, part: &Self, weight: f32) -> Result<Self, RefineError> {
+        if part.padded != self.padded || part.world_to_padded != self.world_to_padded || part.dims != self.dims {
+            return Err(RefineError::InvalidParameter {
+                what: "volume part",
+                reason: format!(
+                    "cropped to {:?} of {:?}, the volume to {:?} of {:?}: not made as a pair",
+                    part.cropped, part.dims, self.cropped, self.dims
+                ),
+            });
         }
-        if lo[0] == usize::MAX {
-            // All zero: one zero voxel renders the same (empty) images.
-            (lo, hi) = ([0; 3], [0; 3]);
+        if !weight.is_finite() {
+            return Err(RefineError::InvalidParameter { what: "part weight", reason: format!("{weight}") });
         }
+        Ok(Self {
+            dims: self.dims,
+            cropped: self.cropped,
+            padded: self.padded,
+            data: self.data.iter().zip(&part.data).map(|(v, p)| v + weight * p).collect(),
+            world_to_padded: self.world_to_padded,
+            world_to_voxel: self.world_to_voxel,
+        })
+    }
+
+    /// The voxels `lo..=hi` of `volume` with one voxel of zeros around them.
+    fn cropped_to(volume: &Volume<f32>, lo: [usize; 3], hi: [usize; 3]) -> Self {
+        let (dims, src) = (volume.dims(), volume.data());
         let cropped = [hi[0] + 1 - lo[0], hi[1] + 1 - lo[1], hi[2] + 1 - lo[2]];
         let padded = [cropped[0] + 2, cropped[1] + 2, cropped[2] + 2];
         let mut data = vec![0f32; padded[0] * padded[1] * padded[2]];
@@ -93,14 +133,14 @@ impl MarchVolume {
             }
         }
         let shift = Matrix4::new_translation(&Vector3::new(1.0 - lo[0] as f64, 1.0 - lo[1] as f64, 1.0 - lo[2] as f64));
-        Ok(Self {
+        Self {
             dims,
             cropped,
             padded,
             data,
             world_to_padded: shift * volume.world_to_voxel(),
             world_to_voxel: *volume.world_to_voxel(),
-        })
+        }
     }
 
     /// The dimensions of the volume it was made from.
@@ -133,6 +173,29 @@ impl MarchVolume {
         let v = self.world_to_voxel.transform_point(p);
         (0..3).all(|a| v[a] >= -0.5 && v[a] <= self.dims[a] as f64 - 0.5)
     }
+}
+
+/// The smallest box `(lo, hi)` (voxel indices, inclusive) holding every non-zero voxel; `None`
+/// for an all-zero volume (which one zero voxel renders the same).
+fn support(volume: &Volume<f32>) -> Option<([usize; 3], [usize; 3])> {
+    let dims = volume.dims();
+    let src = volume.data();
+    let (mut lo, mut hi) = ([usize::MAX; 3], [0usize; 3]);
+    for k in 0..dims[2] {
+        for j in 0..dims[1] {
+            let row = &src[dims[0] * (j + dims[1] * k)..][..dims[0]];
+            if let (Some(first), Some(last)) = (row.iter().position(|v| *v != 0.0), row.iter().rposition(|v| *v != 0.0))
+            {
+                for (a, i) in [(0, first), (1, j), (2, k)] {
+                    lo[a] = lo[a].min(i);
+                }
+                for (a, i) in [(0, last), (1, j), (2, k)] {
+                    hi[a] = hi[a].max(i);
+                }
+            }
+        }
+    }
+    (lo[0] != usize::MAX).then_some((lo, hi))
 }
 
 /// The pose moved by the perturbation `delta = (v, w)` about `pivot` (camera frame, mm):

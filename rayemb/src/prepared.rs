@@ -82,6 +82,11 @@ pub struct PreparedInfo {
     /// The block-averaging factors and grids of refinement's volumes (`density_AxBxC`), coarse
     /// to fine as the refinement levels come.
     pub refinement_grids: Vec<([usize; 3], VolumeGrid)>,
+    /// The factors and grids of the bone parts of those volumes (`density_bone_AxBxC`), for
+    /// levels that fit the bone contrast; empty when none does (and in files from before they
+    /// existed).
+    #[serde(default)]
+    pub refinement_bone_grids: Vec<([usize; 3], VolumeGrid)>,
 }
 
 /// A volume's grid in a prepared-CT file.
@@ -148,8 +153,14 @@ impl PreparedCt {
         // their size and takes a second to average down at every load.
         let refinement = match &config.refine {
             Some(rc) => {
-                let density = HuConversion::diffdrr().with_bone_multiplier(config.bone_multiplier).apply(ct)?;
-                RefinePyramid::new(&density, rc.volume_factors())?
+                let conversion = HuConversion::diffdrr().with_bone_multiplier(config.bone_multiplier);
+                let pyramid = RefinePyramid::new(&conversion.apply(ct)?, rc.volume_factors())?;
+                let bone_factors = rc.bone_factors();
+                if bone_factors.is_empty() {
+                    pyramid
+                } else {
+                    pyramid.with_bone_part(&conversion.bone_part(ct)?, bone_factors)?
+                }
             }
             None => RefinePyramid::from_parts(ct.center(), Vec::new())?,
         };
@@ -163,6 +174,7 @@ impl PreparedCt {
             ct_center_mm: ct.center().coords.into(),
             template_grid: VolumeGrid::of(&attenuation),
             refinement_grids: refinement.levels().iter().map(|(f, v)| (*f, VolumeGrid::of(v))).collect(),
+            refinement_bone_grids: refinement.bone_levels().iter().map(|(f, v)| (*f, VolumeGrid::of(v))).collect(),
         };
         Ok(Self { info, templates: templates.raw().to_vec(), points, attenuation, bone: bone_coarse, refinement })
     }
@@ -192,6 +204,9 @@ impl PreparedCt {
         ];
         for (f, v) in self.refinement.levels() {
             tensors.push((density_name(*f), Dtype::F32, v.dims().to_vec(), le32(v.data())));
+        }
+        for (f, v) in self.refinement.bone_levels() {
+            tensors.push((bone_name(*f), Dtype::F32, v.dims().to_vec(), le32(v.data())));
         }
         let bad = |reason: String| RayembError::PreparedFile { path: path.to_path_buf(), reason };
         let mut views = Vec::with_capacity(tensors.len());
@@ -278,8 +293,13 @@ impl PreparedCt {
             levels.push((*f, volume(&density_name(*f), grid)?));
         }
         let center = Point3::from(info.ct_center_mm);
-        let refinement =
-            RefinePyramid::from_parts(center, levels).map_err(|e| bad(format!("refinement volumes: {e}")))?;
+        let mut bone_levels = Vec::with_capacity(info.refinement_bone_grids.len());
+        for (f, grid) in &info.refinement_bone_grids {
+            bone_levels.push((*f, volume(&bone_name(*f), grid)?));
+        }
+        let refinement = RefinePyramid::from_parts(center, levels)
+            .and_then(|p| p.with_bone_levels(bone_levels))
+            .map_err(|e| bad(format!("refinement volumes: {e}")))?;
         Ok(Self { info, templates, points, attenuation, bone, refinement })
     }
 
@@ -326,6 +346,20 @@ impl PreparedCt {
                     given: format!("{missing:?}"),
                 });
             }
+            let held: Vec<[usize; 3]> = self.refinement.bone_levels().iter().map(|(f, _)| *f).collect();
+            let missing: Vec<[usize; 3]> = rc
+                .bone_factors()
+                .into_iter()
+                .filter(|f| !held.iter().any(|g| (0..3).all(|a| f[a].is_multiple_of(g[a]))))
+                .collect();
+            if !missing.is_empty() {
+                return Err(RayembError::PreparedMismatch {
+                    what: "bone parts of refinement's volumes (levels that fit the bone contrast; prepare with this \
+                           refinement)",
+                    prepared: format!("{held:?}"),
+                    given: format!("{missing:?}"),
+                });
+            }
         }
         if preparation != self.info.config {
             let json = |c: &RegistrationConfig| serde_json::to_string(c).unwrap_or_default();
@@ -364,6 +398,11 @@ impl PreparedCt {
 /// The tensor of refinement's volume block-averaged by `f`.
 fn density_name(f: [usize; 3]) -> String {
     format!("density_{}x{}x{}", f[0], f[1], f[2])
+}
+
+/// The tensor of the bone part of refinement's volume block-averaged by `f`.
+fn bone_name(f: [usize; 3]) -> String {
+    format!("density_bone_{}x{}x{}", f[0], f[1], f[2])
 }
 
 /// Two detectors that project alike: sizes equal, intrinsics and distance equal to 1e-9 relative.
@@ -517,6 +556,34 @@ mod tests {
             back.check_mask(&other.bone_mask()),
             Err(RayembError::PreparedMismatch { what: "bone mask", .. })
         ));
+    }
+
+    #[test]
+    fn bone_parts_for_contrast_matching_are_saved_loaded_and_required() {
+        let p = Phantom::builder().dims([40, 40, 40]).build().unwrap();
+        let det = Detector::square(64, 300.0, 1020.0).unwrap();
+        let matched = config().with_refine(Some(crate::refine::RefineConfig::contrast_matched()));
+        let prepared = PreparedCt::new(&weights(1), p.hu(), &p.bone_mask(), &det, &matched).unwrap();
+        // The bone part of the full-resolution level: the conversion's, on that level's grid.
+        let bone = &prepared.refinement.bone_levels();
+        assert_eq!(bone.len(), 1);
+        let expected = HuConversion::diffdrr().with_bone_multiplier(2.0).bone_part(p.hu()).unwrap();
+        assert_eq!((bone[0].0, &bone[0].1), ([1, 1, 1], &expected));
+        assert!(expected.data().iter().any(|v| *v > 0.0));
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("p.safetensors");
+        prepared.save(&path).unwrap();
+        let back = PreparedCt::load(&path).unwrap();
+        assert_eq!((&back.info, &back.refinement), (&prepared.info, &prepared.refinement));
+        Registration::from_prepared(weights(1), back, &det, matched.clone()).unwrap();
+        // A file prepared for the full resolution without the bone part cannot fit the contrast.
+        let full = config().with_refine(Some(crate::refine::RefineConfig::full_resolution()));
+        let plain = PreparedCt::new(&weights(1), p.hu(), &p.bone_mask(), &det, &full).unwrap();
+        assert!(plain.refinement.bone_levels().is_empty());
+        match Registration::from_prepared(weights(1), plain, &det, matched) {
+            Err(RayembError::PreparedMismatch { what, .. }) => assert!(what.starts_with("bone parts"), "{what}"),
+            other => panic!("expected a mismatch, got {:?}", other.map(|_| ())),
+        }
     }
 
     #[test]
