@@ -1,6 +1,8 @@
 //! The refiner: Adam on the se(3) log parameters of a pose perturbation, maximising the image
 //! similarity between DRRs and the X-ray, over a coarse-to-fine schedule of resolutions.
 
+use std::borrow::Cow;
+
 use nalgebra::{Point3, Vector6};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -162,6 +164,17 @@ pub struct Sparse {
     pub fraction: f64,
     /// Seed of the pixel draws.
     pub seed: u64,
+}
+
+/// The distinct volume factors of `levels`, in their order.
+fn distinct_factors<'a>(levels: impl IntoIterator<Item = &'a Level>) -> Vec<[usize; 3]> {
+    let mut out: Vec<[usize; 3]> = Vec::new();
+    for l in levels {
+        if !out.contains(&l.volume_downsample) {
+            out.push(l.volume_downsample);
+        }
+    }
+    out
 }
 
 /// Whether block-averaging by `g` and then by a whole factor per axis gives block-averaging by `f`.
@@ -361,13 +374,7 @@ impl RefineConfig {
     /// assert!(rayemb_refine::RefineConfig::precise().bone_factors().is_empty());
     /// ```
     pub fn bone_factors(&self) -> Vec<[usize; 3]> {
-        let mut out: Vec<[usize; 3]> = Vec::new();
-        for l in self.levels.iter().filter(|l| l.match_bone) {
-            if !out.contains(&l.volume_downsample) {
-                out.push(l.volume_downsample);
-            }
-        }
-        out
+        distinct_factors(self.levels.iter().filter(|l| l.match_bone))
     }
 
     /// The paper's "DiffDRR-only" baseline: the same optimiser run for 150 iterations (the
@@ -394,13 +401,7 @@ impl RefineConfig {
     /// assert_eq!(c.volume_factors(), vec![[8, 8, 4], [4, 4, 2], [2, 2, 1]]);
     /// ```
     pub fn volume_factors(&self) -> Vec<[usize; 3]> {
-        let mut out: Vec<[usize; 3]> = Vec::new();
-        for l in &self.levels {
-            if !out.contains(&l.volume_downsample) {
-                out.push(l.volume_downsample);
-            }
-        }
-        out
+        distinct_factors(&self.levels)
     }
 
     /// Sets the coarse-to-fine schedule (at least one level, each valid).
@@ -805,20 +806,24 @@ impl RefinePyramid {
 
     /// A level the pyramid does not hold, block-averaged from the coarsest held level whose
     /// factors divide `factors`.
-    fn derived(&self, factors: [usize; 3]) -> Result<Volume<f32>, RefineError> {
+    fn derived(&self, factors: [usize; 3]) -> Result<Cow<'_, Volume<f32>>, RefineError> {
         derive(&self.levels, factors, "volume")
     }
 }
 
 /// The volume of `factors` from `held`: the held one, or one block-averaged from the coarsest
 /// held level whose factors divide them.
-fn derive(held: &[([usize; 3], Volume<f32>)], factors: [usize; 3], what: &str) -> Result<Volume<f32>, RefineError> {
+fn derive<'a>(
+    held: &'a [([usize; 3], Volume<f32>)],
+    factors: [usize; 3],
+    what: &str,
+) -> Result<Cow<'a, Volume<f32>>, RefineError> {
     if let Some((_, v)) = held.iter().find(|(g, _)| *g == factors) {
-        return Ok(v.clone());
+        return Ok(Cow::Borrowed(v));
     }
     let source = held.iter().filter(|(g, _)| divides(*g, factors)).max_by_key(|(g, _)| g[0] * g[1] * g[2]);
     match source {
-        Some((g, v)) => Ok(v.downsample([factors[0] / g[0], factors[1] / g[1], factors[2] / g[2]])?),
+        Some((g, v)) => Ok(Cow::Owned(v.downsample([factors[0] / g[0], factors[1] / g[1], factors[2] / g[2]])?)),
         None => Err(RefineError::InvalidParameter {
             what: "levels",
             reason: format!(
@@ -897,12 +902,20 @@ impl Refiner {
     ) -> Result<Self, RefineError> {
         volume.check_same_grid(bone_part)?;
         Self::build(config, volume.center(), |f, bone| {
-            let at = |v: &Volume<f32>| if f == [1, 1, 1] { Ok(v.clone()) } else { v.downsample(f) };
+            if f == [1, 1, 1] {
+                return if bone {
+                    let (v, b) = MarchVolume::pair(volume, bone_part)?;
+                    Ok((v, Some(b)))
+                } else {
+                    Ok((MarchVolume::new(volume)?, None))
+                };
+            }
+            let v = volume.downsample(f)?;
             if bone {
-                let (v, b) = MarchVolume::pair(&at(volume)?, &at(bone_part)?)?;
+                let (v, b) = MarchVolume::pair(&v, &bone_part.downsample(f)?)?;
                 Ok((v, Some(b)))
             } else {
-                Ok((MarchVolume::new(&at(volume)?)?, None))
+                Ok((MarchVolume::new(&v)?, None))
             }
         })
     }
@@ -929,15 +942,12 @@ impl Refiner {
     pub fn from_pyramid(pyramid: &RefinePyramid, config: RefineConfig) -> Result<Self, RefineError> {
         Self::build(config, pyramid.center, |f, bone| {
             if !bone {
-                return match pyramid.levels.iter().find(|(g, _)| *g == f) {
-                    Some((_, v)) => Ok((MarchVolume::new(v)?, None)),
-                    None => Ok((MarchVolume::new(&pyramid.derived(f)?)?, None)),
-                };
+                return Ok((MarchVolume::new(&*pyramid.derived(f)?)?, None));
             }
             if !pyramid.bone.iter().any(|(g, _)| divides(*g, f)) {
                 return Err(no_bone_part(f));
             }
-            let (v, b) = MarchVolume::pair(&pyramid.derived(f)?, &derive(&pyramid.bone, f, "bone part")?)?;
+            let (v, b) = MarchVolume::pair(&*pyramid.derived(f)?, &*derive(&pyramid.bone, f, "bone part")?)?;
             Ok((v, Some(b)))
         })
     }
@@ -1437,26 +1447,11 @@ impl LevelWorkspace {
         mask: Option<&Image>,
         similarity: &Similarity,
     ) -> Result<f64, RefineError> {
-        if self.subset.is_empty() {
-            marcher.render_into(volume, camera, pivot, None, &mut self.values, None)?;
-            similarity.evaluate_masked_with(
-                &mut self.similarity,
-                &self.values,
-                image.data(),
-                mask.map(Image::data),
-                image.height(),
-                image.width(),
-                None,
-            )
-        } else {
-            marcher.render_into(volume, camera, pivot, Some(&self.subset), &mut self.values, None)?;
-            match mask {
-                None => global_ncc(&self.values, &self.fixed, None),
-                Some(_) => global_ncc_drawn(&self.values, &self.fixed, &self.fixed_weights, None),
-            }
-        }
+        self.evaluate(marcher, volume, camera, pivot, image, mask, similarity, false)
     }
 
+    /// The similarity at `camera` and its gradient with respect to the pose perturbation; in
+    /// sparse mode on a fresh draw of pixels.
     #[allow(clippy::too_many_arguments)]
     fn score_and_gradient(
         &mut self,
@@ -1469,36 +1464,45 @@ impl LevelWorkspace {
         similarity: &Similarity,
         rng: Option<&mut ChaCha8Rng>,
     ) -> Result<(f64, Vector6<f64>), RefineError> {
-        let score = match rng {
-            Some(rng) => {
-                self.draw(rng, image, mask);
-                marcher.render_into(
-                    volume,
-                    camera,
-                    pivot,
-                    Some(&self.subset),
-                    &mut self.values,
-                    Some(&mut self.jacobian),
-                )?;
-                match mask {
-                    None => global_ncc(&self.values, &self.fixed, Some(&mut self.grad))?,
-                    Some(_) => global_ncc_drawn(&self.values, &self.fixed, &self.fixed_weights, Some(&mut self.grad))?,
-                }
-            }
-            None => {
-                marcher.render_into(volume, camera, pivot, None, &mut self.values, Some(&mut self.jacobian))?;
-                similarity.evaluate_masked_with(
-                    &mut self.similarity,
-                    &self.values,
-                    image.data(),
-                    mask.map(Image::data),
-                    image.height(),
-                    image.width(),
-                    Some(&mut self.grad),
-                )?
-            }
-        };
+        if let Some(rng) = rng {
+            self.draw(rng, image, mask);
+        }
+        let score = self.evaluate(marcher, volume, camera, pivot, image, mask, similarity, true)?;
         Ok((score, pose_gradient(&self.grad, &self.jacobian)?))
+    }
+
+    /// The similarity at `camera` (in sparse mode on the pixels drawn last: global NCC), with
+    /// the pixels' gradient and the pose Jacobian filled in when `gradient`.
+    #[allow(clippy::too_many_arguments)]
+    fn evaluate(
+        &mut self,
+        marcher: &RayMarcher,
+        volume: &MarchVolume,
+        camera: &Camera,
+        pivot: &Point3<f64>,
+        image: &Image,
+        mask: Option<&Image>,
+        similarity: &Similarity,
+        gradient: bool,
+    ) -> Result<f64, RefineError> {
+        let sparse = !self.subset.is_empty();
+        let pixels = sparse.then_some(self.subset.as_slice());
+        let jacobian = gradient.then_some(self.jacobian.as_mut_slice());
+        marcher.render_into(volume, camera, pivot, pixels, &mut self.values, jacobian)?;
+        let grad = gradient.then_some(self.grad.as_mut_slice());
+        match (sparse, mask) {
+            (true, None) => global_ncc(&self.values, &self.fixed, grad),
+            (true, Some(_)) => global_ncc_drawn(&self.values, &self.fixed, &self.fixed_weights, grad),
+            (false, _) => similarity.evaluate_masked_with(
+                &mut self.similarity,
+                &self.values,
+                image.data(),
+                mask.map(Image::data),
+                image.height(),
+                image.width(),
+                grad,
+            ),
+        }
     }
 }
 
