@@ -478,7 +478,10 @@ pub fn pose_gradient(weights: &[f64], jacobian: &[[f32; 6]]) -> Result<Vector6<f
     if weights.len() != jacobian.len() {
         return Err(RefineError::SizeMismatch { what: "pixel gradient", expected: jacobian.len(), got: weights.len() });
     }
-    let g = weights
+    // Chunk sums collected in order and added in order: rayon's `reduce` combines them in an
+    // order that depends on how the work was split, and the flat depth of the refinement's
+    // objective turns those last bits into different registrations from run to run.
+    let partial: Vec<[f64; 6]> = weights
         .par_chunks(1024)
         .zip(jacobian.par_chunks(1024))
         .map(|(w, j)| {
@@ -490,7 +493,8 @@ pub fn pose_gradient(weights: &[f64], jacobian: &[[f32; 6]]) -> Result<Vector6<f
             }
             acc
         })
-        .reduce(|| [0.0; 6], |a, b| std::array::from_fn(|i| a[i] + b[i]));
+        .collect();
+    let g = partial.iter().fold([0.0; 6], |a, b| std::array::from_fn(|i| a[i] + b[i]));
     Ok(Vector6::from_column_slice(&g))
 }
 
