@@ -504,6 +504,23 @@ mod tests {
     use rayemb_drr::{Phantom, Renderer, Trilinear};
     use rayemb_geom::{CArmPose, Detector};
 
+    /// The pose gradient is the same to the last bit however rayon splits the work: the
+    /// refinement's flat depth turns a last-bit difference into a different registration.
+    #[test]
+    fn pose_gradient_is_bit_reproducible_across_thread_pools() {
+        let n = 200_003;
+        let w: Vec<f64> = (0..n).map(|i| ((i as f64) * 0.37).sin() * 1e-3).collect();
+        let j: Vec<[f32; 6]> = (0..n).map(|i| std::array::from_fn(|a| ((i * (a + 1)) as f32 * 0.013).cos())).collect();
+        let reference = pose_gradient(&w, &j).unwrap();
+        for threads in [1, 2, 3, 8] {
+            let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+            for _ in 0..5 {
+                let g = pool.install(|| pose_gradient(&w, &j).unwrap());
+                assert_eq!(g, reference, "{threads} threads");
+            }
+        }
+    }
+
     fn setup() -> (MarchVolume, Camera, Point3<f64>, Volume<f32>) {
         let mu = Phantom::builder().seed(2).dims([40, 40, 40]).build().unwrap().attenuation().unwrap();
         let vol = MarchVolume::new(&mu).unwrap();
