@@ -804,6 +804,23 @@ impl RefinePyramid {
         self.levels.iter().any(|(g, _)| divides(*g, factors))
     }
 
+    /// [`provides`](Self::provides) for the bone parts ([`bone_levels`](Self::bone_levels)):
+    /// whether a level that fits the bone contrast at `factors` can be had.
+    ///
+    /// ```
+    /// # use rayemb_drr::{HuConversion, Phantom};
+    /// # let p = Phantom::builder().dims([32, 32, 32]).build()?;
+    /// # let c = HuConversion::diffdrr();
+    /// let plain = rayemb_refine::RefinePyramid::new(&c.apply(p.hu())?, [[2, 2, 1]])?;
+    /// assert!(!plain.provides_bone([2, 2, 1]));
+    /// let with_bone = plain.with_bone_part(&c.bone_part(p.hu())?, [[2, 2, 1]])?;
+    /// assert!(with_bone.provides_bone([4, 4, 2]) && !with_bone.provides_bone([1, 1, 1]));
+    /// # Ok::<(), Box<dyn std::error::Error>>(())
+    /// ```
+    pub fn provides_bone(&self, factors: [usize; 3]) -> bool {
+        self.bone.iter().any(|(g, _)| divides(*g, factors))
+    }
+
     /// A level the pyramid does not hold, block-averaged from the coarsest held level whose
     /// factors divide `factors`.
     fn derived(&self, factors: [usize; 3]) -> Result<Cow<'_, Volume<f32>>, RefineError> {
@@ -944,7 +961,7 @@ impl Refiner {
             if !bone {
                 return Ok((MarchVolume::new(&*pyramid.derived(f)?)?, None));
             }
-            if !pyramid.bone.iter().any(|(g, _)| divides(*g, f)) {
+            if !pyramid.provides_bone(f) {
                 return Err(no_bone_part(f));
             }
             let (v, b) = MarchVolume::pair(&*pyramid.derived(f)?, &*derive(&pyramid.bone, f, "bone part")?)?;
@@ -1210,7 +1227,8 @@ impl Refiner {
                 let similarity = &self.config.similarity;
                 let base = perturb(&p0, &pivot, &best.1);
                 let (pose, score, shift) = search_depth(&search, &base, &self.center, |pose| {
-                    ws.score(&marcher, volume, &Camera::new(detector, *pose), &pivot, image, mask, similarity)
+                    let camera = Camera::new(detector, *pose);
+                    ws.evaluate(&marcher, volume, &camera, &pivot, image, mask, similarity, false)
                 })?;
                 searched = Some((pose, score, shift));
             }
@@ -1434,22 +1452,6 @@ impl LevelWorkspace {
         }
     }
 
-    /// The similarity at `camera` without its gradient; in sparse mode on the pixels drawn
-    /// last, so that scores of one search compare.
-    #[allow(clippy::too_many_arguments)]
-    fn score(
-        &mut self,
-        marcher: &RayMarcher,
-        volume: &MarchVolume,
-        camera: &Camera,
-        pivot: &Point3<f64>,
-        image: &Image,
-        mask: Option<&Image>,
-        similarity: &Similarity,
-    ) -> Result<f64, RefineError> {
-        self.evaluate(marcher, volume, camera, pivot, image, mask, similarity, false)
-    }
-
     /// The similarity at `camera` and its gradient with respect to the pose perturbation; in
     /// sparse mode on a fresh draw of pixels.
     #[allow(clippy::too_many_arguments)]
@@ -1471,8 +1473,9 @@ impl LevelWorkspace {
         Ok((score, pose_gradient(&self.grad, &self.jacobian)?))
     }
 
-    /// The similarity at `camera` (in sparse mode on the pixels drawn last: global NCC), with
-    /// the pixels' gradient and the pose Jacobian filled in when `gradient`.
+    /// The similarity at `camera` (in sparse mode on the pixels drawn last, global NCC, so that
+    /// the scores of one depth search compare), with the pixels' gradient and the pose Jacobian
+    /// filled in when `gradient`.
     #[allow(clippy::too_many_arguments)]
     fn evaluate(
         &mut self,

@@ -347,11 +347,8 @@ impl PreparedCt {
                 });
             }
             let held: Vec<[usize; 3]> = self.refinement.bone_levels().iter().map(|(f, _)| *f).collect();
-            let missing: Vec<[usize; 3]> = rc
-                .bone_factors()
-                .into_iter()
-                .filter(|f| !held.iter().any(|g| (0..3).all(|a| f[a].is_multiple_of(g[a]))))
-                .collect();
+            let missing: Vec<[usize; 3]> =
+                rc.bone_factors().into_iter().filter(|f| !self.refinement.provides_bone(*f)).collect();
             if !missing.is_empty() {
                 return Err(RayembError::PreparedMismatch {
                     what: "bone parts of refinement's volumes (levels that fit the bone contrast; prepare with this \
