@@ -31,6 +31,16 @@ use rayemb_dev::eval_dev::EvalDev;
 struct Args {
     /// A dataset directory in the eval-dev format.
     dataset: PathBuf,
+    /// Give the registration each view's recorded field of view (`case.json`'s `fov_circle`,
+    /// `fov_rect`), as a user passing `--fov-circle` would; otherwise none.
+    #[arg(long, conflicts_with = "auto_fov")]
+    recorded_fov: bool,
+    /// Let the registration find each view's field of view (`Xray::with_detected_fov`).
+    #[arg(long)]
+    auto_fov: bool,
+    /// Outlier rejection on every refinement level (`rayemb::refine::OutlierRejection`).
+    #[arg(long)]
+    reject_outliers: bool,
     /// Its CT (NIfTI, HU).
     ct: PathBuf,
     /// The CT's bone mask: a TotalSegmentator label map or a binary 0/1 mask (all 0 and 1:
@@ -99,6 +109,12 @@ fn main() -> Result<(), rayemb_dev::DevError> {
     if args.match_contrast {
         config = config.with_refine(Some(rayemb::refine::RefineConfig::contrast_matched()));
     }
+    if args.reject_outliers
+        && let Some(r) = config.refine.clone()
+    {
+        let robust = r.with_outlier_rejection(Some(rayemb::refine::OutlierRejection::default()))?;
+        config = config.with_refine(Some(robust));
+    }
     if args.print_config {
         println!("{}", serde_json::to_string_pretty(&config)?);
         return Ok(());
@@ -118,7 +134,8 @@ fn main() -> Result<(), rayemb_dev::DevError> {
     for i in 0..n {
         let case = set.load(i)?;
         let t = Instant::now();
-        let view = RegisteredView::new(&registration, &case, &landmarks);
+        let xray = case.xray(args.recorded_fov).and_then(|x| if args.auto_fov { x.with_detected_fov() } else { Ok(x) });
+        let view = xray.and_then(|x| RegisteredView::with_xray(&registration, &case, &x, &landmarks));
         let ms = t.elapsed().as_secs_f64() * 1e3;
         times.push(ms);
         // A view the pipeline cannot register counts as a gross failure, as in the paper.

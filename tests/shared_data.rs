@@ -42,3 +42,21 @@ fn vhf_reads_in_lps_with_its_bone() {
 fn abdomen_pelvis_reads_in_ras_int32_with_its_bone() {
     check_ct("data/abdomen_pelvis.nii.gz", "data/abdomen_pelvis_bone.nii.gz", "eval-abdomen-pelvis");
 }
+
+/// The field of view found in the pixels (`Xray::with_detected_fov`) takes nothing from the
+/// DiffDRR benchmarks' views, which have no circle, blades or plateaus (their partial views
+/// included): detection on by default in `rayemb register` must not cost them pixels.
+#[test]
+#[ignore = "needs ../shared/eval-dev, eval-vhf and eval-abdomen-pelvis (CI runs it with --ignored)"]
+fn no_field_of_view_is_found_on_the_diffdrr_benchmarks() {
+    for set in ["eval-dev", "eval-vhf", "eval-abdomen-pelvis"] {
+        let eval = EvalDev::open(shared(set)).unwrap_or_else(|e| panic!("{set}: {e}"));
+        for case in eval.cases() {
+            let case = case.unwrap_or_else(|e| panic!("{set}: {e}"));
+            let xray = case.xray(false).and_then(|x| x.with_detected_fov()).unwrap_or_else(|e| panic!("{e}"));
+            let fov = xray.fov();
+            let masked = fov.mask.as_ref().map_or(0, |m| m.data().iter().filter(|v| **v < 0.5).count());
+            assert!(fov.circle.is_none() && masked == 0, "{set} {}: circle {:?}, {masked} px masked", case.name, fov.circle);
+        }
+    }
+}

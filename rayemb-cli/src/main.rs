@@ -7,6 +7,7 @@
 //!     --out CT.prepared.safetensors
 //! rayemb register --prepared CT.prepared.safetensors --xray FILE --sdd 1020 --pixel-spacing 0.1953125
 //! rayemb render --ct CT.nii.gz --view 20,-10,0,850 --out drr.png
+//! rayemb render --ct CT.nii.gz --view 20,-10,0,850 --physics --kvp 90 --spr 1.5 --out xray.png --record xray.json
 //! rayemb evaluate ../shared/eval-dev data/cxr.nii.gz data/mask.nii.gz --weights weights/cxr.safetensors
 //! rayemb train --ct CT.nii.gz --mask MASK.nii.gz --downsample 2,2,1 --contrast hu --lr 1e-3 \
 //!     --final-lr-fraction 0.05 --steps 1500 --out W.safetensors
@@ -19,6 +20,7 @@
 mod evaluate;
 mod figures;
 mod overlay;
+mod render;
 mod train;
 
 use std::path::{Path, PathBuf};
@@ -26,12 +28,12 @@ use std::process::ExitCode;
 use std::time::Instant;
 
 use clap::{Parser, Subcommand};
-use rayemb::drr::{BoneSource, HuConversion, Mask, Renderer, Siddon, Volume};
+use rayemb::drr::{BoneSource, Mask, Volume};
 use rayemb::embed::Weights;
-use rayemb::geom::{CArmPose, Camera, Detector, Pose};
-use rayemb::image::{Circle, FieldOfView, Image, IntensityModel, PngOptions, Window, XrayFile, XrayMeta};
+use rayemb::geom::{CArmPose, Detector, Pose};
+use rayemb::image::{Circle, FieldOfView, Image, IntensityModel, XrayFile, XrayMeta};
 use rayemb::prepared::PreparedCt;
-use rayemb::refine::RefineConfig;
+use rayemb::refine::{OutlierRejection, RefineConfig};
 use rayemb::{RayembError, Registration, RegistrationConfig, Xray};
 
 #[global_allocator]
@@ -57,7 +59,7 @@ enum Command {
     /// save it, so that `register --prepared` starts in a second instead of a minute.
     Prepare(Box<PrepareArgs>),
     /// Render a DRR of a CT at a C-arm view as a PNG.
-    Render(RenderArgs),
+    Render(Box<RenderArgs>),
     /// Train a ray-embedding encoder on DRRs of the phantom, a CT or a manifest of CTs
     /// (self-supervised; resumable with --resume); prints JSON when done.
     Train(Box<train::TrainArgs>),
@@ -126,6 +128,11 @@ struct RegisterArgs {
     /// Field of view: a mask image of the X-ray's size (non-zero inside).
     #[arg(long)]
     fov_mask: Option<PathBuf>,
+    /// Do not look for the field of view in the pixels. Without this, and with no --fov-*
+    /// given, an image intensifier's circle, collimator blades and saturated or clipped
+    /// plateaus are found and left out (`Xray::with_detected_fov`).
+    #[arg(long)]
+    no_auto_fov: bool,
     #[command(flatten)]
     setup: SetupArgs,
     /// Stop at the PnP pose.
@@ -165,6 +172,10 @@ struct SetupArgs {
     /// refinement; a prepared CT must have been prepared with it).
     #[arg(long, conflicts_with_all = ["full_resolution", "match_intensity"])]
     match_contrast: bool,
+    /// Leave the pixels the CT cannot explain (steel, cables) out of the refinement's
+    /// similarity (`OutlierRejection` on every level), over whichever refinement is chosen.
+    #[arg(long)]
+    reject_outliers: bool,
 }
 
 #[derive(clap::Args)]
@@ -187,7 +198,7 @@ struct PrepareArgs {
 }
 
 #[derive(clap::Args)]
-struct RenderArgs {
+pub(crate) struct RenderArgs {
     /// The CT: a NIfTI file (HU) or a directory holding one DICOM series.
     #[arg(long)]
     ct: PathBuf,
@@ -204,9 +215,12 @@ struct RenderArgs {
     /// Source-to-detector distance (mm).
     #[arg(long, default_value_t = 1020.0)]
     sdd: f64,
-    /// The PNG to write (8-bit, bone bright).
+    /// The PNG to write: 8-bit with bone bright for a DRR; with the physics, the stored values
+    /// as a 16-bit PNG (raw counts or processed, as the physics says).
     #[arg(long)]
     out: PathBuf,
+    #[command(flatten)]
+    physics: render::PhysicsArgs,
 }
 
 /// Why the command failed, with the exit code scripts see.
@@ -238,7 +252,7 @@ fn main() -> ExitCode {
     let result = match cli.command {
         Command::Register(args) => register(*args),
         Command::Prepare(args) => prepare(*args),
-        Command::Render(args) => render(args),
+        Command::Render(args) => render::render(*args),
         Command::Train(args) => train::train(*args),
         Command::Evaluate(args) => evaluate::evaluate(*args),
     };
@@ -382,7 +396,7 @@ fn config_for(setup: &SetupArgs, base: RegistrationConfig) -> Result<Registratio
         Some(seed) => config.with_seed(seed),
         None => config,
     };
-    Ok(if setup.full_resolution {
+    let config = if setup.full_resolution {
         config.with_refine(Some(RefineConfig::full_resolution()))
     } else if setup.match_intensity {
         config.with_refine(Some(RefineConfig::intensity_matched()))
@@ -390,6 +404,16 @@ fn config_for(setup: &SetupArgs, base: RegistrationConfig) -> Result<Registratio
         config.with_refine(Some(RefineConfig::contrast_matched()))
     } else {
         config
+    };
+    Ok(match (&config.refine, setup.reject_outliers) {
+        (Some(r), true) => {
+            let r = r
+                .clone()
+                .with_outlier_rejection(Some(OutlierRejection::default()))
+                .map_err(input("--reject-outliers"))?;
+            config.with_refine(Some(r))
+        }
+        _ => config,
     })
 }
 
@@ -451,7 +475,11 @@ fn register(args: RegisterArgs) -> Result<(), CliError> {
         }
     };
 
-    let xray = Xray::new(file.image.clone()).with_intensity(intensity).with_fov(fov);
+    let given_fov = !fov.is_full();
+    let mut xray = Xray::new(file.image.clone()).with_intensity(intensity).with_fov(fov);
+    if !given_fov && !args.no_auto_fov {
+        xray = xray.with_detected_fov().map_err(input("X-ray field of view"))?;
+    }
     let result = registration.register_xray(&xray).map_err(|e| match e {
         RayembError::Image(_) | RayembError::XraySize { .. } => CliError::Input(format!("X-ray: {e}")),
         other => CliError::Failed(other.to_string()),
@@ -481,6 +509,11 @@ fn register(args: RegisterArgs) -> Result<(), CliError> {
         "agreement": result.agreement,
         "warnings": result.warnings.iter().map(|w| w.to_string()).collect::<Vec<_>>(),
         "intensity": intensity.name(),
+        "fov": {
+            "circle": xray.fov().circle.map(|c| [c.u, c.v, c.radius]),
+            "masked_pixels": xray.fov().mask.as_ref().map(|m| m.data().iter().filter(|v| **v < 0.5).count()),
+            "found_in_pixels": !given_fov && !args.no_auto_fov,
+        },
         "detector": {
             "height": h,
             "width": w,
@@ -530,22 +563,6 @@ fn prepare(args: PrepareArgs) -> Result<(), CliError> {
             "working_detector": info.working_detector,
             "ms": ms(start),
         })
-    );
-    Ok(())
-}
-
-fn render(args: RenderArgs) -> Result<(), CliError> {
-    let ct = Volume::open(&args.ct).map_err(input(format!("CT {}", args.ct.display())))?;
-    let [lao, cra, inplane, sid] = args.view;
-    let mu = HuConversion::physical().apply(&ct).map_err(input("CT"))?;
-    let view = CArmPose::new(lao.to_radians(), cra.to_radians(), inplane.to_radians(), sid, mu.center());
-    view.validate().map_err(input("--view"))?;
-    let detector = Detector::square(args.size, args.field, args.sdd).map_err(input("detector"))?;
-    let drr = Siddon::default().render(&mu, &Camera::new(detector, view.world_to_camera())).map_err(input("DRR"))?;
-    drr.save_png(&args.out, &PngOptions::default().with_window(Window::MinMax)).map_err(input(args.out.display()))?;
-    println!(
-        "{}",
-        serde_json::json!({"out": args.out, "world_to_camera": rows(&view.world_to_camera()), "height": args.size, "width": args.size})
     );
     Ok(())
 }

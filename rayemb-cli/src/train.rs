@@ -34,6 +34,10 @@ pub(crate) struct TrainArgs {
     /// HU gain/offset, bone density, truncation, table and limbs removed, 1-3 mm spacing).
     #[arg(long)]
     anatomy: bool,
+    /// The share of training views simulated physically (`rayemb::physics`, every effect
+    /// drawn from `PhysicsRandomizer`'s ranges) instead of rendered as DRRs (0 to 1).
+    #[arg(long, default_value_t = 0.0)]
+    physics: f64,
     /// Block-average the CT by these factors first (for example 2,2,1).
     #[arg(long, value_parser = crate::list::<usize, 3>)]
     downsample: Option<[usize; 3]>,
@@ -186,6 +190,10 @@ pub(crate) fn train(args: TrainArgs) -> Result<(), CliError> {
     config.time_budget_s = args.minutes.map(|m| m * 60.0);
     config.decay_over_time_budget = args.decay_over_minutes;
     config.anatomy = args.anatomy.then(AnatomyAugmentation::default);
+    if !(0.0..=1.0).contains(&args.physics) {
+        return Err(CliError::Input(format!("--physics {} is not a share in [0, 1]", args.physics)));
+    }
+    config.augmentation.physics = args.physics;
     let checkpoint = args.checkpoint.clone().unwrap_or_else(|| args.out.with_extension("checkpoint.safetensors"));
     for dir in [checkpoint.parent(), args.out.parent()].into_iter().flatten() {
         if !dir.as_os_str().is_empty() {

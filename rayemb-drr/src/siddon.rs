@@ -334,6 +334,76 @@ impl Siddon {
     }
 }
 
+impl Siddon {
+    /// Per-material DRRs of a CT decomposed into materials, in one walk of each ray: voxel `i`
+    /// adds `base[i] × length` to channel `labels[i]` (its base material, `0..base_channels`)
+    /// and `mixed[i] × length` to the last channel (a material mixed into any voxel, such as
+    /// bone into soft tissue). With densities in g/cm³ each channel is a material's areal
+    /// density along the ray (g/cm³ × mm), what a polychromatic projection needs. Returns
+    /// `base_channels + 1` images; labels at or above `base_channels` are an error.
+    ///
+    /// ```
+    /// use rayemb_drr::{Renderer, Siddon, Volume};
+    /// use rayemb_drr::nalgebra::Matrix4;
+    /// use rayemb_geom::{CArmPose, Camera, Detector};
+    /// let dims = [8, 8, 8];
+    /// let labels = Volume::new(dims, (0..512).map(|i| (i % 2) as u16).collect(), Matrix4::identity())?;
+    /// let base = Volume::filled(dims, 1.0f32, Matrix4::identity())?;
+    /// let bone = Volume::filled(dims, 0.5f32, Matrix4::identity())?;
+    /// let camera = Camera::new(Detector::square(4, 40.0, 1020.0)?, CArmPose::ap(500.0, base.center()).world_to_camera());
+    /// let ch = Siddon::default().render_materials(&labels, &base, &bone, 2, &camera)?;
+    /// let all = Siddon::default().render(&base, &camera)?;
+    /// let sum = ch[0].get(2, 2) + ch[1].get(2, 2);
+    /// assert!((sum - all.get(2, 2)).abs() < 1e-4 && (ch[2].get(2, 2) - 0.5 * all.get(2, 2)).abs() < 1e-4);
+    /// # Ok::<(), Box<dyn std::error::Error>>(())
+    /// ```
+    pub fn render_materials(
+        &self,
+        labels: &LabelMap,
+        base: &Volume<f32>,
+        mixed: &Volume<f32>,
+        base_channels: usize,
+        camera: &Camera,
+    ) -> Result<Vec<Image>, DrrError> {
+        base.check_same_grid(labels)?;
+        base.check_same_grid(mixed)?;
+        if base_channels == 0 || base_channels >= u16::MAX as usize {
+            return Err(DrrError::InvalidParameter {
+                what: "material channels",
+                reason: format!("{base_channels} base channels (1 to 65534)"),
+            });
+        }
+        if let Some(l) = labels.data().iter().find(|l| **l as usize >= base_channels) {
+            return Err(DrrError::InvalidParameter {
+                what: "material labels",
+                reason: format!("label {l} with {base_channels} base channels"),
+            });
+        }
+        let frame = RayFrame::new(base, camera)?;
+        let (h, w) = (camera.detector().height(), camera.detector().width());
+        let nc = base_channels + 1;
+        let (bb, lb, mb) = (base.bricks(), labels.bricks(), mixed.bricks());
+        let (data, lab, mix) = (&bb.data, &lb.data, &mb.data);
+        let alpha_max = self.extent.alpha_max();
+        let mut interleaved = vec![0f32; h * w * nc];
+        interleaved.par_chunks_mut(w * nc).enumerate().for_each(|(r, row)| {
+            let mut acc = vec![0f64; nc];
+            for c in 0..w {
+                acc.iter_mut().for_each(|a| *a = 0.0);
+                let (t, len) = frame.pixel_target(camera, r * w + c);
+                traverse(base.dims(), &bb.tables, &frame.source, &t, alpha_max, |i, da| {
+                    acc[lab[i] as usize] += data[i] as f64 * da;
+                    acc[nc - 1] += mix[i] as f64 * da;
+                });
+                for k in 0..nc {
+                    row[c * nc + k] = (acc[k] * len) as f32;
+                }
+            }
+        });
+        (0..nc).map(|k| Ok(Image::new(h, w, interleaved.iter().skip(k).step_by(nc).copied().collect())?)).collect()
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

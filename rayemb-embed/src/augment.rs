@@ -49,6 +49,11 @@ pub struct Augmentation {
     pub noise: Range,
     /// Probability of inverting the image.
     pub invert: f64,
+    /// Probability that a view is simulated physically instead (`rayemb_physics`: every effect
+    /// drawn from `PhysicsRandomizer`'s default ranges, then read as the registration reads an
+    /// X-ray); 0 by default, as the paper trains.
+    #[serde(default)]
+    pub physics: f64,
 }
 
 impl Default for Augmentation {
@@ -67,6 +72,7 @@ impl Default for Augmentation {
             blur: [0.0, 1.2],
             noise: [0.005, 0.03],
             invert: 0.0,
+            physics: 0.0,
         }
     }
 }
@@ -98,7 +104,7 @@ pub(crate) fn degrade(img: &Image, rng: &mut ChaCha8Rng, a: &Augmentation) -> Re
     let (h, w) = (img.height(), img.width());
     let norm = img.normalized();
     let sigma = uniform(rng, a.blur) as f32;
-    let mut v = if sigma > 0.05 { gaussian_blur(norm.data(), h, w, sigma) } else { norm.data().to_vec() };
+    let mut v = if sigma > 0.05 { rayemb_image::gaussian_blur(norm.data(), h, w, sigma) } else { norm.data().to_vec() };
     let gamma = uniform(rng, a.gamma) as f32;
     let noise = uniform(rng, a.noise) as f32;
     let invert = rng.random::<f64>() < a.invert;
@@ -111,33 +117,6 @@ pub(crate) fn degrade(img: &Image, rng: &mut ChaCha8Rng, a: &Augmentation) -> Re
         *x = if invert { 1.0 - y } else { y };
     }
     Ok(v)
-}
-
-fn gaussian_blur(v: &[f32], h: usize, w: usize, sigma: f32) -> Vec<f32> {
-    let r = (3.0 * sigma).ceil() as isize;
-    let k: Vec<f32> = (-r..=r).map(|i| (-(i * i) as f32 / (2.0 * sigma * sigma)).exp()).collect();
-    let s: f32 = k.iter().sum();
-    let k: Vec<f32> = k.iter().map(|x| x / s).collect();
-    let pass = |src: &[f32], horizontal: bool| -> Vec<f32> {
-        let mut out = vec![0f32; h * w];
-        for y in 0..h {
-            for x in 0..w {
-                let mut acc = 0.0;
-                for (t, kk) in k.iter().enumerate() {
-                    let o = t as isize - r;
-                    let (yy, xx) = if horizontal {
-                        (y as isize, (x as isize + o).clamp(0, w as isize - 1))
-                    } else {
-                        ((y as isize + o).clamp(0, h as isize - 1), x as isize)
-                    };
-                    acc += kk * src[yy as usize * w + xx as usize];
-                }
-                out[y * w + x] = acc;
-            }
-        }
-        out
-    };
-    pass(&pass(v, true), false)
 }
 
 #[cfg(test)]
@@ -158,17 +137,6 @@ mod tests {
             assert!(c.x.abs() <= 80.0 * 3f64.sqrt() + 1e-9 && c.y.abs() <= 80.0 * 3f64.sqrt() + 1e-9, "{c}");
             assert!(c.z > 780.0 - 150.0 && c.z < 920.0 + 150.0, "{c}");
         }
-    }
-
-    #[test]
-    fn blur_keeps_constants_and_mass() {
-        let (h, w) = (9, 11);
-        let flat = vec![0.7f32; h * w];
-        assert!(gaussian_blur(&flat, h, w, 1.3).iter().all(|v| (v - 0.7).abs() < 1e-6));
-        let mut spike = vec![0f32; h * w];
-        spike[4 * w + 5] = 1.0;
-        let b = gaussian_blur(&spike, h, w, 1.0);
-        assert!((b.iter().sum::<f32>() - 1.0).abs() < 1e-4 && b[4 * w + 5] < 0.5 && b[4 * w + 6] > 0.05);
     }
 
     #[test]

@@ -8,7 +8,8 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rayemb_drr::{BONE_HU, HuConversion, MU_WATER, Mask, Siddon, Volume};
 use rayemb_geom::{Camera, Detector};
-use rayemb_image::Image;
+use rayemb_image::{Image, IntensityModel};
+use rayemb_physics::{Decomposition, Display, MaterialCt, PhysicsConfig, simulate};
 use serde::{Deserialize, Serialize};
 
 use crate::anatomy::{AnatomyAugmentation, AnatomySource, AnatomyTransform, body_mask, variant};
@@ -60,6 +61,8 @@ pub struct TrainingScene {
     bone: Volume<f32>,
     mask: Mask,
     body: OnceLock<Mask>,
+    /// The scene as materials, for physically simulated views; built on first use.
+    materials: OnceLock<MaterialCt>,
     pub(crate) points: Vec<Point3<f64>>,
     pub(crate) isocenter: Point3<f64>,
     pub(crate) weight: f64,
@@ -90,6 +93,7 @@ impl TrainingScene {
             bone: hard,
             mask: bone.clone(),
             body: OnceLock::new(),
+            materials: OnceLock::new(),
             points,
             isocenter: attenuation.center(),
             weight: 1.0,
@@ -265,6 +269,7 @@ impl TrainingScene {
             bone: v.bone,
             mask: v.mask,
             body: OnceLock::new(),
+            materials: OnceLock::new(),
             points,
             weight: self.weight,
         };
@@ -297,6 +302,61 @@ impl TrainingScene {
         let m = uniform(&mut rng, augmentation.bone_multiplier) as f32;
         let data = degrade(&self.render(&cam, m)?, &mut rng, augmentation)?;
         Ok((cam, Image::new(detector.height(), detector.width(), data)?))
+    }
+
+    /// A physically simulated X-ray of `camera` (`rayemb_physics::simulate` under `config`,
+    /// noise seeded by `seed`) as registration reads it: converted to line integrals by the
+    /// intensity model its display implies, scaled to `[0, 1]` inside its field of view (0
+    /// outside), with the field of view's weights.
+    ///
+    /// ```
+    /// use rayemb_drr::Phantom;
+    /// use rayemb_physics::PhysicsConfig;
+    /// let p = Phantom::builder().dims([32, 32, 32]).build()?;
+    /// let scene = rayemb_embed::TrainingScene::new(&p.attenuation()?, &p.bone_mask(), 5, 0)?;
+    /// let view = rayemb_geom::CArmPose::new(0.0, 0.0, 0.0, 850.0, scene.isocenter());
+    /// let cam = rayemb_geom::Camera::new(rayemb_geom::Detector::square(32, 300.0, 1020.0)?, view.world_to_camera());
+    /// let (img, fov) = scene.physical_view(&cam, &PhysicsConfig::default(), 1)?;
+    /// assert!(img.max() <= 1.0 && img.min() >= 0.0 && fov.max() == 1.0);
+    /// # Ok::<(), Box<dyn std::error::Error>>(())
+    /// ```
+    pub fn physical_view(
+        &self,
+        camera: &Camera,
+        config: &PhysicsConfig,
+        seed: u64,
+    ) -> Result<(Image, Image), EmbedError> {
+        let materials = match self.materials.get() {
+            Some(m) => m,
+            None => {
+                // The scene's attenuation is physical (MU_WATER per water): back to HU.
+                let total: Vec<f32> = self.soft.data().iter().zip(self.bone.data()).map(|(s, b)| s + b).collect();
+                let hu = Volume::new(self.soft.dims(), total, *self.soft.voxel_to_world())?
+                    .map(|mu| (mu / MU_WATER - 1.0) * 1000.0);
+                let m = MaterialCt::new(&hu, Decomposition::default())?;
+                self.materials.get_or_init(|| m)
+            }
+        };
+        let xray = simulate(materials, camera, config, seed)?;
+        let (h, w) = (xray.image.height(), xray.image.width());
+        let fov = xray.field_of_view.weights(h, w)?;
+        let model = match config.display {
+            Display::Raw => IntensityModel::Raw { air_level: None },
+            Display::Processed { invert: true, .. } => IntensityModel::Inverted,
+            Display::Processed { .. } => IntensityModel::LineIntegral,
+        };
+        let lines = model.to_line_integrals(&xray.image, Some(&fov))?;
+        let inside: Vec<f32> =
+            lines.data().iter().zip(fov.data()).filter(|(_, w)| **w >= 0.5).map(|(v, _)| *v).collect();
+        let (lo, hi) = inside.iter().fold((f32::INFINITY, f32::NEG_INFINITY), |(a, b), v| (a.min(*v), b.max(*v)));
+        let span = (hi - lo).max(1e-6);
+        let data = lines
+            .data()
+            .iter()
+            .zip(fov.data())
+            .map(|(v, w)| if *w >= 0.5 { ((v - lo) / span).clamp(0.0, 1.0) } else { 0.0 })
+            .collect();
+        Ok((Image::new(h, w, data)?, fov))
     }
 
     /// The DRR `soft + bone_multiplier * bone` of `camera`.

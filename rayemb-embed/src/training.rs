@@ -12,6 +12,7 @@ use nalgebra::Point3;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rayemb_geom::{Camera, Detector, TemplateGrid};
+use rayemb_physics::PhysicsRandomizer;
 use serde::{Deserialize, Serialize};
 
 use crate::anatomy::AnatomyAugmentation;
@@ -584,6 +585,20 @@ impl Trainer {
                 None => whole,
                 Some(f) => self.window_around(rng, &whole, f)?.0,
             };
+            // A physically simulated view is rendered first: its points must lie in its field
+            // of view. (Only drawn for when asked, so that runs without physics stay as they were.)
+            let physical = if a.physics > 0.0 && rng.random::<f64>() < a.physics {
+                let config = PhysicsRandomizer::default().sample(&data.points, cam.detector().width(), rng.random())?;
+                Some(data.physical_view(&cam, &config, rng.random())?)
+            } else {
+                None
+            };
+            let in_fov = |uv: &nalgebra::Point2<f64>| {
+                physical.as_ref().is_none_or(|(_, fov)| {
+                    let (r, c) = (uv.y.max(0.0) as usize, uv.x.max(0.0) as usize);
+                    fov.get(r.min(fov.height() - 1), c.min(fov.width() - 1)) >= 0.5
+                })
+            };
             let mut targets = Vec::new();
             let mut points = Vec::new();
             let pts = &data.points;
@@ -592,7 +607,7 @@ impl Trainer {
                     break;
                 }
                 let p = pts[rng.random_range(0..pts.len())];
-                if let Some(uv) = cam.project(&p).filter(|uv| self.visible(uv)) {
+                if let Some(uv) = cam.project(&p).filter(|uv| self.visible(uv) && in_fov(uv)) {
                     targets.push((uv.x, uv.y));
                     points.push(p);
                 }
@@ -600,8 +615,13 @@ impl Trainer {
             if targets.len() < self.config.points_per_query {
                 continue;
             }
-            let m = uniform(rng, a.bone_multiplier) as f32;
-            let image = degrade(&data.render(&cam, m)?, rng, a)?;
+            let image = match physical {
+                Some((image, _)) => image.into_data(),
+                None => {
+                    let m = uniform(rng, a.bone_multiplier) as f32;
+                    degrade(&data.render(&cam, m)?, rng, a)?
+                }
+            };
             let templates = templates.to_vec();
             let template_uv = points
                 .iter()

@@ -233,3 +233,24 @@ fn a_zoomed_trainer_learns_on_windows_and_its_weights_embed_in_windows() {
     assert_eq!(enc.embed_raw_windows(&[&img[..1024]], 32, 1).unwrap(), enc.embed_raw(&[&img[..1024]], 1).unwrap());
     assert!(enc.embed_raw_windows(&[&img], 48, 1).is_err());
 }
+
+/// Physically simulated views (`Augmentation::physics`): training on them runs, is seeded, and
+/// the loss stays finite; a share of 0 leaves a run exactly as it was.
+#[test]
+fn training_on_physically_simulated_views_runs_and_is_seeded() {
+    let mut physics = tiny_config(6);
+    physics.augmentation.physics = 1.0;
+    let run = |c: &TrainConfig| {
+        let mut t = Trainer::new(tiny_encoder(), c.clone(), [scene()]).unwrap();
+        let log = t.run(None, |_| {}).unwrap();
+        (log.iter().map(|r| r.loss).collect::<Vec<_>>(), outputs(t.encoder()))
+    };
+    let (a, b) = (run(&physics), run(&physics));
+    assert!(a.0.iter().all(|l| l.is_finite()), "{:?}", a.0);
+    assert_eq!(a, b);
+    let plain = run(&tiny_config(6));
+    assert_ne!(plain.0, a.0, "physics changes the views");
+    let mut zero = tiny_config(6);
+    zero.augmentation.physics = 0.0;
+    assert_eq!(run(&zero), plain);
+}

@@ -57,4 +57,6 @@ pub use error::RefineError;
 pub use intensity::{FittedContrast, ResponseCurve};
 pub use ncc::{PatchSize, Similarity, SimilarityWorkspace, global_ncc, global_ncc_masked, local_ncc};
 pub use ray_march::{MarchVolume, RayMarcher, perturb, pose_gradient};
-pub use refine::{DepthSearch, EarlyStop, Level, RefineConfig, RefinePyramid, Refinement, Refiner, Sparse};
+pub use refine::{
+    DepthSearch, EarlyStop, Level, OutlierRejection, RefineConfig, RefinePyramid, Refinement, Refiner, Sparse,
+};

@@ -212,6 +212,35 @@ pub struct RefineConfig {
     /// See [`DepthSearch`]; `None` (the default) ends at the last level's best pose.
     #[serde(default)]
     depth_search: Option<DepthSearch>,
+    /// See [`OutlierRejection`]; `None` (the default) compares every pixel in the field of view.
+    #[serde(default)]
+    outlier_rejection: Option<OutlierRejection>,
+}
+
+/// Pixels the CT cannot explain left out of the similarity: at the start of each level, the
+/// X-ray and the DRR at the level's starting pose are standardised inside the field of view
+/// (median and median absolute deviation) and the pixels whose difference lies more than `k_sigma` robust standard deviations (1.4826
+/// times the median absolute deviation) from the median difference, with their neighbours
+/// within `dilate_px`, are masked out for that level. Steel (K-wires, screws, plates), cables,
+/// contrast and anything else in the X-ray but not in the CT is such a pixel; the anatomy, even
+/// a few millimetres misaligned, is not.
+///
+/// ```
+/// let o = rayemb_refine::OutlierRejection::default();
+/// assert_eq!((o.k_sigma, o.dilate_px), (3.5, 1));
+/// ```
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct OutlierRejection {
+    /// The threshold, in robust standard deviations of the difference.
+    pub k_sigma: f64,
+    /// How far (px, at the level's resolution) a rejected pixel takes its neighbours with it.
+    pub dilate_px: usize,
+}
+
+impl Default for OutlierRejection {
+    fn default() -> Self {
+        OutlierRejection { k_sigma: 3.5, dilate_px: 1 }
+    }
 }
 
 impl Default for RefineConfig {
@@ -226,6 +255,7 @@ impl Default for RefineConfig {
             early_stop: Some(EarlyStop::default()),
             sparse: None,
             depth_search: None,
+            outlier_rejection: None,
         }
     }
 }
@@ -535,6 +565,33 @@ impl RefineConfig {
     /// ```
     pub fn depth_search(&self) -> Option<DepthSearch> {
         self.depth_search
+    }
+
+    /// Sets [`OutlierRejection`] (default `None`). Errors: a threshold that is not finite and
+    /// positive.
+    ///
+    /// ```
+    /// use rayemb_refine::{OutlierRejection, RefineConfig};
+    /// let c = RefineConfig::precise().with_outlier_rejection(Some(OutlierRejection::default()))?;
+    /// assert!(c.outlier_rejection().is_some());
+    /// # Ok::<(), rayemb_refine::RefineError>(())
+    /// ```
+    pub fn with_outlier_rejection(mut self, rejection: Option<OutlierRejection>) -> Result<Self, RefineError> {
+        if let Some(o) = rejection
+            && !(o.k_sigma.is_finite() && o.k_sigma > 0.0)
+        {
+            return Err(RefineError::InvalidParameter {
+                what: "outlier rejection",
+                reason: format!("threshold {} must be finite and positive", o.k_sigma),
+            });
+        }
+        self.outlier_rejection = rejection;
+        Ok(self)
+    }
+
+    /// The outlier rejection, if any.
+    pub fn outlier_rejection(&self) -> Option<OutlierRejection> {
+        self.outlier_rejection
     }
 
     /// The schedule.
@@ -1182,6 +1239,16 @@ impl Refiner {
             } else {
                 (image, volume)
             };
+            let rejected;
+            let mask = match self.config.outlier_rejection {
+                None => mask,
+                Some(o) => {
+                    let camera = Camera::new(detector, perturb(&p0, &pivot, &xi));
+                    rejected = reject_outliers(&marcher, volume, &camera, &pivot, image, mask, o)?;
+                    ws = LevelWorkspace::new(image, Some(&rejected), self.config.sparse);
+                    Some(&rejected)
+                }
+            };
             let mut since_best = 0usize;
             for _ in 0..level.iterations {
                 let pose = perturb(&p0, &pivot, &xi);
@@ -1239,6 +1306,70 @@ impl Refiner {
         };
         Ok(Refinement { pose, similarity, iterations: history.len(), history, contrast, depth_shift_mm })
     }
+}
+
+/// The field-of-view weights of a level with [`OutlierRejection`]'s pixels set to 0 (see there),
+/// the DRR rendered at `camera`'s pose. A rejection that would leave fewer than a quarter of the
+/// field keeps the field as it was: the start is too far off to tell outliers from anatomy.
+fn reject_outliers(
+    marcher: &RayMarcher,
+    volume: &MarchVolume,
+    camera: &Camera,
+    pivot: &Point3<f64>,
+    image: &Image,
+    mask: Option<&Image>,
+    o: OutlierRejection,
+) -> Result<Image, RefineError> {
+    let (h, w) = (image.height(), image.width());
+    let n = h * w;
+    let mut drr = vec![0.0f32; n];
+    marcher.render_into(volume, camera, pivot, None, &mut drr, None)?;
+    let weight = |i: usize| mask.map_or(1.0, |m| m.data()[i]);
+    let inside: Vec<usize> = (0..n).filter(|i| weight(*i) > 0.0).collect();
+    // Median and MAD, not mean and deviation: the outliers themselves (steel is many times the
+    // body's optical depth) would set the scale and hide among the compressed anatomy.
+    let median_mad = |v: &mut Vec<f64>| -> (f64, f64) {
+        v.sort_by(f64::total_cmp);
+        let m = v[v.len() / 2];
+        let mut d: Vec<f64> = v.iter().map(|x| (x - m).abs()).collect();
+        d.sort_by(f64::total_cmp);
+        (m, d[d.len() / 2].max(1e-12))
+    };
+    let standardise = |v: &[f32]| -> Vec<f64> {
+        let mut inner: Vec<f64> = inside.iter().map(|i| v[*i] as f64).collect();
+        if inner.is_empty() {
+            return vec![0.0; v.len()];
+        }
+        let (m, s) = median_mad(&mut inner);
+        v.iter().map(|x| (*x as f64 - m) / s).collect()
+    };
+    let (x, d) = (standardise(image.data()), standardise(&drr));
+    let mut r: Vec<f64> = inside.iter().map(|i| x[*i] - d[*i]).collect();
+    let mut out: Vec<f32> = (0..n).map(weight).collect();
+    if r.len() < 16 {
+        return Ok(Image::new(h, w, out)?);
+    }
+    r.sort_by(f64::total_cmp);
+    let med = r[r.len() / 2];
+    let mut dev: Vec<f64> = r.iter().map(|v| (v - med).abs()).collect();
+    dev.sort_by(f64::total_cmp);
+    let sigma = 1.4826 * dev[dev.len() / 2];
+    let limit = o.k_sigma * sigma.max(1e-9);
+    let bad: Vec<usize> = inside.iter().copied().filter(|i| (x[*i] - d[*i] - med).abs() > limit).collect();
+    let dl = o.dilate_px;
+    for &i in &bad {
+        let (rr, cc) = (i / w, i % w);
+        for a in rr.saturating_sub(dl)..(rr + dl + 1).min(h) {
+            for b in cc.saturating_sub(dl)..(cc + dl + 1).min(w) {
+                out[a * w + b] = 0.0;
+            }
+        }
+    }
+    let kept = out.iter().filter(|v| **v > 0.0).count();
+    if 4 * kept < inside.len() {
+        return Ok(Image::new(h, w, (0..n).map(weight).collect())?);
+    }
+    Ok(Image::new(h, w, out)?)
 }
 
 /// A level's X-ray straightened by [`match_contrast`], and what was fitted.

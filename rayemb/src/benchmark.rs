@@ -31,7 +31,8 @@ use serde::Deserialize;
 
 use crate::error::RayembError;
 use crate::geom::{Camera, Detector, RigidTransform};
-use crate::image::{Image, XrayFile};
+use crate::image::{Circle, FieldOfView, Image, IntensityModel, XrayFile};
+use crate::xray::Xray;
 
 /// One landmark of `landmarks.json`.
 #[derive(Debug, Clone, PartialEq, Deserialize)]
@@ -54,23 +55,34 @@ struct LandmarksJson {
     landmarks: Vec<BenchmarkLandmark>,
 }
 
-/// How a case's image was rendered and degraded (`case.json`'s `render`).
+/// How a case's image was rendered and degraded (`case.json`'s `render`). The DiffDRR fields
+/// default to an undegraded DRR where a set made otherwise (`rayemb-physics`) leaves them out.
 #[derive(Debug, Clone, PartialEq, Deserialize)]
 pub struct RenderInfo {
-    /// The renderer (`diffdrr 0.6.1 siddon`).
+    /// The renderer (`diffdrr 0.6.1 siddon`, `rayemb-physics`).
     pub renderer: String,
     /// DiffDRR's bone attenuation multiplier (1 to 3).
+    #[serde(default = "one")]
     pub bone_attenuation_multiplier: f64,
     /// Gaussian blur (pixels).
+    #[serde(default)]
     pub blur_sigma_px: f64,
     /// The gamma applied after min-max scaling.
+    #[serde(default = "one")]
     pub gamma: f64,
     /// Standard deviation of the added Gaussian noise.
+    #[serde(default)]
     pub noise_std: f64,
     /// Whether the view was shifted so that part of the anatomy leaves the field of view.
+    #[serde(default)]
     pub partial_view: bool,
-    /// DiffDRR's render time on 2 CPU threads (s).
+    /// The render time on 2 CPU threads (s).
+    #[serde(default)]
     pub seconds_cpu_2threads: f64,
+}
+
+fn one() -> f64 {
+    1.0
 }
 
 /// `case.json`, as stored.
@@ -93,6 +105,21 @@ pub struct CaseJson {
     pub landmarks_px: Vec<[f64; 2]>,
     /// Rendering and degradation.
     pub render: RenderInfo,
+    /// How the image's values relate to attenuation (`line-integral`, `raw`, `inverted`;
+    /// [`IntensityModel`]'s names); absent: line integrals, as DiffDRR's sets.
+    #[serde(default)]
+    pub intensity: Option<String>,
+    /// The field of view's circle `[u, v, radius]` (px), where the image has one (an image
+    /// intensifier's).
+    #[serde(default)]
+    pub fov_circle: Option<[f64; 3]>,
+    /// The collimated rectangle `[top, bottom, left, right]` (px: first and one-past-last row
+    /// and column inside), where blades close in.
+    #[serde(default)]
+    pub fov_rect: Option<[usize; 4]>,
+    /// A physically simulated view's record (`rayemb::physics::SimulationRecord`), as stored.
+    #[serde(default)]
+    pub physics: Option<serde_json::Value>,
 }
 
 /// One view, loaded.
@@ -208,10 +235,17 @@ pub fn load_case(dir: impl AsRef<Path>) -> Result<BenchmarkCase, RayembError> {
         )));
     }
     let pose = RigidTransform::from_matrix4(&Matrix4::from_fn(|r, c| meta.world_to_camera[r][c]))?;
-    let image = XrayFile::read(dir.join("image.npy"))?.image;
+    // Line integrals as npy (DiffDRR's sets), or a C-arm's image as PNG or TIFF.
+    let file = ["image.npy", "image.png", "image.tif", "image.tiff"]
+        .iter()
+        .map(|f| dir.join(f))
+        .find(|p| p.exists())
+        .unwrap_or_else(|| dir.join("image.npy"));
+    let image = XrayFile::read(&file)?.image;
     if (image.height(), image.width()) != (meta.height, meta.width) {
         return Err(bad(format!(
-            "image.npy is {} x {}, case.json says {} x {}",
+            "{} is {} x {}, case.json says {} x {}",
+            file.display(),
             image.height(),
             image.width(),
             meta.height,
@@ -225,6 +259,36 @@ pub fn load_case(dir: impl AsRef<Path>) -> Result<BenchmarkCase, RayembError> {
         landmarks_px: meta.landmarks_px.iter().map(|p| Point2::new(p[0], p[1])).collect(),
         meta,
     })
+}
+
+impl BenchmarkCase {
+    /// The case's X-ray with the intensity model `case.json` names, and (`with_fov`) the field
+    /// of view it records; without, the registration must find its own.
+    ///
+    /// Errors: an intensity name [`IntensityModel`] does not know, a recorded field of view that
+    /// does not fit the image.
+    pub fn xray(&self, with_fov: bool) -> Result<Xray, RayembError> {
+        let intensity = match &self.meta.intensity {
+            Some(name) => name.parse::<IntensityModel>()?,
+            None => IntensityModel::LineIntegral,
+        };
+        let mut xray = Xray::new(self.image.clone()).with_intensity(intensity);
+        if with_fov {
+            let mut fov = FieldOfView::full();
+            if let Some([u, v, radius]) = self.meta.fov_circle {
+                fov = fov.with_circle(Some(Circle { u, v, radius }));
+            }
+            if let Some([t, b, l, r]) = self.meta.fov_rect {
+                let (h, w) = (self.image.height(), self.image.width());
+                let mask = (0..h * w)
+                    .map(|i| if (t..b).contains(&(i / w)) && (l..r).contains(&(i % w)) { 1.0 } else { 0.0 })
+                    .collect();
+                fov = fov.with_mask(Some(Image::new(h, w, mask)?));
+            }
+            xray = xray.with_fov(fov);
+        }
+        Ok(xray)
+    }
 }
 
 fn read_json<T: for<'de> Deserialize<'de>>(path: &Path) -> Result<T, RayembError> {

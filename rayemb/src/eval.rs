@@ -135,7 +135,8 @@ pub struct RegisteredView {
 }
 
 impl RegisteredView {
-    /// Registers `case`'s X-ray (line integrals, its whole detector) and measures the poses
+    /// Registers `case`'s X-ray (with the intensity model its `case.json` names, its whole
+    /// detector, no field of view given: [`BenchmarkCase::xray`]) and measures the poses
     /// over `landmarks` (CT world, mm). An error is the registration's: the paper counts such a
     /// view as a gross failure ([`MethodSummary::new`] takes it as `None`).
     ///
@@ -152,7 +153,18 @@ impl RegisteredView {
         case: &BenchmarkCase,
         landmarks: &[Point3<f64>],
     ) -> Result<Self, RayembError> {
-        let result = registration.register(&case.image)?;
+        Self::with_xray(registration, case, &case.xray(false)?, landmarks)
+    }
+
+    /// [`new`](Self::new) with the X-ray given: `case`'s image with another intensity model
+    /// or field of view.
+    pub fn with_xray(
+        registration: &Registration,
+        case: &BenchmarkCase,
+        xray: &Xray,
+        landmarks: &[Point3<f64>],
+    ) -> Result<Self, RayembError> {
+        let result = registration.register_xray(xray)?;
         let ((seen, found_px), true_px): ((Vec<_>, Vec<_>), Vec<_>) = result
             .landmarks
             .iter()

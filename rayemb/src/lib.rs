@@ -8,6 +8,7 @@
 //! |---|---|---|
 //! | [`geom`] | `rayemb-geom` | poses, detector, projection, C-arm and template grids, metrics |
 //! | [`drr`] | `rayemb-drr` | volumes, NIfTI, Siddon and trilinear DRRs, the phantom |
+//! | [`physics`] | `rayemb-physics` | physical X-ray simulation: materials, spectra, scatter, noise, detector, tools, display |
 //! | [`embed`] | `rayemb-embed` | ray-embedding encoders in candle, self-supervised training, safetensors weights |
 //! | [`subspace`] | `rayemb-subspace` | subspaces, fused similarity search, peaks, top-k, TTA, coarse-to-fine |
 //! | [`pnp`] | `rayemb-pnp` | EPnP, MAGSAC++ with PROSAC, LM polish |
@@ -48,6 +49,7 @@ pub use rayemb_drr as drr;
 pub use rayemb_embed as embed;
 pub use rayemb_geom as geom;
 pub use rayemb_image as image;
+pub use rayemb_physics as physics;
 pub use rayemb_pnp as pnp;
 pub use rayemb_refine as refine;
 pub use rayemb_subspace as subspace;

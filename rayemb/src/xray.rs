@@ -4,7 +4,7 @@
 
 use crate::error::RayembError;
 use crate::geom::Detector;
-use crate::image::{FieldOfView, Image, IntensityModel};
+use crate::image::{FieldOfView, Image, IntensityModel, detect_fov};
 
 /// One intra-operative X-ray: its pixels as they come (row 0 at the top, any size), the
 /// [`IntensityModel`] that says how they relate to attenuation, and its [`FieldOfView`].
@@ -43,6 +43,44 @@ impl Xray {
     pub fn with_fov(mut self, fov: FieldOfView) -> Self {
         self.fov = fov;
         self
+    }
+
+    /// Adds the field of view found in the pixels ([`detect_fov`]): an image intensifier's
+    /// circle (where none is set), collimator blades and saturated or clipped plateaus, none of
+    /// which the CT can explain, so that neither landmarks nor the refinement's similarity are
+    /// taken there. What was set already stays: the result is the intersection.
+    ///
+    /// Errors: those of converting the image with its intensity model.
+    ///
+    /// ```
+    /// use rayemb::image::{Image, IntensityModel};
+    /// use rayemb::Xray;
+    /// // A raw image saturated (4095) on its left third.
+    /// let data = (0..64 * 64).map(|i| if i % 64 < 20 { 4095.0 } else { 900.0 + (i % 13) as f32 }).collect();
+    /// let xray = Xray::new(Image::new(64, 64, data)?).with_intensity(IntensityModel::Raw { air_level: None });
+    /// let found = xray.with_detected_fov()?;
+    /// let w = found.fov().weights(64, 64)?;
+    /// assert_eq!((w.get(10, 5), w.get(10, 40)), (0.0, 1.0));
+    /// # Ok::<(), rayemb::RayembError>(())
+    /// ```
+    pub fn with_detected_fov(mut self) -> Result<Self, RayembError> {
+        let (h, w) = (self.image.height(), self.image.width());
+        let given = if self.fov.is_full() { None } else { Some(self.fov.weights(h, w)?) };
+        let lines = self.intensity.to_line_integrals(&self.image, given.as_ref())?;
+        let (found, mask) = detect_fov(&self.image, &lines)?;
+        if self.fov.circle.is_none() {
+            self.fov.circle = found.circle;
+        }
+        if let Some(mask) = mask {
+            self.fov.mask = Some(match self.fov.mask.take() {
+                None => mask,
+                Some(old) => {
+                    let data = old.data().iter().zip(mask.data()).map(|(a, b)| a * b).collect();
+                    Image::new(h, w, data)?
+                }
+            });
+        }
+        Ok(self)
     }
 
     /// The pixels as given.
