@@ -427,3 +427,48 @@ fn training_writes_weights_and_a_log_and_resumes_where_it_stopped() {
     rayemb::embed::Weights::load(&out_path, &candle_core::Device::Cpu).unwrap();
     fails_with_input_error(&["train", "--out", &out_path, "--manifest", "missing.json"], "missing.json");
 }
+
+/// `rayemb render --physics`: a 16-bit PNG of the stored values and the record, the same file
+/// for the same seed, another for another; a bad physics setting is an input error.
+#[test]
+fn render_with_physics_writes_a_sixteen_bit_xray_and_its_record() {
+    let s = Scene::new();
+    let ct = s.path("ct.nii");
+    let (png, record) = (s.path("physics.png"), s.path("physics.json"));
+    let run = |seed: &str, out: &str| {
+        rayemb(&[
+            "render",
+            "--ct",
+            &ct,
+            "--size",
+            "48",
+            "--randomize",
+            seed,
+            "--body-extension",
+            "60",
+            "--out",
+            out,
+            "--record",
+            &record,
+        ])
+    };
+    let out = run("3", &png);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let json: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert!(json["physics"]["kvp"].as_f64().is_some_and(|k| (60.0..=120.0).contains(&k)), "{json}");
+    let img = image::open(&png).unwrap();
+    assert_eq!((img.width(), img.height(), img.color()), (48, 48, image::ColorType::L16));
+    let rec: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&record).unwrap()).unwrap();
+    assert!(rec["mean_energy_kev"].as_f64().unwrap() > 30.0 && rec["config"]["beam"]["kvp"] == json["physics"]["kvp"]);
+    let (again, other) = (s.path("again.png"), s.path("other.png"));
+    assert!(run("3", &again).status.success() && run("4", &other).status.success());
+    let bytes = |p: &str| image::open(p).unwrap().into_luma16().into_raw();
+    assert_eq!(bytes(&png), bytes(&again));
+    assert_ne!(bytes(&png), bytes(&other));
+    fails_with_input_error(&["render", "--ct", &ct, "--physics", "--kvp", "200", "--out", &png], "kVp");
+    let bad = s.path("bad-physics.json");
+    std::fs::write(&bad, r#"{"beam": {"kvp": "eighty"}}"#).unwrap();
+    fails_with_input_error(&["render", "--ct", &ct, "--physics-config", &bad, "--out", &png], "--physics-config");
+    std::fs::write(&bad, r#"{"detector": {"scintillator_mm": 0.6, "blur_px": 0, "saturation": 0.5, "bits": 12, "heel": 0, "vignetting": 0}}"#).unwrap();
+    fails_with_input_error(&["render", "--ct", &ct, "--physics-config", &bad, "--out", &png], "saturation");
+}

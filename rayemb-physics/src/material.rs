@@ -238,19 +238,27 @@ fn table(m: Material) -> Result<&'static Table, PhysicsError> {
     }
 }
 
+/// The rows of a data table, numbered from 0 as lines: `#` comments and blank lines skipped,
+/// each other line whitespace-separated numbers.
+pub(crate) fn numeric_rows(text: &str) -> Result<Vec<(usize, Vec<f64>)>, String> {
+    text.lines()
+        .enumerate()
+        .filter(|(_, l)| !(l.trim().is_empty() || l.trim().starts_with('#')))
+        .map(|(n, l)| {
+            let cols = l
+                .split_whitespace()
+                .map(|c| c.parse::<f64>().map_err(|_| format!("line {}: '{c}' is not a number", n + 1)))
+                .collect::<Result<Vec<_>, _>>()?;
+            Ok((n, cols))
+        })
+        .collect()
+}
+
 /// Parses a NIST table: `#` comments, then rows of energy (MeV), μ/ρ, μ_en/ρ (cm²/g).
 fn parse(name: &'static str, text: &str) -> Result<Table, PhysicsError> {
     let bad = |reason: String| PhysicsError::Data { name, reason };
     let (mut energy_kev, mut mu_rho, mut mu_en_rho) = (Vec::new(), Vec::new(), Vec::new());
-    for (n, line) in text.lines().enumerate() {
-        let line = line.trim();
-        if line.is_empty() || line.starts_with('#') {
-            continue;
-        }
-        let cols: Vec<f64> = line
-            .split_whitespace()
-            .map(|c| c.parse::<f64>().map_err(|_| bad(format!("line {}: '{c}' is not a number", n + 1))))
-            .collect::<Result<_, _>>()?;
+    for (n, cols) in numeric_rows(text).map_err(bad)? {
         if cols.len() != 3 || cols.iter().any(|c| !(c.is_finite() && *c > 0.0)) {
             return Err(bad(format!("line {}: want energy, mu/rho and mu_en/rho, positive", n + 1)));
         }

@@ -29,6 +29,7 @@ pub struct Filter {
 /// The tube: its voltage and the filtration after it. Default: 80 kV, 3 mm aluminium and 0.1 mm
 /// copper, a C-arm's beam for a pelvis.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
 pub struct Beam {
     /// Tube voltage (kV, 30-140).
     pub kvp: f64,
@@ -67,6 +68,7 @@ impl Beam {
 
 /// An anti-scatter grid: the fractions of primary and scattered photons it lets through.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
 pub struct Grid {
     /// Primary transmission (0.6-0.8 for a C-arm's grid).
     pub primary_transmission: f64,
@@ -85,6 +87,7 @@ impl Default for Grid {
 /// Gaussian kernel on the detector and scaled so that the scatter-to-primary ratio over the
 /// pixels behind the body is `scatter_to_primary` before the grid.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
 pub struct Scatter {
     /// Scatter-to-primary ratio behind the body, before any grid (0.3-1 for a chest, 1-5 for a
     /// pelvis).
@@ -106,6 +109,7 @@ impl Default for Scatter {
 /// energy-integrating detector (Poisson in the photon count, each photon weighted by its
 /// energy) and Gaussian electronic noise.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
 pub struct Exposure {
     /// Mean detected photons per pixel in the exposure-control region (a fluoroscopy frame:
     /// hundreds to a few thousand).
@@ -124,6 +128,7 @@ impl Default for Exposure {
 
 /// The detector and the tube's non-uniformities.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
 pub struct DetectorPhysics {
     /// Caesium iodide scintillator thickness (mm): which photons it stops.
     pub scintillator_mm: f64,
@@ -215,7 +220,7 @@ impl Default for Display {
     }
 }
 
-/// Everything the simulator models, but the CT.
+/// Everything the simulator models, but the CT. As JSON, missing fields take the defaults.
 ///
 /// The default is a C-arm's pelvis frame: 80 kV, 3 mm Al + 0.1 mm Cu, scatter-to-primary 1
 /// with a grid, 2000 photons per pixel, an open field that saturates at 6 times the target,
@@ -234,6 +239,7 @@ impl Default for Display {
 /// # Ok::<(), Box<dyn std::error::Error>>(())
 /// ```
 #[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+#[serde(default)]
 pub struct PhysicsConfig {
     /// The tube and its filtration.
     pub beam: Beam,

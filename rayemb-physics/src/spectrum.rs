@@ -6,7 +6,7 @@ use std::sync::OnceLock;
 use serde::{Deserialize, Serialize};
 
 use crate::error::{PhysicsError, check_range};
-use crate::material::Material;
+use crate::material::{Material, numeric_rows};
 
 /// A photon spectrum in bins: each bin's mean energy (keV) and its photon fluence (photons per
 /// mm² per mAs at 1 m; only ratios matter to the simulator, whose exposure control sets the
@@ -43,15 +43,7 @@ fn tasmip() -> Result<&'static Tasmip, PhysicsError> {
 
 fn parse_tasmip(text: &str) -> Result<Tasmip, String> {
     let (mut energy, mut coef) = (Vec::new(), Vec::new());
-    for (n, line) in text.lines().enumerate() {
-        let line = line.trim();
-        if line.is_empty() || line.starts_with('#') {
-            continue;
-        }
-        let c: Vec<f64> = line
-            .split_whitespace()
-            .map(|v| v.parse::<f64>().map_err(|_| format!("line {}: '{v}' is not a number", n + 1)))
-            .collect::<Result<_, _>>()?;
+    for (n, c) in numeric_rows(text)? {
         if c.len() != 5 || c.iter().any(|v| !v.is_finite()) {
             return Err(format!("line {}: want energy and four coefficients", n + 1));
         }
