@@ -64,7 +64,8 @@ fn main() -> Result<(), rayemb_dev::DevError> {
                 let bottom = first((0..h).rev().collect(), &|k| inside(k, cc)).map_or(0, |k| k + 1);
                 let left = first((0..w).collect(), &|k| inside(cr, k)).unwrap_or(w);
                 let right = first((0..w).rev().collect(), &|k| inside(cr, k)).map_or(0, |k| k + 1);
-                let e = [top as i64 - t as i64, bottom as i64 - b as i64, left as i64 - l as i64, right as i64 - r as i64];
+                let e =
+                    [top as i64 - t as i64, bottom as i64 - b as i64, left as i64 - l as i64, right as i64 - r as i64];
                 // A found edge inside the recorded one (plateau masking beside the blade) is safe.
                 if e[0] >= -2 && e[1] <= 2 && e[2] >= -2 && e[3] <= 2 {
                     rect_ok += 1;

@@ -56,7 +56,12 @@ fn no_field_of_view_is_found_on_the_diffdrr_benchmarks() {
             let xray = case.xray(false).and_then(|x| x.with_detected_fov()).unwrap_or_else(|e| panic!("{e}"));
             let fov = xray.fov();
             let masked = fov.mask.as_ref().map_or(0, |m| m.data().iter().filter(|v| **v < 0.5).count());
-            assert!(fov.circle.is_none() && masked == 0, "{set} {}: circle {:?}, {masked} px masked", case.name, fov.circle);
+            assert!(
+                fov.circle.is_none() && masked == 0,
+                "{set} {}: circle {:?}, {masked} px masked",
+                case.name,
+                fov.circle
+            );
         }
     }
 }

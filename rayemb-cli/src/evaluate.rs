@@ -111,6 +111,9 @@ pub(crate) fn evaluate(args: EvaluateArgs) -> Result<(), CliError> {
     let mut heatmap_drawn = false;
     for i in 0..n {
         let case = set.load(i).map_err(input("dataset"))?;
+        // The X-ray with the intensity model its case.json names (a physical benchmark's raw or
+        // inverted views), no field of view given.
+        let case_xray = case.xray(false).map_err(input("dataset"))?;
         let t = Instant::now();
         let view = RegisteredView::new(&registration, &case, &landmarks);
         let total = ms(t);
@@ -132,7 +135,7 @@ pub(crate) fn evaluate(args: EvaluateArgs) -> Result<(), CliError> {
                     for (&i, (found, truth)) in v.seen.iter().zip(v.found_px.iter().zip(&v.true_px)) {
                         similarity_errors.push((v.result.landmarks[i].similarity, (found - truth).norm()));
                     }
-                    let xray = Xray::new(case.image.clone());
+                    let xray = case_xray.clone();
                     let overlay = dir.join("overlays").join(format!("{}.png", case.name));
                     crate::overlay::write(&overlay, &registration, &xray, &v.result).map_err(failed("overlay"))?;
                     if !heatmap_drawn {
@@ -153,7 +156,7 @@ pub(crate) fn evaluate(args: EvaluateArgs) -> Result<(), CliError> {
             }
         }
         if let Some(f) = &fixed {
-            let found = f.register(&registration, &Xray::new(case.image.clone()));
+            let found = f.register(&registration, &case_xray);
             let measured = found.and_then(|r| {
                 let at_pnp = ViewMetrics::new(&landmarks, &case.camera, &r.estimate.pnp.pose)?;
                 let at_end = ViewMetrics::new(&landmarks, &case.camera, &r.estimate.pose)?;
@@ -194,7 +197,7 @@ pub(crate) fn evaluate(args: EvaluateArgs) -> Result<(), CliError> {
         }
         if let Some(b) = &baseline {
             let t = Instant::now();
-            let found = b.register(&Xray::new(case.image.clone()), case.camera.detector(), working_size);
+            let found = b.register(&case_xray, case.camera.detector(), working_size);
             ap_ms.push(ms(t));
             let metrics = found.and_then(|r| ViewMetrics::new(&landmarks, &case.camera, &r.pose));
             line["refine_only_ap"] = match &metrics {
