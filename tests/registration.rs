@@ -87,9 +87,12 @@ fn registration_of_a_phantom_xray_recovers_its_pose() {
         assert_eq!(second.weights.len(), r.landmarks.len());
         assert!((0..r.landmarks.len()).all(|i| !(r.pnp.is_inlier(i) && second.is_inlier(i))));
     }
-    let single = config.clone().with_second_hypothesis(false);
+    let mut single = config.clone().with_second_hypothesis(false);
+    // A confidence threshold no similarity reaches flags the result, and only with it.
+    single.low_similarity = Some(1.01);
     let one = Registration::from_prepared(w.clone(), prepared.clone(), &det, single).unwrap().register(&xray).unwrap();
     assert!(one.second_pnp.is_none() && one.hypothesis == 0);
+    assert!(matches!(one.warnings[..], [rayemb::Warning::LowSimilarity { threshold: 1.01, .. }]), "{:?}", one.warnings);
     assert_eq!(one.pnp.pose, r.pnp.pose);
     // The first start's refinement is the same, so the pose kept scores at least as high.
     let similarity = |r: &rayemb::RegistrationResult| r.refinement.as_ref().map_or(f64::NAN, |f| f.similarity);

@@ -90,6 +90,14 @@ pub struct RegistrationConfig {
     /// Seed of the bone points' draw. [`with_seed`](Self::with_seed) sets it and the seeds of
     /// [`tta`](Self::tta) and [`pnp`](Self::pnp); each is used as it stands, none overwrites another.
     pub seed: u64,
+    /// The confidence check: a refined result whose similarity at the refinement's finest level
+    /// ([`Refinement::similarity`](crate::refine::Refinement::similarity)) is below this carries
+    /// a [`Warning::LowSimilarity`]. That similarity, local and global NCC inside the field of
+    /// view, tells a gross failure from a good pose where the whole-image
+    /// [`agreement`](RegistrationResult::agreement) does not (the body's outline dominates
+    /// it); the default 0.8 suits the default refinement's similarity (docs/physics.md says
+    /// how it separates the benchmarks' views). `None`: no check.
+    pub low_similarity: Option<f64>,
 }
 
 impl Default for RegistrationConfig {
@@ -106,9 +114,13 @@ impl Default for RegistrationConfig {
             bone_depth: Some([0.0, 1.0]),
             second_hypothesis: true,
             seed: 0,
+            low_similarity: Some(LOW_SIMILARITY),
         }
     }
 }
+
+/// [`RegistrationConfig::low_similarity`]'s default.
+const LOW_SIMILARITY: f64 = 0.8;
 
 impl RegistrationConfig {
     /// Checks the settings that can be checked without a CT: at least 4 points, a positive
@@ -397,6 +409,16 @@ pub enum Warning {
         /// Landmarks found.
         landmarks: usize,
     },
+    /// The refined pose explains the X-ray poorly ([`RegistrationConfig::low_similarity`]).
+    #[error(
+        "the refinement's similarity at the found pose is {similarity:.2}, below {threshold:.2}: the pose is likely          a gross failure (landmarks not found, or an X-ray the CT does not explain: another region, metal,          a wrong field of view or intensity model)"
+    )]
+    LowSimilarity {
+        /// The refinement's similarity at its finest level.
+        similarity: f64,
+        /// The threshold it fell below.
+        threshold: f64,
+    },
 }
 
 /// The pose [`Registration`] finds from 2D/3D correspondences
@@ -657,6 +679,11 @@ impl Registration {
         // Judged on the solve from all the landmarks: a second hypothesis has few by construction.
         if (pnp.num_inliers as f64) < INLIER_WARNING * landmarks.len() as f64 {
             warnings.push(Warning::FewInliers { inliers: pnp.num_inliers, landmarks: landmarks.len() });
+        }
+        if let (Some(threshold), Some(r)) = (self.config.low_similarity, &refinement)
+            && r.similarity < threshold
+        {
+            warnings.push(Warning::LowSimilarity { similarity: r.similarity, threshold });
         }
         // Landmarks are reported in the pixels of the X-ray as given.
         let (sx, sy) = working.scale_to(&self.detector);
