@@ -9,5 +9,9 @@ cargo build --release --example register_eval
 eval=target/release/examples/register_eval
 $eval data/physics/eval-vhf ../shared/data/vhf.nii.gz ../shared/data/vhf_bone.nii.gz --weights $w --auto-fov \
   --reject-outliers > $out/eval-vhf-physics-trained-fov-auto-reject-outliers.jsonl
+# The same flags with the weights it was fine-tuned from, for comparison.
+$eval data/physics/eval-vhf ../shared/data/vhf.nii.gz ../shared/data/vhf_bone.nii.gz \
+  --weights weights/patient-wide-without-vhf.safetensors --auto-fov --reject-outliers \
+  > $out/eval-vhf-zero-shot-fov-auto-reject-outliers.jsonl
 $eval ../shared/eval-vhf ../shared/data/vhf.nii.gz ../shared/data/vhf_bone.nii.gz --weights $w \
   > $out/diffdrr-eval-vhf-physics-trained.jsonl
