@@ -133,6 +133,9 @@ impl RegistrationConfig {
     /// assert!(RegistrationConfig::default().validate().is_ok());
     /// assert!(RegistrationConfig::default().with_points(3).validate().is_err());
     /// assert!(RegistrationConfig::default().with_working_size(8).validate().is_err());
+    /// let mut c = RegistrationConfig::default();
+    /// c.low_similarity = Some(f64::NAN);
+    /// assert!(c.validate().is_err());
     /// ```
     pub fn validate(&self) -> Result<(), RayembError> {
         if self.points < 4 {
@@ -146,6 +149,11 @@ impl RegistrationConfig {
                 what: "bone_multiplier",
                 reason: format!("must be positive and finite, got {}", self.bone_multiplier),
             });
+        }
+        if let Some(t) = self.low_similarity
+            && !t.is_finite()
+        {
+            return Err(RayembError::Config { what: "low_similarity", reason: format!("must be finite, got {t}") });
         }
         if self.working_size < 16 {
             return Err(RayembError::Config {
