@@ -1215,7 +1215,6 @@ impl Refiner {
         let mut searched = None;
         for (li, (level, LevelImage { image, mask, detector })) in self.config.levels.iter().zip(&images).enumerate() {
             let (mask, detector) = (mask.as_ref(), *detector);
-            let mut ws = LevelWorkspace::new(image, mask, self.config.sparse);
             let marcher = RayMarcher::default().with_step_mm(level.step_mm)?;
             let volume = &self.volumes[self.level_volume[li]];
             // Scores of different levels are not comparable: each level restarts the search
@@ -1245,10 +1244,11 @@ impl Refiner {
                 Some(o) => {
                     let camera = Camera::new(detector, perturb(&p0, &pivot, &xi));
                     rejected = reject_outliers(&marcher, volume, &camera, &pivot, image, mask, o)?;
-                    ws = LevelWorkspace::new(image, Some(&rejected), self.config.sparse);
                     Some(&rejected)
                 }
             };
+            // After the matching and the rejection: the workspace follows the level's mask.
+            let mut ws = LevelWorkspace::new(image, mask, self.config.sparse);
             let mut since_best = 0usize;
             for _ in 0..level.iterations {
                 let pose = perturb(&p0, &pivot, &xi);
