@@ -41,6 +41,10 @@ struct Args {
     /// Outlier rejection on every refinement level (`rayemb::refine::OutlierRejection`).
     #[arg(long)]
     reject_outliers: bool,
+    /// Leave the pixels beyond the CT's scanned range out of the refinement
+    /// (`RefineConfig::with_scan_coverage(1.0)`).
+    #[arg(long)]
+    mask_beyond_scan: bool,
     /// Its CT (NIfTI, HU).
     ct: PathBuf,
     /// The CT's bone mask: a TotalSegmentator label map or a binary 0/1 mask (all 0 and 1:
@@ -114,6 +118,11 @@ fn main() -> Result<(), rayemb_dev::DevError> {
     {
         let robust = r.with_outlier_rejection(Some(rayemb::refine::OutlierRejection::default()))?;
         config = config.with_refine(Some(robust));
+    }
+    if args.mask_beyond_scan
+        && let Some(r) = config.refine.clone()
+    {
+        config = config.with_refine(Some(r.with_scan_coverage(Some(1.0))?));
     }
     if args.print_config {
         println!("{}", serde_json::to_string_pretty(&config)?);

@@ -20,6 +20,7 @@
 mod evaluate;
 mod figures;
 mod overlay;
+mod plot;
 mod render;
 mod train;
 
@@ -66,6 +67,9 @@ enum Command {
     /// Score every method (RayEmb's PnP pose, RayEmb refined, the DiffDRR-only baseline from an
     /// AP view) on a benchmark of X-rays at known poses: JSON lines, the paper's tables on stderr.
     Evaluate(Box<evaluate::EvaluateArgs>),
+    /// Box plots of a per-view error (mTRE by default) from JSON lines, one box per file or per
+    /// group of views; prints each group's median.
+    Plot(Box<plot::PlotArgs>),
 }
 
 /// The CT and its bone.
@@ -176,6 +180,11 @@ struct SetupArgs {
     /// similarity (`OutlierRejection` on every level), over whichever refinement is chosen.
     #[arg(long)]
     reject_outliers: bool,
+    /// Leave the pixels whose rays pass beyond the CT's first or last slice out of the
+    /// refinement's similarity (`RefineConfig::with_scan_coverage(1.0)`): a C-arm shows the body
+    /// continuing there, the CT's DRR shows air. For a CT shorter than the X-ray's field.
+    #[arg(long)]
+    mask_beyond_scan: bool,
 }
 
 #[derive(clap::Args)]
@@ -255,6 +264,7 @@ fn main() -> ExitCode {
         Command::Render(args) => render::render(*args),
         Command::Train(args) => train::train(*args),
         Command::Evaluate(args) => evaluate::evaluate(*args),
+        Command::Plot(args) => plot::plot(*args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,
@@ -405,12 +415,19 @@ fn config_for(setup: &SetupArgs, base: RegistrationConfig) -> Result<Registratio
     } else {
         config
     };
-    Ok(match (&config.refine, setup.reject_outliers) {
+    let config = match (&config.refine, setup.reject_outliers) {
         (Some(r), true) => {
             let r = r
                 .clone()
                 .with_outlier_rejection(Some(OutlierRejection::default()))
                 .map_err(input("--reject-outliers"))?;
+            config.with_refine(Some(r))
+        }
+        _ => config,
+    };
+    Ok(match (&config.refine, setup.mask_beyond_scan) {
+        (Some(r), true) => {
+            let r = r.clone().with_scan_coverage(Some(1.0)).map_err(input("--mask-beyond-scan"))?;
             config.with_refine(Some(r))
         }
         _ => config,

@@ -38,6 +38,10 @@ pub(crate) struct TrainArgs {
     /// drawn from `PhysicsRandomizer`'s ranges) instead of rendered as DRRs (0 to 1).
     #[arg(long, default_value_t = 0.0)]
     physics: f64,
+    /// The share of physically simulated views that show the body beyond the scan's ends (0 to
+    /// 1), as a C-arm's field does beside a short CT.
+    #[arg(long, default_value_t = 0.0)]
+    body_extension: f64,
     /// Block-average the CT by these factors first (for example 2,2,1).
     #[arg(long, value_parser = crate::list::<usize, 3>)]
     downsample: Option<[usize; 3]>,
@@ -194,6 +198,10 @@ pub(crate) fn train(args: TrainArgs) -> Result<(), CliError> {
         return Err(CliError::Input(format!("--physics {} is not a share in [0, 1]", args.physics)));
     }
     config.augmentation.physics = args.physics;
+    if !(0.0..=1.0).contains(&args.body_extension) {
+        return Err(CliError::Input(format!("--body-extension {} is not a share in [0, 1]", args.body_extension)));
+    }
+    config.augmentation.body_extension = args.body_extension;
     let checkpoint = args.checkpoint.clone().unwrap_or_else(|| args.out.with_extension("checkpoint.safetensors"));
     for dir in [checkpoint.parent(), args.out.parent()].into_iter().flatten() {
         if !dir.as_os_str().is_empty() {

@@ -472,3 +472,32 @@ fn render_with_physics_writes_a_sixteen_bit_xray_and_its_record() {
     std::fs::write(&bad, r#"{"detector": {"scintillator_mm": 0.6, "blur_px": 0, "saturation": 0.5, "bits": 12, "heel": 0, "vignetting": 0}}"#).unwrap();
     fails_with_input_error(&["render", "--ct", &ct, "--physics-config", &bad, "--out", &png], "saturation");
 }
+
+/// `rayemb plot`: views grouped by their case prefix, each group's median printed, the figure
+/// written; a file without the key is refused with exit code 3.
+#[test]
+fn plot_draws_one_box_per_group_and_prints_the_medians() {
+    let dir = tempfile::tempdir().unwrap();
+    let lines = dir.path().join("runs.jsonl");
+    let rows = [("a-case000", 1.0), ("a-case001", 3.0), ("a-case002", 2.0), ("b-case000", 40.0), ("b-case001", 20.0)];
+    let mut text: String =
+        rows.iter().map(|(c, m)| format!("{{\"case\": \"{c}\", \"mtre_mm\": {m}}}\n")).collect::<Vec<_>>().concat();
+    text.push_str("{\"cases\": 5, \"median_mtre_mm\": 3.0}\n");
+    std::fs::write(&lines, text).unwrap();
+    let out = dir.path().join("plot.png");
+    let lines_s = lines.to_str().unwrap();
+    let run = rayemb(&["plot", lines_s, "--group-by", "case", "--out", out.to_str().unwrap()]);
+    assert!(run.status.success(), "{}", String::from_utf8_lossy(&run.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&run.stdout).unwrap();
+    let groups = v["groups"].as_array().unwrap();
+    assert_eq!(groups.len(), 2);
+    assert_eq!(
+        (groups[0]["group"].as_str(), groups[0]["views"].as_u64(), groups[0]["median"].as_f64()),
+        (Some("a"), Some(3), Some(2.0))
+    );
+    assert_eq!((groups[1]["group"].as_str(), groups[1]["median"].as_f64()), (Some("b"), Some(40.0)));
+    assert!(image::open(&out).unwrap().width() > 300);
+    let bad = rayemb(&["plot", lines_s, "--key", "nothing", "--out", out.to_str().unwrap()]);
+    assert_eq!(bad.status.code(), Some(3));
+    assert!(String::from_utf8_lossy(&bad.stderr).contains("nothing"));
+}

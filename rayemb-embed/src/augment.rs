@@ -54,6 +54,11 @@ pub struct Augmentation {
     /// X-ray); 0 by default, as the paper trains.
     #[serde(default)]
     pub physics: f64,
+    /// Probability that a physically simulated view shows the body beyond the scan's ends
+    /// ([`TrainingScene::physical_view`](crate::TrainingScene::physical_view)'s
+    /// `body_extension`); 0 by default.
+    #[serde(default)]
+    pub body_extension: f64,
 }
 
 impl Default for Augmentation {
@@ -73,6 +78,7 @@ impl Default for Augmentation {
             noise: [0.005, 0.03],
             invert: 0.0,
             physics: 0.0,
+            body_extension: 0.0,
         }
     }
 }

@@ -79,7 +79,7 @@ pub use loss::{
 pub use manifest::{SceneEntry, SceneManifest};
 pub use ops::{KernelTimes, take_kernel_times};
 pub use preprocess::{Normalization, Preprocess};
-pub use scene::{BoneContrast, TrainingScene};
+pub use scene::{BODY_EXTENSION_MM, BoneContrast, TrainingScene};
 pub use training::{
     FixedDetection, FixedLandmark, FixedLandmarkDetector, FixedLandmarkTrainer, StepRecord, TrainConfig, Trainer,
 };

@@ -16,6 +16,10 @@ use crate::anatomy::{AnatomyAugmentation, AnatomySource, AnatomyTransform, body_
 use crate::augment::{Augmentation, degrade, random_view, uniform};
 use crate::error::EmbedError;
 
+/// How far [`TrainingScene::physical_view`] continues the body beyond the scan's ends (mm):
+/// more than a C-arm's field reaches past any training CT's end.
+pub const BODY_EXTENSION_MM: f64 = 200.0;
+
 /// What the bone-contrast augmentation of a CT scene scales (see
 /// [`TrainingScene::from_ct`]).
 ///
@@ -63,6 +67,8 @@ pub struct TrainingScene {
     body: OnceLock<Mask>,
     /// The scene as materials, for physically simulated views; built on first use.
     materials: OnceLock<MaterialCt>,
+    /// The same with the body continued beyond the scan's ends ([`BODY_EXTENSION_MM`]).
+    extended: OnceLock<MaterialCt>,
     pub(crate) points: Vec<Point3<f64>>,
     pub(crate) isocenter: Point3<f64>,
     pub(crate) weight: f64,
@@ -94,6 +100,7 @@ impl TrainingScene {
             mask: bone.clone(),
             body: OnceLock::new(),
             materials: OnceLock::new(),
+            extended: OnceLock::new(),
             points,
             isocenter: attenuation.center(),
             weight: 1.0,
@@ -270,6 +277,7 @@ impl TrainingScene {
             mask: v.mask,
             body: OnceLock::new(),
             materials: OnceLock::new(),
+            extended: OnceLock::new(),
             points,
             weight: self.weight,
         };
@@ -307,7 +315,10 @@ impl TrainingScene {
     /// A physically simulated X-ray of `camera` (`rayemb_physics::simulate` under `config`,
     /// noise seeded by `seed`) as registration reads it: converted to line integrals by the
     /// intensity model its display implies, scaled to `[0, 1]` inside its field of view (0
-    /// outside), with the field of view's weights.
+    /// outside), with the field of view's weights. With `body_extension` the body continues
+    /// [`BODY_EXTENSION_MM`] beyond both ends of the scan
+    /// ([`MaterialCt::with_body_extension`]), as a C-arm sees abdomen and thighs beside a
+    /// pelvis CT where the templates show air.
     ///
     /// ```
     /// use rayemb_drr::Phantom;
@@ -316,7 +327,7 @@ impl TrainingScene {
     /// let scene = rayemb_embed::TrainingScene::new(&p.attenuation()?, &p.bone_mask(), 5, 0)?;
     /// let view = rayemb_geom::CArmPose::new(0.0, 0.0, 0.0, 850.0, scene.isocenter());
     /// let cam = rayemb_geom::Camera::new(rayemb_geom::Detector::square(32, 300.0, 1020.0)?, view.world_to_camera());
-    /// let (img, fov) = scene.physical_view(&cam, &PhysicsConfig::default(), 1)?;
+    /// let (img, fov) = scene.physical_view(&cam, &PhysicsConfig::default(), false, 1)?;
     /// assert!(img.max() <= 1.0 && img.min() >= 0.0 && fov.max() == 1.0);
     /// # Ok::<(), Box<dyn std::error::Error>>(())
     /// ```
@@ -324,6 +335,7 @@ impl TrainingScene {
         &self,
         camera: &Camera,
         config: &PhysicsConfig,
+        body_extension: bool,
         seed: u64,
     ) -> Result<(Image, Image), EmbedError> {
         let materials = match self.materials.get() {
@@ -335,6 +347,14 @@ impl TrainingScene {
                     .map(|mu| (mu / MU_WATER - 1.0) * 1000.0);
                 let m = MaterialCt::new(&hu, Decomposition::default())?;
                 self.materials.get_or_init(|| m)
+            }
+        };
+        let materials = match (body_extension, self.extended.get()) {
+            (false, _) => materials,
+            (true, Some(m)) => m,
+            (true, None) => {
+                let m = materials.clone().with_body_extension(BODY_EXTENSION_MM, 3)?;
+                self.extended.get_or_init(|| m)
             }
         };
         let xray = simulate(materials, camera, config, seed)?;

@@ -589,7 +589,8 @@ impl Trainer {
             // of view. (Only drawn for when asked, so that runs without physics stay as they were.)
             let physical = if a.physics > 0.0 && rng.random::<f64>() < a.physics {
                 let config = PhysicsRandomizer::default().sample(&data.points, cam.detector().width(), rng.random())?;
-                Some(data.physical_view(&cam, &config, rng.random())?)
+                let extended = a.body_extension > 0.0 && rng.random::<f64>() < a.body_extension;
+                Some(data.physical_view(&cam, &config, extended, rng.random())?)
             } else {
                 None
             };

@@ -253,4 +253,36 @@ fn training_on_physically_simulated_views_runs_and_is_seeded() {
     let mut zero = tiny_config(6);
     zero.augmentation.physics = 0.0;
     assert_eq!(run(&zero), plain);
+    // The body beyond the scan: a share of 0 leaves a physics run as it was, 1 changes it.
+    let mut extended = physics.clone();
+    extended.augmentation.body_extension = 0.0;
+    assert_eq!(run(&extended), a);
+    extended.augmentation.body_extension = 1.0;
+    let c = run(&extended);
+    assert!(c.0.iter().all(|l| l.is_finite()), "{:?}", c.0);
+    assert_ne!(c.0, a.0, "the body beyond the scan changes the views");
+}
+
+/// `TrainingScene::physical_view` with the body extended: a view across the scan's end sees
+/// tissue where the scan alone leaves air, and the scan's own middle is unchanged.
+#[test]
+fn physical_view_continues_the_body_beyond_the_scan() {
+    use rayemb_physics::{Display, PhysicsConfig};
+    // A short scan (160 mm across) in a field that reaches past its ends.
+    let p = Phantom::builder().seed(2).dims([32, 32, 32]).field_mm(160.0).build().unwrap();
+    let s = TrainingScene::new(&p.attenuation().unwrap(), &p.bone_mask(), 200, 1).unwrap();
+    let mut config = PhysicsConfig { scatter: None, display: Display::Raw, ..PhysicsConfig::default() };
+    config.exposure.noise = false;
+    config.detector.saturation = None;
+    // Lateral, so that the long axis (world z) runs across the detector's rows.
+    let view = rayemb_geom::CArmPose::new(std::f64::consts::FRAC_PI_2, 0.0, 0.0, 850.0, s.isocenter());
+    let cam =
+        rayemb_geom::Camera::new(rayemb_geom::Detector::square(48, 400.0, 1020.0).unwrap(), view.world_to_camera());
+    let (plain, _) = s.physical_view(&cam, &config, false, 1).unwrap();
+    let (longer, _) = s.physical_view(&cam, &config, true, 1).unwrap();
+    // Normalised line integrals: count the pixels that see any matter at all.
+    let with_matter = |img: &rayemb_image::Image| img.data().iter().filter(|v| **v > 0.05).count();
+    let (a, b) = (with_matter(&plain), with_matter(&longer));
+    assert!(b as f64 > 1.1 * a as f64, "{a} pixels see matter without the extension, {b} with it");
+    assert!(longer.data().iter().all(|v| v.is_finite()));
 }

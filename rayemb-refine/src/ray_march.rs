@@ -168,6 +168,78 @@ impl MarchVolume {
         self.cropped
     }
 
+    /// The pixels of `camera` whose rays the scan covers: 1 where a ray crosses the CT's whole
+    /// slab (at least `min_fraction` of its chord through the scan's box continued without end
+    /// along the slice axis, the voxel axis nearest world z, lies inside the box) or misses the
+    /// scan beside it, 0 where it leaves through the first or last slice early or passes beyond
+    /// them. There the X-ray shows the body continuing beyond the scanned range, which the DRR
+    /// cannot show (it renders air).
+    ///
+    /// ```
+    /// use rayemb_drr::Phantom;
+    /// use rayemb_geom::{CArmPose, Camera, Detector};
+    /// use rayemb_refine::MarchVolume;
+    /// let mu = Phantom::builder().dims([32, 32, 32]).field_mm(160.0).build()?.attenuation()?;
+    /// let vol = MarchVolume::new(&mu)?;
+    /// // AP, with a field wider than the scan is long: the rows beyond its ends are not covered.
+    /// let cam = Camera::new(Detector::square(64, 400.0, 1020.0)?, CArmPose::ap(850.0, mu.center()).world_to_camera());
+    /// let covered = vol.scan_coverage(&cam, 0.9)?;
+    /// assert_eq!(covered.get(32, 32), 1.0);
+    /// let uncovered = covered.data().iter().filter(|w| **w == 0.0).count();
+    /// assert!(uncovered > 64 * 8 && uncovered < 64 * 40, "{uncovered}");
+    /// # Ok::<(), Box<dyn std::error::Error>>(())
+    /// ```
+    pub fn scan_coverage(&self, camera: &Camera, min_fraction: f64) -> Result<Image, RefineError> {
+        if !(0.0..=1.0).contains(&min_fraction) {
+            return Err(RefineError::InvalidParameter {
+                what: "scan coverage fraction",
+                reason: format!("{min_fraction} is not in [0, 1]"),
+            });
+        }
+        let v2w = self
+            .world_to_voxel
+            .try_inverse()
+            .ok_or(RefineError::InvalidParameter { what: "volume affine", reason: "not invertible".into() })?;
+        let axis = (0..3).max_by(|a, b| v2w[(2, *a)].abs().total_cmp(&v2w[(2, *b)].abs())).unwrap_or(2);
+        let c2v = self.world_to_voxel * camera.camera_to_world().to_matrix4();
+        let m: Matrix3<f64> = c2v.fixed_view::<3, 3>(0, 0).into_owned();
+        let origin: Vector3<f64> = c2v.fixed_view::<3, 1>(0, 3).into_owned();
+        let det = camera.detector();
+        let (h, w) = (det.height(), det.width());
+        let dims = self.dims;
+        let weights = (0..h * w)
+            .into_par_iter()
+            .map(|i| {
+                let q = camera.detector_point_camera((i % w) as f64 + 0.5, (i / w) as f64 + 0.5).coords;
+                let d = m * (q / q.norm());
+                // The chord through the box's slabs `axes`; None when the ray misses them.
+                let chord = |axes: &mut dyn Iterator<Item = usize>| {
+                    let (mut t0, mut t1) = (0.0f64, f64::INFINITY);
+                    for a in axes {
+                        let (lo, hi) = (-0.5, dims[a] as f64 - 0.5);
+                        if d[a].abs() > 1e-12 {
+                            let (ta, tb) = ((lo - origin[a]) / d[a], (hi - origin[a]) / d[a]);
+                            t0 = t0.max(ta.min(tb));
+                            t1 = t1.min(ta.max(tb));
+                        } else if origin[a] <= lo || origin[a] >= hi {
+                            return None;
+                        }
+                    }
+                    (t0 < t1).then_some(t1 - t0)
+                };
+                let lateral = chord(&mut (0..3).filter(|a| *a != axis));
+                match lateral {
+                    None => 1.0,
+                    Some(l) => match chord(&mut (0..3)) {
+                        Some(c) if c >= min_fraction * l => 1.0,
+                        _ => 0.0,
+                    },
+                }
+            })
+            .collect();
+        Ok(Image::new(h, w, weights)?)
+    }
+
     /// Whether a CT-world point lies in the original volume's box (voxel faces at -0.5, n - 0.5).
     fn contains_world(&self, p: &Point3<f64>) -> bool {
         let v = self.world_to_voxel.transform_point(p);

@@ -215,6 +215,10 @@ pub struct RefineConfig {
     /// See [`OutlierRejection`]; `None` (the default) compares every pixel in the field of view.
     #[serde(default)]
     outlier_rejection: Option<OutlierRejection>,
+    /// See [`with_scan_coverage`](Self::with_scan_coverage); `None` (the default) compares
+    /// every pixel in the field of view.
+    #[serde(default)]
+    scan_coverage: Option<f64>,
 }
 
 /// Pixels the CT cannot explain left out of the similarity: at the start of each level, the
@@ -256,6 +260,7 @@ impl Default for RefineConfig {
             sparse: None,
             depth_search: None,
             outlier_rejection: None,
+            scan_coverage: None,
         }
     }
 }
@@ -587,6 +592,37 @@ impl RefineConfig {
         }
         self.outlier_rejection = rejection;
         Ok(self)
+    }
+
+    /// Leaves out of each level's similarity the pixels whose rays the CT's scanned range does
+    /// not cover at the level's starting pose ([`MarchVolume::scan_coverage`] with
+    /// `min_fraction`; 1 leaves out every ray that meets an end face): there a C-arm shows the
+    /// body continuing beyond the scan while the DRR shows air. A coverage that would leave fewer than a quarter of the field keeps
+    /// the field as it was. `None` (the default) keeps every pixel. Errors: a fraction outside
+    /// `[0, 1]`.
+    ///
+    /// ```
+    /// let c = rayemb_refine::RefineConfig::default().with_scan_coverage(Some(1.0))?;
+    /// assert_eq!(c.scan_coverage(), Some(1.0));
+    /// assert!(rayemb_refine::RefineConfig::default().with_scan_coverage(Some(1.5)).is_err());
+    /// # Ok::<(), rayemb_refine::RefineError>(())
+    /// ```
+    pub fn with_scan_coverage(mut self, min_fraction: Option<f64>) -> Result<Self, RefineError> {
+        if let Some(f) = min_fraction
+            && !(0.0..=1.0).contains(&f)
+        {
+            return Err(RefineError::InvalidParameter {
+                what: "scan coverage fraction",
+                reason: format!("{f} is not in [0, 1]"),
+            });
+        }
+        self.scan_coverage = min_fraction;
+        Ok(self)
+    }
+
+    /// The scan coverage's fraction, if the pixels beyond the scan are left out.
+    pub fn scan_coverage(&self) -> Option<f64> {
+        self.scan_coverage
     }
 
     /// The outlier rejection, if any.
@@ -1247,6 +1283,15 @@ impl Refiner {
                     Some(&rejected)
                 }
             };
+            let covered;
+            let mask = match self.config.scan_coverage {
+                None => mask,
+                Some(f) => {
+                    let camera = Camera::new(detector, perturb(&p0, &pivot, &xi));
+                    covered = within_scan(volume.scan_coverage(&camera, f)?, mask);
+                    Some(&covered)
+                }
+            };
             // After the matching and the rejection: the workspace follows the level's mask.
             let mut ws = LevelWorkspace::new(image, mask, self.config.sparse);
             let mut since_best = 0usize;
@@ -1370,6 +1415,23 @@ fn reject_outliers(
         return Ok(Image::new(h, w, (0..n).map(weight).collect())?);
     }
     Ok(Image::new(h, w, out)?)
+}
+
+/// The field-of-view weights `mask` (all 1 when `None`) times the scan's `coverage` of the
+/// level's pixels; the field as it was when the product keeps fewer than a quarter of it.
+fn within_scan(coverage: Image, mask: Option<&Image>) -> Image {
+    let field = |i: usize| mask.map_or(1.0, |m| m.data()[i]);
+    let inside = (0..coverage.data().len()).filter(|&i| field(i) > 0.0).count();
+    let mut out = coverage;
+    for (i, c) in out.data_mut().iter_mut().enumerate() {
+        *c *= field(i);
+    }
+    if 4 * out.data().iter().filter(|v| **v > 0.0).count() < inside {
+        for (i, c) in out.data_mut().iter_mut().enumerate() {
+            *c = field(i);
+        }
+    }
+    out
 }
 
 /// A level's X-ray straightened by [`match_contrast`], and what was fitted.

@@ -226,3 +226,51 @@ fn a_kwire_over_the_xray_registers_as_well_as_without_it() {
         assert!(clean_robust < clean_plain + 0.3, "{clean_robust} vs {clean_plain}");
     }
 }
+
+/// The slices `k0..k1` of `mu` (its long axis, world z): a scan shorter than the body.
+fn slab(mu: &Volume<f32>, k0: usize, k1: usize) -> Volume<f32> {
+    let [nx, ny, _] = mu.dims();
+    let data = mu.data()[nx * ny * k0..nx * ny * k1].to_vec();
+    let mut affine = *mu.voxel_to_world();
+    let shift = affine.fixed_view::<3, 1>(0, 2) * k0 as f64;
+    for r in 0..3 {
+        affine[(r, 3)] += shift[r];
+    }
+    Volume::new([nx, ny, k1 - k0], data, affine).unwrap_or_else(|e| panic!("{e}"))
+}
+
+/// The body continuing beyond the scan ([`RefineConfig::with_scan_coverage`]): the X-ray is a
+/// view of the whole phantom, the CT only its middle slices; left alone, the rows beyond the
+/// scan (tissue in the X-ray, air in the DRR) pull the pose, and leaving them out recovers it.
+#[test]
+fn the_body_beyond_the_scan_does_not_pull_the_pose() {
+    let body = phantom();
+    let ct = slab(&body, 14, 34);
+    let truth = Camera::new(
+        Detector::square(64, 300.0, 1020.0).unwrap_or_else(|e| panic!("{e}")),
+        CArmPose::new(0.2, 0.1, 0.0, 850.0, ct.center()).world_to_camera(),
+    );
+    let xray = Siddon::default().render(&body, &truth).unwrap_or_else(|e| panic!("{e}"));
+    let levels = || vec![Level::new(2, [1, 1, 1], 2.0, 40).unwrap(), Level::new(1, [1, 1, 1], 1.5, 40).unwrap()];
+    let plain = Refiner::new(&ct, config(levels())).unwrap();
+    let covered = Refiner::new(&ct, config(levels()).with_scan_coverage(Some(1.0)).unwrap()).unwrap();
+    // The scan's own view: what coverage must not cost.
+    let scan_only = Siddon::default().render(&ct, &truth).unwrap_or_else(|e| panic!("{e}"));
+    let err = |r: &Refiner, x: &Image, s: &Camera| r.refine(x, s).unwrap().pose.distance(truth.world_to_camera()).1;
+    for xi in [Vector6::new(5.0, -4.0, 8.0, 0.03, -0.02, 0.02), Vector6::new(-4.0, 5.0, -6.0, -0.02, 0.03, -0.01)] {
+        let p0 = truth.world_to_camera();
+        let start = truth.with_pose(perturb(p0, &p0.apply(&ct.center()), &xi));
+        let (pulled, kept, own, own_covered) = (
+            err(&plain, &xray, &start),
+            err(&covered, &xray, &start),
+            err(&plain, &scan_only, &start),
+            err(&covered, &scan_only, &start),
+        );
+        println!(
+            "beyond the scan: {pulled:.2} mm plain, {kept:.2} masked; the scan alone {own:.2} plain, {own_covered:.2} masked"
+        );
+        assert!(kept < 2.0, "{kept} mm with the coverage mask");
+        assert!(pulled > 2.0 * kept, "the body beyond the scan should pull the plain refinement: {pulled} vs {kept}");
+        assert!(own_covered < own + 1.0, "{own_covered} vs {own}");
+    }
+}

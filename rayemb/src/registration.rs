@@ -419,7 +419,9 @@ pub enum Warning {
     },
     /// The refined pose explains the X-ray poorly ([`RegistrationConfig::low_similarity`]).
     #[error(
-        "the refinement's similarity at the found pose is {similarity:.2}, below {threshold:.2}: the pose is likely          a gross failure (landmarks not found, or an X-ray the CT does not explain: another region, metal,          a wrong field of view or intensity model)"
+        "the refinement's similarity at the found pose is {similarity:.2}, below {threshold:.2}: the pose is likely \
+         a gross failure (landmarks not found, or an X-ray the CT does not explain: another region, metal, \
+         a wrong field of view or intensity model)"
     )]
     LowSimilarity {
         /// The refinement's similarity at its finest level.
