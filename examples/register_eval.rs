@@ -42,9 +42,12 @@ struct Args {
     #[arg(long)]
     reject_outliers: bool,
     /// Leave the pixels beyond the CT's scanned range out of the refinement
-    /// (`RefineConfig::with_scan_coverage(1.0)`).
-    #[arg(long)]
+    /// (`RefineConfig::with_scan_coverage(1.0)`; the default's `precise` does already).
+    #[arg(long, conflicts_with = "keep_beyond_scan")]
     mask_beyond_scan: bool,
+    /// Keep them (`with_scan_coverage(None)`), as before the default left them out.
+    #[arg(long)]
+    keep_beyond_scan: bool,
     /// Its CT (NIfTI, HU).
     ct: PathBuf,
     /// The CT's bone mask: a TotalSegmentator label map or a binary 0/1 mask (all 0 and 1:
@@ -119,10 +122,11 @@ fn main() -> Result<(), rayemb_dev::DevError> {
         let robust = r.with_outlier_rejection(Some(rayemb::refine::OutlierRejection::default()))?;
         config = config.with_refine(Some(robust));
     }
-    if args.mask_beyond_scan
+    if (args.mask_beyond_scan || args.keep_beyond_scan)
         && let Some(r) = config.refine.clone()
     {
-        config = config.with_refine(Some(r.with_scan_coverage(Some(1.0))?));
+        let coverage = if args.keep_beyond_scan { None } else { Some(1.0) };
+        config = config.with_refine(Some(r.with_scan_coverage(coverage)?));
     }
     if args.print_config {
         println!("{}", serde_json::to_string_pretty(&config)?);

@@ -180,11 +180,11 @@ struct SetupArgs {
     /// similarity (`OutlierRejection` on every level), over whichever refinement is chosen.
     #[arg(long)]
     reject_outliers: bool,
-    /// Leave the pixels whose rays pass beyond the CT's first or last slice out of the
-    /// refinement's similarity (`RefineConfig::with_scan_coverage(1.0)`): a C-arm shows the body
-    /// continuing there, the CT's DRR shows air. For a CT shorter than the X-ray's field.
+    /// Keep the pixels whose rays pass beyond the CT's first or last slice in the refinement's
+    /// similarity (by default they are left out, `RefineConfig::with_scan_coverage`: a C-arm
+    /// shows the body continuing there, the CT's DRR shows air).
     #[arg(long)]
-    mask_beyond_scan: bool,
+    keep_beyond_scan: bool,
 }
 
 #[derive(clap::Args)]
@@ -425,9 +425,9 @@ fn config_for(setup: &SetupArgs, base: RegistrationConfig) -> Result<Registratio
         }
         _ => config,
     };
-    Ok(match (&config.refine, setup.mask_beyond_scan) {
+    Ok(match (&config.refine, setup.keep_beyond_scan) {
         (Some(r), true) => {
-            let r = r.clone().with_scan_coverage(Some(1.0)).map_err(input("--mask-beyond-scan"))?;
+            let r = r.clone().with_scan_coverage(None).map_err(input("--keep-beyond-scan"))?;
             config.with_refine(Some(r))
         }
         _ => config,

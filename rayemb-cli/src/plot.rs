@@ -75,11 +75,12 @@ pub(crate) fn plot(args: PlotArgs) -> Result<(), CliError> {
     let summary: Vec<_> = groups
         .iter()
         .map(|(g, v)| {
-            let mut f: Vec<f64> = v.iter().map(|x| x.unwrap_or(f64::INFINITY)).collect();
-            f.sort_by(f64::total_cmp);
-            serde_json::json!({"group": g, "views": v.len(), "median": f[f.len() / 2]})
+            // A view without a value counts as the worst: the median of the rest would flatter.
+            let f: Vec<f64> = v.iter().map(|x| x.unwrap_or(f64::MAX)).collect();
+            let median = rayemb::geom::median(&f).map_err(|e| CliError::Failed(format!("median of {g}: {e}")))?;
+            Ok(serde_json::json!({"group": g, "views": v.len(), "median": median}))
         })
-        .collect();
+        .collect::<Result<_, CliError>>()?;
     println!("{}", serde_json::json!({"figure": args.out, "groups": summary}));
     Ok(())
 }

@@ -426,6 +426,12 @@ fn training_writes_weights_and_a_log_and_resumes_where_it_stopped() {
     // The weights load, and a manifest that does not exist is an input error.
     rayemb::embed::Weights::load(&out_path, &candle_core::Device::Cpu).unwrap();
     fails_with_input_error(&["train", "--out", &out_path, "--manifest", "missing.json"], "missing.json");
+    // Shares outside [0, 1] are refused before any training.
+    fails_with_input_error(&["train", "--out", &out_path, "--physics", "1.5"], "--physics");
+    fails_with_input_error(
+        &["train", "--out", &out_path, "--physics", "0.5", "--body-extension", "1.5"],
+        "--body-extension",
+    );
 }
 
 /// `rayemb render --physics`: a 16-bit PNG of the stored values and the record, the same file
@@ -495,7 +501,7 @@ fn plot_draws_one_box_per_group_and_prints_the_medians() {
         (groups[0]["group"].as_str(), groups[0]["views"].as_u64(), groups[0]["median"].as_f64()),
         (Some("a"), Some(3), Some(2.0))
     );
-    assert_eq!((groups[1]["group"].as_str(), groups[1]["median"].as_f64()), (Some("b"), Some(40.0)));
+    assert_eq!((groups[1]["group"].as_str(), groups[1]["median"].as_f64()), (Some("b"), Some(30.0)));
     assert!(image::open(&out).unwrap().width() > 300);
     let bad = rayemb(&["plot", lines_s, "--key", "nothing", "--out", out.to_str().unwrap()]);
     assert_eq!(bad.status.code(), Some(3));

@@ -46,7 +46,10 @@ const CIRCLE_INLIER_PX: f64 = 2.0;
 ///   from the minimum), when its inner boundary fits a circle (least squares, outliers beyond
 ///   2 px dropped) with most of its points.
 /// - Plateaus: the pixels equal to the image's minimum or maximum, when they are at least 0.2 %
-///   of the image, dilated by one pixel (saturation, or a display window's clipping).
+///   of the image, dilated by one pixel: on the open field's side (their mean line integral below
+///   the median) all of them (a saturated open field, or a window clipping it), on the dense
+///   side the part connected to the field's edge (blades clipped by a window); the rest of a
+///   dense plateau (bone or metal a window clipped) stays in view.
 /// - Blades: along each edge, the row or column (within 45 % of the side) across which the
 ///   trimmed mean of the line integrals drops most, when that drop is large (a quarter of the
 ///   usable pixels' 1st-99th percentile range) and far above the profile's other steps (8 times
@@ -56,18 +59,23 @@ const CIRCLE_INLIER_PX: f64 = 2.0;
 ///
 /// ```
 /// use rayemb_image::{Image, detect_fov};
-/// // A 64 x 64 disc of radius 24 on black, with a saturated patch.
+/// // A raw 64 x 64 disc of radius 24 on black, its open field saturated in a patch.
 /// let data: Vec<f32> = (0..64 * 64)
 ///     .map(|i| {
 ///         let (r, c) = ((i / 64) as f64 + 0.5 - 32.0, (i % 64) as f64 + 0.5 - 32.0);
-///         if r * r + c * c > 24.0 * 24.0 { 0.0 } else if r < -10.0 && c.abs() < 8.0 { 4095.0 } else { 1000.0 + (i % 7) as f32 }
+///         if r * r + c * c > 24.0 * 24.0 { 0.0 } else if r.abs() < 6.0 && c.abs() < 8.0 { 4095.0 } else { 1000.0 + (i % 7) as f32 }
 ///     })
 ///     .collect();
 /// let img = Image::new(64, 64, data)?;
-/// let (found, mask) = detect_fov(&img, &img)?;
+/// let lines = Image::new(64, 64, img.data().iter().map(|v| -(v.max(1.0) / 4095.0).ln()).collect())?;
+/// let (found, mask) = detect_fov(&img, &lines)?;
 /// let circle = found.circle.unwrap();
 /// assert!((circle.radius - 24.0).abs() < 1.0 && (circle.u - 32.0).abs() < 1.0);
 /// assert!(found.plateau_pixels > 50 && mask.is_some());
+/// // The same patch as the densest part of a line-integral display, clipped inside the field:
+/// // still in view.
+/// let (found, _) = detect_fov(&img, &img)?;
+/// assert_eq!(found.plateau_pixels, 0);
 /// # Ok::<(), rayemb_image::ImageError>(())
 /// ```
 pub fn detect_fov(stored: &Image, line_integrals: &Image) -> Result<(DetectedFov, Option<Image>), ImageError> {
@@ -103,11 +111,34 @@ pub fn detect_fov(stored: &Image, line_integrals: &Image) -> Result<(DetectedFov
         })
     };
 
-    // Plateaus at the extremes, inside the circle.
+    // Plateaus at the extremes, inside the circle: on the open field's side (where the line
+    // integrals are below their median) all of them; on the dense side only what reaches the
+    // field's edge (collimator blades a display window clipped). The rest of a dense plateau is
+    // anatomy (or metal) that a window clipped: still in view, and what landmarks are taken on.
+    let li = line_integrals.data();
+    let median_li = {
+        let mut v: Vec<f32> = (0..n).filter(|i| in_circle(i / w, i % w)).map(|i| li[i]).collect();
+        v.sort_by(f32::total_cmp);
+        v.get(v.len() / 2).copied().unwrap_or(0.0)
+    };
     let mut out = vec![false; n];
     let mut plateau = 0usize;
     for extreme in [lo, hi] {
         let hits: Vec<usize> = (0..n).filter(|i| data[*i] == extreme && in_circle(i / w, i % w)).collect();
+        let open_field = !hits.is_empty() && {
+            let mean = hits.iter().map(|i| li[*i] as f64).sum::<f64>() / hits.len() as f64;
+            mean < median_li as f64
+        };
+        let hits = if open_field {
+            hits
+        } else {
+            let mut on = vec![false; n];
+            for &i in &hits {
+                on[i] = true;
+            }
+            let reached = flood_from_border(h, w, |i| on[i] || !in_circle(i / w, i % w));
+            hits.into_iter().filter(|i| reached[*i]).collect()
+        };
         if hits.len() as f64 >= MIN_PLATEAU_SHARE * n as f64 && hi > lo {
             for &i in &hits {
                 let (r, c) = (i / w, i % w);
@@ -122,7 +153,6 @@ pub fn detect_fov(stored: &Image, line_integrals: &Image) -> Result<(DetectedFov
     }
 
     // Blades, on the line integrals, inside the circle and off the plateaus.
-    let li = line_integrals.data();
     let usable = |i: usize| in_circle(i / w, i % w) && !out[i];
     let blades = find_blades(li, h, w, &usable);
     let [t, b, l, r] = blades;

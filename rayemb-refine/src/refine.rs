@@ -302,15 +302,23 @@ impl RefineConfig {
     /// (median mTRE 0.34 mm against 0.33, p95 1.00 against 0.97, under 2 mm 96 % against 100 %),
     /// and on eval-vhf 1.22 mm against 1.18 (p95 2.46 against 2.73), for 0.5-1.0 s more.
     ///
+    ///
+    /// It leaves the pixels beyond the CT's scanned range out
+    /// ([`with_scan_coverage`](Self::with_scan_coverage)`(Some(1.0))`): where a C-arm shows the
+    /// body continuing there it would pull the pose, and where the X-ray shows air there (a
+    /// DRR benchmark) the scan's cut ends mislead the similarity too.
+    ///
     /// ```
     /// let c = rayemb_refine::RefineConfig::precise();
     /// assert_eq!(c.levels().len(), 3);
     /// assert_eq!((c.levels()[2].image_binning, c.levels()[2].iterations), (2, 15));
     /// assert_eq!(&c.levels()[..2], rayemb_refine::RefineConfig::default().levels());
+    /// assert_eq!(c.scan_coverage(), Some(1.0));
     /// ```
     pub fn precise() -> Self {
         let mut c = Self::default();
         c.levels.push(level(2, [2, 2, 1], 1.25, 15));
+        c.scan_coverage = Some(1.0);
         c
     }
 
