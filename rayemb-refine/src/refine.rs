@@ -302,7 +302,6 @@ impl RefineConfig {
     /// (median mTRE 0.34 mm against 0.33, p95 1.00 against 0.97, under 2 mm 96 % against 100 %),
     /// and on eval-vhf 1.22 mm against 1.18 (p95 2.46 against 2.73), for 0.5-1.0 s more.
     ///
-    ///
     /// It leaves the pixels beyond the CT's scanned range out
     /// ([`with_scan_coverage`](Self::with_scan_coverage)`(Some(1.0))`): where a C-arm shows the
     /// body continuing there it would pull the pose, and where the X-ray shows air there (a
@@ -605,9 +604,9 @@ impl RefineConfig {
     /// Leaves out of each level's similarity the pixels whose rays the CT's scanned range does
     /// not cover at the level's starting pose ([`MarchVolume::scan_coverage`] with
     /// `min_fraction`; 1 leaves out every ray that meets an end face): there a C-arm shows the
-    /// body continuing beyond the scan while the DRR shows air. A coverage that would leave fewer than a quarter of the field keeps
-    /// the field as it was. `None` (the default) keeps every pixel. Errors: a fraction outside
-    /// `[0, 1]`.
+    /// body continuing beyond the scan while the DRR shows air. A coverage that would leave
+    /// fewer than a quarter of the field keeps the field as it was. `None` (the default; not
+    /// [`precise`](Self::precise)'s) keeps every pixel. Errors: a fraction outside `[0, 1]`.
     ///
     /// ```
     /// let c = rayemb_refine::RefineConfig::default().with_scan_coverage(Some(1.0))?;
