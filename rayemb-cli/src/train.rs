@@ -9,8 +9,8 @@ use indicatif::{ProgressBar, ProgressStyle};
 use rayemb::benchmark::read_landmarks;
 use rayemb::drr::{BONE_HU, BoneSource, Phantom};
 use rayemb::embed::{
-    AnatomyAugmentation, BoneContrast, EmbedError, EncoderConfig, FixedLandmarkTrainer, SceneManifest, StepRecord,
-    TrainConfig, Trainer, TrainingScene, Weights,
+    AnatomyAugmentation, BoneContrast, EmbedError, EncoderConfig, FixedLandmarkTrainer, LocalContrast, SceneManifest,
+    StepRecord, TrainConfig, Trainer, TrainingScene, Weights,
 };
 
 use crate::{CliError, CtArgs, input, load_bone, load_volume};
@@ -50,7 +50,8 @@ pub(crate) struct TrainArgs {
     #[arg(long, default_value = "labels")]
     contrast: String,
     /// Start from these weights (fine-tuning) instead of a fresh encoder; their architecture
-    /// (output stride included) is kept.
+    /// (output stride included) is kept, with the local-contrast channel added by
+    /// --local-contrast.
     #[arg(long)]
     init: Option<PathBuf>,
     /// Phantom seeds to train on (one scene each, alternating by step).
@@ -71,6 +72,11 @@ pub(crate) struct TrainArgs {
     /// InfoNCE temperature (the paper: 1e-4).
     #[arg(long, default_value_t = 1e-4)]
     temperature: f64,
+    /// Give the encoder a second input channel, the local contrast of the intensities
+    /// (`LocalContrast`'s defaults: sigma 8 px, floor 0.005), which scatter and the body beyond
+    /// the scan leave unchanged. With --init the channel starts unused (zero weights).
+    #[arg(long, conflicts_with_all = ["resume", "fixed_landmarks"])]
+    local_contrast: bool,
     /// Pixels per embedding cell of the encoder's raw output: 4 or 2 (one more pyramid level).
     #[arg(long, default_value_t = 4)]
     output_stride: usize,
@@ -214,7 +220,8 @@ pub(crate) fn train(args: TrainArgs) -> Result<(), CliError> {
         None => None,
     };
     let failed = |e: EmbedError| CliError::Failed(format!("training: {e}"));
-    let encoder = EncoderConfig::default().with_output_stride(args.output_stride);
+    let contrast = args.local_contrast.then(LocalContrast::default);
+    let encoder = EncoderConfig::default().with_output_stride(args.output_stride).with_local_contrast(contrast);
     let mut trainer = if let Some(path) = &args.fixed_landmarks {
         let list = read_landmarks(path).map_err(input("--fixed-landmarks"))?;
         let landmarks = list.into_iter().map(|l| (l.name, nalgebra::Point3::from(l.world_mm))).collect();
@@ -226,7 +233,15 @@ pub(crate) fn train(args: TrainArgs) -> Result<(), CliError> {
         )
     } else {
         Job::RayEmbedding(match &init {
-            Some(start) => Trainer::with_encoder(start.encoder.clone(), config, scenes).map_err(failed)?,
+            Some(start) => {
+                let encoder = match contrast {
+                    Some(lc) if start.encoder.config().local_contrast.is_none() => {
+                        start.encoder.with_local_contrast(lc).map_err(failed)?
+                    }
+                    _ => start.encoder.clone(),
+                };
+                Trainer::with_encoder(encoder, config, scenes).map_err(failed)?
+            }
             None => Trainer::new(encoder, config, scenes).map_err(failed)?,
         })
     };

@@ -434,6 +434,26 @@ fn training_writes_weights_and_a_log_and_resumes_where_it_stopped() {
     );
 }
 
+/// `rayemb train --local-contrast`: from scratch and from weights without the channel, the
+/// weights written have it; fine-tuning from weights that have it keeps them as they are.
+#[test]
+fn training_with_local_contrast_writes_an_encoder_that_reads_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = |name: &str| dir.path().join(name).display().to_string();
+    let (plain, fresh, tuned) = (path("plain.safetensors"), path("fresh.safetensors"), path("tuned.safetensors"));
+    let train = |out: &str, extra: &[&str]| {
+        let mut args = vec!["train", "--out", out, "--steps", "1", "--validate-every", "0"];
+        args.extend_from_slice(extra);
+        let run = rayemb(&args);
+        assert!(run.status.success(), "{}", String::from_utf8_lossy(&run.stderr));
+        rayemb::embed::Weights::load(out, &candle_core::Device::Cpu).unwrap().encoder.config().local_contrast
+    };
+    assert_eq!(train(&plain, &[]), None);
+    assert_eq!(train(&fresh, &["--local-contrast"]), Some(rayemb::embed::LocalContrast::default()));
+    assert_eq!(train(&tuned, &["--init", &plain, "--local-contrast"]), Some(rayemb::embed::LocalContrast::default()));
+    assert!(train(&path("again.safetensors"), &["--init", &tuned, "--local-contrast"]).is_some());
+}
+
 /// `rayemb render --physics`: a 16-bit PNG of the stored values and the record, the same file
 /// for the same seed, another for another; a bad physics setting is an input error.
 #[test]

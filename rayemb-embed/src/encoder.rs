@@ -4,6 +4,7 @@
 use candle_core::{Device, Result, Tensor};
 use serde::{Deserialize, Serialize};
 
+use crate::contrast::LocalContrast;
 use crate::ensemble::{ShiftEnsemble, add_shifted_back, shifted};
 use crate::error::EmbedError;
 use crate::layers::{ConvBlock, Dense, Params, Patchify, Residual, add_upsampled, interpolation_matrix};
@@ -35,6 +36,12 @@ pub struct EncoderConfig {
     /// existed read as 4.
     #[serde(default = "default_stride")]
     pub output_stride: usize,
+    /// A second input channel beside the intensities: their local contrast
+    /// ([`LocalContrast`]), which scatter's fog and the body beyond a scan's ends leave
+    /// unchanged. `None` (the default, and weights saved before the field existed): the
+    /// intensities alone.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub local_contrast: Option<LocalContrast>,
 }
 
 fn default_stride() -> usize {
@@ -50,6 +57,7 @@ impl Default for EncoderConfig {
             fpn_width: 64,
             groups: 4,
             output_stride: default_stride(),
+            local_contrast: None,
         }
     }
 }
@@ -85,6 +93,24 @@ impl EncoderConfig {
         self
     }
 
+    /// Sets the local-contrast channel (default `None`).
+    ///
+    /// ```
+    /// use rayemb_embed::{EncoderConfig, LocalContrast};
+    /// let c = EncoderConfig::default().with_local_contrast(Some(LocalContrast::default()));
+    /// assert_eq!(c.input_channels(), 2);
+    /// ```
+    pub fn with_local_contrast(mut self, local_contrast: Option<LocalContrast>) -> Self {
+        self.local_contrast = local_contrast;
+        self
+    }
+
+    /// Channels the stem reads: the intensities, and their local contrast when
+    /// [`local_contrast`](Self::local_contrast) is set.
+    pub fn input_channels(&self) -> usize {
+        1 + usize::from(self.local_contrast.is_some())
+    }
+
     /// The stride of the encoder's raw output (pixels per embedding cell).
     ///
     /// ```
@@ -109,6 +135,9 @@ impl EncoderConfig {
         }
         if self.output_stride != 2 && self.output_stride != 4 {
             return bad(format!("output_stride {} is not 2 or 4", self.output_stride));
+        }
+        if let Some(lc) = &self.local_contrast {
+            lc.validate()?;
         }
         if self.groups == 0 || self.widths.iter().chain([&self.fpn_width]).any(|w| *w == 0 || w % self.groups != 0) {
             return bad(format!(
@@ -144,6 +173,9 @@ pub struct Encoder {
     out: Dense,
 }
 
+/// The stem convolution's weights (`9 · C x width`, C the input channels).
+const STEM_WEIGHT: &str = "stem.conv.weight";
+
 /// The stride-2 pyramid level of an `output_stride = 2` encoder: the stride-2 stage's lateral
 /// projection plus the upsampled stride-4 head, then a narrower 3x3 block (the widest layer at
 /// this resolution, so it is kept at half the pyramid's width).
@@ -170,7 +202,7 @@ impl Encoder {
         let mut p = Params::new(seed, device);
         let [w0, w1, w2, w3] = config.widths;
         let (g, f) = (config.groups, config.fpn_width);
-        let stem = ConvBlock::new(&mut p, "stem", 1, w0, g)?;
+        let stem = ConvBlock::new(&mut p, "stem", config.input_channels(), w0, g)?;
         let ins = [w0, w1, w2, w3];
         let outs = [w1, w2, w3, w3];
         let mut down = Vec::new();
@@ -213,6 +245,49 @@ impl Encoder {
         &self.config
     }
 
+    /// This encoder with the local-contrast channel added ([`EncoderConfig::local_contrast`]),
+    /// computing at first exactly what it computes now: the new channel's stem weights are zero,
+    /// for fine-tuning to learn what to read from it. Errors: it has the channel already, or
+    /// `local_contrast` is invalid.
+    ///
+    /// ```
+    /// # use candle_core::{Device, Tensor}; use rayemb_embed::{Encoder, EncoderConfig, LocalContrast};
+    /// let e = Encoder::new(EncoderConfig::default().with_input_size(16), 0, &Device::Cpu)?;
+    /// let two = e.with_local_contrast(LocalContrast::default())?;
+    /// let x = Tensor::rand(0f32, 1f32, (1, 16, 16), &Device::Cpu)?;
+    /// let d = (e.forward(&x)? - two.forward(&x)?)?.abs()?.max_all()?.to_scalar::<f32>()?;
+    /// assert!(d < 1e-5 && two.num_parameters() > e.num_parameters());
+    /// # Ok::<(), Box<dyn std::error::Error>>(())
+    /// ```
+    pub fn with_local_contrast(&self, local_contrast: LocalContrast) -> std::result::Result<Self, EmbedError> {
+        if self.config.local_contrast.is_some() {
+            return Err(EmbedError::Config { reason: "the encoder has a local-contrast channel already".into() });
+        }
+        let config = self.config.clone().with_local_contrast(Some(local_contrast));
+        let device = self.device();
+        let out = Self::new(config, 0, &device)?;
+        for (name, var) in &out.params.vars {
+            let old =
+                self.params.vars.get(name).ok_or_else(|| EmbedError::Config {
+                    reason: format!("parameter {name} missing from the encoder"),
+                })?;
+            if name == STEM_WEIGHT {
+                // Rows are tap-major (`tap · C + channel`): the intensity rows keep their
+                // weights, the local-contrast rows start at zero.
+                let (rows, cols) = old.as_tensor().dims2()?;
+                let w: Vec<f32> = old.as_tensor().flatten_all()?.to_vec1()?;
+                let mut padded = vec![0f32; 2 * rows * cols];
+                for tap in 0..rows {
+                    padded[2 * tap * cols..(2 * tap + 1) * cols].copy_from_slice(&w[tap * cols..(tap + 1) * cols]);
+                }
+                var.set(&Tensor::from_vec(padded, (2 * rows, cols), &device)?)?;
+            } else {
+                var.set(old.as_tensor())?;
+            }
+        }
+        Ok(out)
+    }
+
     /// The number of trainable scalars.
     ///
     /// ```
@@ -240,7 +315,11 @@ impl Encoder {
     /// ```
     pub fn forward(&self, images: &Tensor) -> Result<Tensor> {
         let (b, h, w) = images.dims3()?;
-        let x = self.stem.forward(&images.reshape((b, h, w, 1))?)?;
+        let input = match &self.config.local_contrast {
+            None => images.reshape((b, h, w, 1))?,
+            Some(lc) => Tensor::stack(&[images.clone(), lc.apply(images)?], 3)?,
+        };
+        let x = self.stem.forward(&input)?;
         let mut x = x;
         let mut levels = Vec::with_capacity(4);
         for s in 0..4 {

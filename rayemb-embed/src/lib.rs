@@ -26,6 +26,11 @@
 //! truncated, with other tissue and bone densities, with or without the table and limbs, the bone
 //! mask following the same map ([`TrainingScene::augmented`], [`AnatomyTransform`]).
 //!
+//! [`EncoderConfig::local_contrast`] gives the encoder a second input channel, the local
+//! contrast of the intensities ([`LocalContrast`]), which scatter's fog and the body beyond a
+//! scan leave unchanged; [`Encoder::with_local_contrast`] adds it to trained weights for
+//! fine-tuning (`rayemb train --local-contrast`). The shipped weights do not have it.
+//!
 //! At inference templates and queries are embedded with a [`ShiftEnsemble`]
 //! ([`Preprocess::shift_ensemble`], default 3 x 3 shifts of 4 px): the mean of the embedding maps
 //! of copies of the image moved by whole pixels, each moved back, an ensemble of the one encoder
@@ -53,6 +58,7 @@
 
 mod anatomy;
 mod augment;
+mod contrast;
 mod encoder;
 mod ensemble;
 mod error;
@@ -69,6 +75,7 @@ pub use anatomy::{AnatomyAugmentation, AnatomyTransform};
 pub use augment::{Augmentation, Range};
 /// The candle device type [`Encoder::new`] and [`Weights::load`] take (only `Device::Cpu` runs).
 pub use candle_core::Device;
+pub use contrast::LocalContrast;
 pub use encoder::{Encoder, EncoderConfig};
 pub use ensemble::ShiftEnsemble;
 pub use error::EmbedError;

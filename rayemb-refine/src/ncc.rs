@@ -331,6 +331,18 @@ impl Similarity {
         Ok(self)
     }
 
+    /// The default's patch and eps with weights 0.25, 0.5 and 0.25: a quarter of the
+    /// whole-image NCC moved to gradient NCC, which a smooth background (scatter's fog, the
+    /// contrast a polychromatic beam gives soft tissue and a DRR does not) leaves unchanged.
+    /// [`RefineConfig::precise`](crate::RefineConfig::precise) uses it.
+    ///
+    /// ```
+    /// assert_eq!(rayemb_refine::Similarity::with_gradient().weights(), [0.25, 0.5, 0.25]);
+    /// ```
+    pub fn with_gradient() -> Self {
+        Self { global_weight: 0.25, local_weight: 0.5, gradient_weight: 0.25, ..Self::default() }
+    }
+
     /// `[global, local, gradient]` weights.
     ///
     /// ```

@@ -306,6 +306,9 @@ impl RefineConfig {
     /// ([`with_scan_coverage`](Self::with_scan_coverage)`(Some(1.0))`): where a C-arm shows the
     /// body continuing there it would pull the pose, and where the X-ray shows air there (a
     /// DRR benchmark) the scan's cut ends mislead the similarity too.
+    ///    /// Its similarity is [`Similarity::with_gradient`]: on an X-ray made by physics (scatter,
+    /// a polychromatic beam) the whole-image NCC with a DRR is biased by a smooth background
+    /// the DRR lacks, which gradient NCC ignores; on DRR benchmarks it costs about nothing.
     ///
     /// ```
     /// let c = rayemb_refine::RefineConfig::precise();
@@ -313,11 +316,13 @@ impl RefineConfig {
     /// assert_eq!((c.levels()[2].image_binning, c.levels()[2].iterations), (2, 15));
     /// assert_eq!(&c.levels()[..2], rayemb_refine::RefineConfig::default().levels());
     /// assert_eq!(c.scan_coverage(), Some(1.0));
+    /// assert_eq!(c.similarity().weights(), [0.25, 0.5, 0.25]);
     /// ```
     pub fn precise() -> Self {
         let mut c = Self::default();
         c.levels.push(level(2, [2, 2, 1], 1.25, 15));
         c.scan_coverage = Some(1.0);
+        c.similarity = Similarity::with_gradient();
         c
     }
 
@@ -730,6 +735,11 @@ pub struct Refinement {
     pub pose: Pose,
     /// Its similarity at the last level's resolution.
     pub similarity: f64,
+    /// The default [`Similarity`] (global and patch NCC, 0.5 each) at [`pose`](Self::pose), at
+    /// the last level's resolution and mask, whatever the objective: one scale to judge a pose
+    /// by (`rayemb`'s `LowSimilarity` warning) when the objective changes. In sparse mode,
+    /// global NCC on the pixels drawn last.
+    pub check_similarity: f64,
     /// Iterations run, all levels together.
     pub iterations: usize,
     /// The similarity at every iteration, in order (levels' scores are not comparable).
@@ -1256,6 +1266,7 @@ impl Refiner {
         let mut rng = self.config.sparse.map(|s| ChaCha8Rng::seed_from_u64(s.seed));
         let mut contrast = None;
         let mut searched = None;
+        let mut check = f64::NEG_INFINITY;
         for (li, (level, LevelImage { image, mask, detector })) in self.config.levels.iter().zip(&images).enumerate() {
             let (mask, detector) = (mask.as_ref(), *detector);
             let marcher = RayMarcher::default().with_step_mm(level.step_mm)?;
@@ -1351,12 +1362,25 @@ impl Refiner {
                 })?;
                 searched = Some((pose, score, shift));
             }
+            if li + 1 == self.config.levels.len() {
+                let pose = searched.as_ref().map_or_else(|| perturb(&p0, &pivot, &best.1), |s| s.0);
+                let camera = Camera::new(detector, pose);
+                check = ws.evaluate(&marcher, volume, &camera, &pivot, image, mask, &Similarity::default(), false)?;
+            }
         }
         let (pose, similarity, depth_shift_mm) = match searched {
             Some((pose, score, shift)) => (pose, score, Some(shift)),
             None => (perturb(&p0, &pivot, &best.1), best.0, None),
         };
-        Ok(Refinement { pose, similarity, iterations: history.len(), history, contrast, depth_shift_mm })
+        Ok(Refinement {
+            pose,
+            similarity,
+            check_similarity: check,
+            iterations: history.len(),
+            history,
+            contrast,
+            depth_shift_mm,
+        })
     }
 }
 

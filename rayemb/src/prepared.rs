@@ -7,7 +7,7 @@
 //! `points` (f64, N x 3, CT world mm), `attenuation` and `bone` (f32, the templates' grid: the
 //! CT block-averaged, physical attenuation and bone fraction), `density_AxBxC` (f32:
 //! refinement's DiffDRR density block-averaged by A x B x C, one per volume downsampling of the
-//! config's refinement levels, a [`RefinePyramid`](crate::refine::RefinePyramid); none without
+//! config's refinement levels, a [`RefinePyramid`]; none without
 //! refinement). Its metadata: `rayemb.format` ([`PREPARED_FORMAT`]) and
 //! `rayemb.prepared` (the [`PreparedInfo`] as JSON: SHA-256 digests of the CT, the mask and
 //! the weights, the config, the detectors, the volumes' grids). Loading checks the format,

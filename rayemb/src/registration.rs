@@ -27,7 +27,8 @@ use crate::xray::{WorkingXray, Xray};
 /// templates, MAGSAC++ with a 10 px threshold, 10000 iterations and confidence 0.9999 (with the
 /// bone kept between the source and the detector, [`bone_depth`](Self::bone_depth)); then the
 /// paper's multi-scale NCC refinement on a schedule of ours, [`RefineConfig::precise`] (32, 64
-/// and 128 px levels of the 256 px working image every X-ray is resampled to).
+/// and 128 px levels of the 256 px working image every X-ray is resampled to), with a quarter
+/// of the whole-image NCC's weight given to gradient NCC, which X-rays made by physics need.
 ///
 /// ```
 /// use rayemb::registration::RegistrationConfig;
@@ -90,13 +91,14 @@ pub struct RegistrationConfig {
     /// Seed of the bone points' draw. [`with_seed`](Self::with_seed) sets it and the seeds of
     /// [`tta`](Self::tta) and [`pnp`](Self::pnp); each is used as it stands, none overwrites another.
     pub seed: u64,
-    /// The confidence check: a refined result whose similarity at the refinement's finest level
-    /// ([`Refinement::similarity`](crate::refine::Refinement::similarity)) is below this carries
-    /// a [`Warning::LowSimilarity`]. That similarity, local and global NCC inside the field of
-    /// view, tells a gross failure from a good pose where the whole-image
+    /// The confidence check: a refined result whose check similarity at the refinement's finest
+    /// level ([`Refinement::check_similarity`](crate::refine::Refinement::check_similarity):
+    /// global and patch NCC, 0.5 each, inside the field of view, whatever the refinement's
+    /// objective) is below this carries a [`Warning::LowSimilarity`]. That similarity tells a
+    /// gross failure from a good pose where the whole-image
     /// [`agreement`](RegistrationResult::agreement) does not (the body's outline dominates
-    /// it); the default 0.8 suits the default refinement's similarity (docs/physics.md says
-    /// how it separates the benchmarks' views). `None`: no check.
+    /// it); docs/physics.md says how the default 0.8 separates the benchmarks' views. `None`:
+    /// no check.
     pub low_similarity: Option<f64>,
 }
 
@@ -424,7 +426,7 @@ pub enum Warning {
          a wrong field of view or intensity model)"
     )]
     LowSimilarity {
-        /// The refinement's similarity at its finest level.
+        /// The refinement's check similarity at its finest level.
         similarity: f64,
         /// The threshold it fell below.
         threshold: f64,
@@ -691,9 +693,9 @@ impl Registration {
             warnings.push(Warning::FewInliers { inliers: pnp.num_inliers, landmarks: landmarks.len() });
         }
         if let (Some(threshold), Some(r)) = (self.config.low_similarity, &refinement)
-            && r.similarity < threshold
+            && r.check_similarity < threshold
         {
-            warnings.push(Warning::LowSimilarity { similarity: r.similarity, threshold });
+            warnings.push(Warning::LowSimilarity { similarity: r.check_similarity, threshold });
         }
         // Landmarks are reported in the pixels of the X-ray as given.
         let (sx, sy) = working.scale_to(&self.detector);
