@@ -333,7 +333,7 @@ impl Similarity {
 
     /// The default's patch and eps with weights 0.25, 0.5 and 0.25: a quarter of the
     /// whole-image NCC moved to gradient NCC, which a smooth background (scatter's fog, the
-    /// contrast a polychromatic beam gives soft tissue and a DRR does not) leaves unchanged.
+    /// contrast a polychromatic beam gives soft tissue and a DRR does not) moves far less.
     /// [`RefineConfig::precise`](crate::RefineConfig::precise) uses it.
     ///
     /// ```

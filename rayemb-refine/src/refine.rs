@@ -308,7 +308,7 @@ impl RefineConfig {
     /// DRR benchmark) the scan's cut ends mislead the similarity too.
     ///    /// Its similarity is [`Similarity::with_gradient`]: on an X-ray made by physics (scatter,
     /// a polychromatic beam) the whole-image NCC with a DRR is biased by a smooth background
-    /// the DRR lacks, which gradient NCC ignores; on DRR benchmarks it costs about nothing.
+    /// the DRR lacks, which gradient NCC ignores; on DRR benchmarks it changes little.
     ///
     /// ```
     /// let c = rayemb_refine::RefineConfig::precise();
