@@ -74,7 +74,7 @@ pub(crate) struct TrainArgs {
     temperature: f64,
     /// Give the encoder a second input channel, the local contrast of the intensities
     /// (`LocalContrast`'s defaults: sigma 8 px, floor 0.005), which scatter and the body beyond
-    /// the scan leave unchanged. With --init the channel starts unused (zero weights).
+    /// the scan change little. With --init the channel starts unused (zero weights).
     #[arg(long, conflicts_with_all = ["resume", "fixed_landmarks"])]
     local_contrast: bool,
     /// Pixels per embedding cell of the encoder's raw output: 4 or 2 (one more pyramid level).

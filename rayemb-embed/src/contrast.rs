@@ -1,11 +1,11 @@
-//! Local contrast: a second input channel that no smooth background can change.
+//! Local contrast: a second input channel that a smooth background changes little.
 //!
 //! Scatter adds a smooth fog to a C-arm's image and squeezes the bone's contrast under it by
 //! `P / (P + S)`; the body beyond a CT's ends adds a smooth layer of tissue the templates lack.
 //! Min-max normalisation cannot undo either (one scale for the whole view), and an encoder that
 //! reads only intensities loses the landmarks under them. The local-contrast channel divides the
 //! image's detail by its local spread, `(x - G x) / sqrt(G (x - G x)² + floor²)` for a Gaussian
-//! `G`, so bone edges read the same in the fog as beside it and a smooth offset leaves no trace.
+//! `G`, so bone edges read about the same in the fog as beside it and a linear offset leaves no trace.
 //! The encoder sees it beside the intensities ([`EncoderConfig::local_contrast`]), so absolute
 //! density stays available where it helps.
 //!

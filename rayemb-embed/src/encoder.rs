@@ -37,8 +37,8 @@ pub struct EncoderConfig {
     #[serde(default = "default_stride")]
     pub output_stride: usize,
     /// A second input channel beside the intensities: their local contrast
-    /// ([`LocalContrast`]), which scatter's fog and the body beyond a scan's ends leave
-    /// unchanged. `None` (the default, and weights saved before the field existed): the
+    /// ([`LocalContrast`]), which scatter's fog and the body beyond a scan's ends change
+    /// little. `None` (the default, and weights saved before the field existed): the
     /// intensities alone.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub local_contrast: Option<LocalContrast>,

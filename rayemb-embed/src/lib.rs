@@ -28,7 +28,7 @@
 //!
 //! [`EncoderConfig::local_contrast`] gives the encoder a second input channel, the local
 //! contrast of the intensities ([`LocalContrast`]), which scatter's fog and the body beyond a
-//! scan leave unchanged; [`Encoder::with_local_contrast`] adds it to trained weights for
+//! scan change little; [`Encoder::with_local_contrast`] adds it to trained weights for
 //! fine-tuning (`rayemb train --local-contrast`). The shipped weights do not have it.
 //!
 //! At inference templates and queries are embedded with a [`ShiftEnsemble`]
