@@ -58,5 +58,6 @@ pub use intensity::{FittedContrast, ResponseCurve};
 pub use ncc::{PatchSize, Similarity, SimilarityWorkspace, global_ncc, global_ncc_masked, local_ncc};
 pub use ray_march::{MarchVolume, RayMarcher, perturb, pose_gradient};
 pub use refine::{
-    DepthSearch, EarlyStop, Level, OutlierRejection, RefineConfig, RefinePyramid, Refinement, Refiner, Sparse,
+    DepthSearch, EarlyStop, Level, OutlierRejection, RefineConfig, RefinePyramid, RefineRun, Refinement, Refiner,
+    Sparse,
 };

@@ -9,6 +9,11 @@
 //! the exact derivative of this sum wherever the interpolant is differentiable (everywhere but
 //! on voxel-centre planes, a set of measure zero).
 //!
+//! The samples' positions and their interpolation are f32, their sums f32 over blocks of 16
+//! samples and f64 over the blocks; on a CPU with AVX2 eight neighbouring rays are marched at
+//! once (chosen at run time; `RAYEMB_SIMD=baseline` turns it off), with the same operations in
+//! the same order as the one-ray loop, so the two give the same bits.
+//!
 //! The perturbation is about a pivot `c` (camera frame, mm; the refiner uses the CT's centre at
 //! the starting pose) with camera-frame axes: `delta = (v, w)` in se(3) (translation first, as
 //! [`rayemb_geom::RigidTransform::exp`]) moves a camera-frame point `x` to
@@ -411,26 +416,188 @@ impl RayMarcher {
         }
         let kernel = Kernel::new(self.step_mm, volume, camera, pivot);
         const CHUNK: usize = 64;
+        let simd = Simd::detect(&kernel);
+        // Lane groups of a row's neighbouring pixels, in tiles of BAND rows when the whole
+        // detector is rendered: the tile's rays cross the same few slices of the volume, which
+        // then stay in cache from one row to the next.
         let width = det.width();
-        let index = |i: usize| pixels.map_or(i, |p| p[i]);
+        let (chunk, group_at) = match pixels {
+            None => (width * BAND, Groups::Tiles { width }),
+            Some(p) => (CHUNK, Groups::Listed(p)),
+        };
+        let groups = |len: usize| group_at.offsets(len);
         match jacobian {
             Some(jac) => {
-                values.par_chunks_mut(CHUNK).zip(jac.par_chunks_mut(CHUNK)).enumerate().for_each(|(ci, (v, j))| {
-                    for (o, (v, j)) in v.iter_mut().zip(j).enumerate() {
-                        let p = index(ci * CHUNK + o);
-                        (*v, *j) = kernel.ray::<true>(camera, p / width, p % width);
+                values.par_chunks_mut(chunk).zip(jac.par_chunks_mut(chunk)).enumerate().for_each(|(ci, (v, j))| {
+                    for (off, len) in groups(v.len()) {
+                        let at = |l| group_at.pixel(ci * chunk + off + l);
+                        let rays = RayGroup::new(&kernel, camera, at, len);
+                        let sums = simd.march::<true>(&kernel, &rays);
+                        for l in 0..len {
+                            (v[off + l], j[off + l]) = kernel.finish::<true>(&rays.rays[l], &sums, l);
+                        }
                     }
                 })
             }
-            None => values.par_chunks_mut(CHUNK).enumerate().for_each(|(ci, v)| {
-                for (o, v) in v.iter_mut().enumerate() {
-                    let p = index(ci * CHUNK + o);
-                    *v = kernel.ray::<false>(camera, p / width, p % width).0;
+            None => values.par_chunks_mut(chunk).enumerate().for_each(|(ci, v)| {
+                for (off, len) in groups(v.len()) {
+                    let at = |l| group_at.pixel(ci * chunk + off + l);
+                    let rays = RayGroup::new(&kernel, camera, at, len);
+                    let sums = simd.march::<false>(&kernel, &rays);
+                    for l in 0..len {
+                        v[off + l] = kernel.finish::<false>(&rays.rays[l], &sums, l).0;
+                    }
                 }
             }),
         }
         Ok(())
     }
+}
+
+/// Rows per tile of a whole-detector render.
+const BAND: usize = 8;
+
+/// How a render's outputs split into lane groups.
+#[derive(Clone, Copy)]
+enum Groups<'a> {
+    /// Every pixel, row-major, `width` to a row: chunks of [`BAND`] rows, each marched in
+    /// tiles of [`LANES`] columns.
+    Tiles { width: usize },
+    /// The pixels listed (flat indices): [`LANES`] consecutive entries to a group.
+    Listed(&'a [usize]),
+}
+
+impl Groups<'_> {
+    /// The pixel of output `i`.
+    fn pixel(&self, i: usize) -> usize {
+        match self {
+            Groups::Tiles { .. } => i,
+            Groups::Listed(p) => p[i],
+        }
+    }
+
+    /// The groups (offset into the chunk, length) of a chunk of `len` outputs, in marching order.
+    fn offsets(&self, len: usize) -> impl Iterator<Item = (usize, usize)> {
+        let (rows, width) = match *self {
+            Groups::Tiles { width } => (len / width.max(1), width),
+            Groups::Listed(_) => (1, len),
+        };
+        (0..width).step_by(LANES).flat_map(move |c0| (0..rows).map(move |r| (r * width + c0, LANES.min(width - c0))))
+    }
+}
+
+/// Rays marched together: one per lane of an AVX2 register.
+const LANES: usize = 8;
+
+/// One ray's samples: `n` of them, the `k`-th at `p0 + k * dp` (padded voxels), `t_ref` (mm)
+/// from the source along the unit direction `dir` (camera frame) for the first.
+#[derive(Clone, Copy, Default)]
+struct Ray {
+    dir: Vector3<f64>,
+    t_ref: f64,
+    p0: [f32; 3],
+    dp: [f32; 3],
+    n: u32,
+}
+
+/// Up to [`LANES`] rays, in lane order; lanes past `len` march no samples.
+struct RayGroup {
+    rays: [Ray; LANES],
+}
+
+impl RayGroup {
+    fn new(kernel: &Kernel<'_>, camera: &Camera, pixel: impl Fn(usize) -> usize, len: usize) -> Self {
+        let width = camera.detector().width();
+        let mut rays = [Ray::default(); LANES];
+        for (l, ray) in rays.iter_mut().enumerate().take(len) {
+            let p = pixel(l);
+            *ray = kernel.ray(camera, p / width, p % width);
+        }
+        Self { rays }
+    }
+
+    fn most_samples(&self) -> u32 {
+        self.rays.iter().map(|r| r.n).max().unwrap_or(0)
+    }
+}
+
+/// What marching a [`RayGroup`] sums, per lane: `mu`, its voxel-space gradient, and the
+/// gradient weighted by the sample's index (its distance from the first is `k * step`).
+///
+/// Summed in f32 over blocks of [`BLOCK`] samples, the blocks in f64: the gradient's component
+/// along the ray cancels over the ray (mu is 0 at both ends), and what is left of it, the
+/// depth derivative the refinement lives on, drowned in an f32 running sum's rounding.
+#[derive(Default)]
+struct Sums {
+    value: [f64; LANES],
+    grad: [[f64; LANES]; 3],
+    grad_k: [[f64; LANES]; 3],
+}
+
+/// Samples summed in f32 before their sum joins the f64 one ([`Sums`]).
+const BLOCK: u32 = 16;
+
+impl Sums {
+    /// Adds lane `l`'s block sums (`gj`: the gradients weighted by their index within the block,
+    /// which starts at sample `k0`).
+    #[inline(always)]
+    fn flush(&mut self, l: usize, k0: u32, value: f32, g: [f32; 3], gj: [f32; 3]) {
+        self.value[l] += f64::from(value);
+        for a in 0..3 {
+            self.grad[a][l] += f64::from(g[a]);
+            self.grad_k[a][l] += f64::from(gj[a]) + f64::from(k0) * f64::from(g[a]);
+        }
+    }
+}
+
+/// How the samples are marched: one lane at a time, or eight with AVX2 (decided once per render,
+/// for this CPU). Both do the same f32 operations in the same order, so they give the same bits.
+#[derive(Clone, Copy)]
+enum Simd {
+    Scalar,
+    #[cfg(target_arch = "x86_64")]
+    Avx2,
+}
+
+impl Simd {
+    fn detect(kernel: &Kernel<'_>) -> Self {
+        #[cfg(target_arch = "x86_64")]
+        {
+            // The gathers take 32-bit offsets.
+            let fits = kernel.data.len() < i32::MAX as usize;
+            if fits && simd_enabled() && std::is_x86_feature_detected!("avx2") {
+                return Simd::Avx2;
+            }
+        }
+        let _ = kernel;
+        Simd::Scalar
+    }
+
+    // The crate's one `unsafe`: calling the AVX2 loop on a CPU just checked to have AVX2.
+    #[allow(unsafe_code)]
+    #[inline(always)]
+    fn march<const JAC: bool>(self, kernel: &Kernel<'_>, rays: &RayGroup) -> Sums {
+        match self {
+            Simd::Scalar => {
+                let mut sums = Sums::default();
+                for (l, ray) in rays.rays.iter().enumerate() {
+                    kernel.march_scalar::<JAC>(ray, &mut sums, l);
+                }
+                sums
+            }
+            // SAFETY: `detect` chose `Avx2` only on a CPU with AVX2 and a volume whose offsets
+            // fit the gathers' i32.
+            #[cfg(target_arch = "x86_64")]
+            Simd::Avx2 => unsafe { avx2::march::<JAC>(kernel, rays) },
+        }
+    }
+}
+
+/// Whether the environment lets the marcher use SIMD: `RAYEMB_SIMD=baseline` turns it off (to
+/// measure what a CPU without AVX2 would do), as it does the encoder's kernels.
+fn simd_enabled() -> bool {
+    static ENABLED: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+    *ENABLED.get_or_init(|| std::env::var("RAYEMB_SIMD").as_deref() != Ok("baseline"))
 }
 
 /// Everything a ray needs, computed once per render.
@@ -453,11 +620,13 @@ impl<'a> Kernel<'a> {
         Self { step, data: &volume.data, padded: volume.padded, m, origin, pivot: pivot.coords }
     }
 
-    /// The pixel's value and (when `JAC`) its Jacobian.
+    /// The samples of the pixel's ray: those inside the padded box, where the interpolant can
+    /// be non-zero (none when the ray misses it).
     #[inline(always)]
-    fn ray<const JAC: bool>(&self, camera: &Camera, row: usize, col: usize) -> (f32, [f32; 6]) {
+    fn ray(&self, camera: &Camera, row: usize, col: usize) -> Ray {
         let q = camera.detector_point_camera(col as f64 + 0.5, row as f64 + 0.5).coords;
         let dir = q / q.norm();
+        let none = Ray { dir, ..Ray::default() };
         let w = self.m * dir;
         // Where the interpolant can be non-zero: the padded box (0, n + 1) per axis.
         let (mut t0, mut t1) = (0.0f64, f64::INFINITY);
@@ -468,72 +637,224 @@ impl<'a> Kernel<'a> {
                 t0 = t0.max(ta.min(tb));
                 t1 = t1.min(ta.max(tb));
             } else if self.origin[a] <= 0.0 || self.origin[a] >= hi {
-                return (0.0, [0.0; 6]);
+                return none;
             }
         }
         // Also catches NaN bounds.
         if t0.partial_cmp(&t1) != Some(std::cmp::Ordering::Less) {
-            return (0.0, [0.0; 6]);
+            return none;
         }
         let step = self.step;
         let k0 = (t0 / step - 0.5).ceil().max(0.0);
         let k1 = (t1 / step - 0.5).floor();
         if k1 < k0 {
-            return (0.0, [0.0; 6]);
+            return none;
         }
         let t_ref = (k0 + 0.5) * step;
-        let mut p = self.origin + w * t_ref;
+        // The samples in f32, each from the first by a multiple of the step (no drift from adding
+        // steps up): within a few 1e-5 voxel of the f64 positions, and eight to a register.
+        let p0 = self.origin + w * t_ref;
         let dp = w * step;
-        let (nx, nxy) = (self.padded[0], self.padded[0] * self.padded[1]);
-        let max = [self.padded[0] - 2, self.padded[1] - 2, self.padded[2] - 2];
-        let data = self.data;
-        let mut sum = 0.0f64;
-        let mut g = [0.0f64; 3];
-        let mut gt = [0.0f64; 3];
-        let mut tau = 0.0f64;
-        for _ in 0..=(k1 - k0) as usize {
-            // p > 0 inside the clip, so truncation is the floor; the clamp only guards rounding.
-            let ix = (p.x as usize).min(max[0]);
-            let iy = (p.y as usize).min(max[1]);
-            let iz = (p.z as usize).min(max[2]);
-            let (fx, fy, fz) = ((p.x - ix as f64) as f32, (p.y - iy as f64) as f32, (p.z - iz as f64) as f32);
-            let b = ix + nx * iy + nxy * iz;
-            let (c000, c100) = (data[b], data[b + 1]);
-            let (c010, c110) = (data[b + nx], data[b + nx + 1]);
-            let (c001, c101) = (data[b + nxy], data[b + nxy + 1]);
-            let (c011, c111) = (data[b + nxy + nx], data[b + nxy + nx + 1]);
-            let lerp = |a: f32, b: f32, t: f32| a + (b - a) * t;
-            let c00 = lerp(c000, c100, fx);
-            let c10 = lerp(c010, c110, fx);
-            let c01 = lerp(c001, c101, fx);
-            let c11 = lerp(c011, c111, fx);
-            let c0 = lerp(c00, c10, fy);
-            let c1 = lerp(c01, c11, fy);
-            sum += lerp(c0, c1, fz) as f64;
-            if JAC {
-                let dx = lerp(lerp(c100 - c000, c110 - c010, fy), lerp(c101 - c001, c111 - c011, fy), fz) as f64;
-                let dy = lerp(c10 - c00, c11 - c01, fz) as f64;
-                let dz = (c1 - c0) as f64;
-                g[0] += dx;
-                g[1] += dy;
-                g[2] += dz;
-                gt[0] += tau * dx;
-                gt[1] += tau * dy;
-                gt[2] += tau * dz;
-                tau += step;
-            }
-            p += dp;
+        Ray {
+            dir,
+            t_ref,
+            p0: [p0.x as f32, p0.y as f32, p0.z as f32],
+            dp: [dp.x as f32, dp.y as f32, dp.z as f32],
+            n: (k1 - k0) as u32 + 1,
         }
-        let value = (sum * step) as f32;
+    }
+
+    /// The largest voxel index of each axis a sample's corner block may start at.
+    fn max_index(&self) -> [usize; 3] {
+        [self.padded[0] - 2, self.padded[1] - 2, self.padded[2] - 2]
+    }
+
+    /// Marches `ray` into lane `l` of `sums`, one sample at a time.
+    #[inline(always)]
+    fn march_scalar<const JAC: bool>(&self, ray: &Ray, sums: &mut Sums, l: usize) {
+        let (nx, nxy) = (self.padded[0], self.padded[0] * self.padded[1]);
+        let max = self.max_index();
+        let data = self.data;
+        let (p0, dp) = (ray.p0, ray.dp);
+        let mut k0 = 0;
+        while k0 < ray.n {
+            let mut sum = 0.0f32;
+            let mut g = [0.0f32; 3];
+            let mut gj = [0.0f32; 3];
+            for k in k0..ray.n.min(k0 + BLOCK) {
+                let kf = k as f32;
+                let (px, py, pz) = (p0[0] + dp[0] * kf, p0[1] + dp[1] * kf, p0[2] + dp[2] * kf);
+                // p > 0 inside the clip, so truncation is the floor; the clamp only guards rounding.
+                let ix = (px as usize).min(max[0]);
+                let iy = (py as usize).min(max[1]);
+                let iz = (pz as usize).min(max[2]);
+                let (fx, fy, fz) = (px - ix as f32, py - iy as f32, pz - iz as f32);
+                let b = ix + nx * iy + nxy * iz;
+                // One bounds check for the eight corners.
+                let c = &data[b..b + nxy + nx + 2];
+                let (c000, c100) = (c[0], c[1]);
+                let (c010, c110) = (c[nx], c[nx + 1]);
+                let (c001, c101) = (c[nxy], c[nxy + 1]);
+                let (c011, c111) = (c[nxy + nx], c[nxy + nx + 1]);
+                let c00 = lerp(c000, c100, fx);
+                let c10 = lerp(c010, c110, fx);
+                let c01 = lerp(c001, c101, fx);
+                let c11 = lerp(c011, c111, fx);
+                let c0 = lerp(c00, c10, fy);
+                let c1 = lerp(c01, c11, fy);
+                sum += lerp(c0, c1, fz);
+                if JAC {
+                    let dx = lerp(lerp(c100 - c000, c110 - c010, fy), lerp(c101 - c001, c111 - c011, fy), fz);
+                    let dy = lerp(c10 - c00, c11 - c01, fz);
+                    let dz = c1 - c0;
+                    let j = (k - k0) as f32;
+                    g[0] += dx;
+                    g[1] += dy;
+                    g[2] += dz;
+                    gj[0] += dx * j;
+                    gj[1] += dy * j;
+                    gj[2] += dz * j;
+                }
+            }
+            sums.flush(l, k0, sum, g, gj);
+            k0 += BLOCK;
+        }
+    }
+
+    /// Lane `l`'s pixel value and (when `JAC`) its Jacobian from its sums.
+    #[inline(always)]
+    fn finish<const JAC: bool>(&self, ray: &Ray, sums: &Sums, l: usize) -> (f32, [f32; 6]) {
+        if ray.n == 0 {
+            return (0.0, [0.0; 6]);
+        }
+        let step = self.step;
+        let value = (sums.value[l] * step) as f32;
         if !JAC {
             return (value, [0.0; 6]);
         }
+        let g = Vector3::new(sums.grad[0][l], sums.grad[1][l], sums.grad[2][l]);
+        let gk = Vector3::new(sums.grad_k[0][l], sums.grad_k[1][l], sums.grad_k[2][l]);
         // Camera-frame gradients of mu, summed: H = M^T sum g, Ht = M^T sum (t - t_ref) g.
-        let h = self.m.tr_mul(&Vector3::from(g)) * step;
-        let ht = self.m.tr_mul(&Vector3::from(gt)) * step;
+        let h = self.m.tr_mul(&g) * step;
+        let ht = self.m.tr_mul(&gk) * (step * step);
         // dI/dv = -H; dI/dw = sum h_k x (t_k dir - c) = Ht x dir + H x (t_ref dir - c).
-        let rot = ht.cross(&dir) + h.cross(&(dir * t_ref - self.pivot));
+        let dir = ray.dir;
+        let rot = ht.cross(&dir) + h.cross(&(dir * ray.t_ref - self.pivot));
         (value, [-h.x as f32, -h.y as f32, -h.z as f32, rot.x as f32, rot.y as f32, rot.z as f32])
+    }
+}
+
+#[inline(always)]
+fn lerp(a: f32, b: f32, t: f32) -> f32 {
+    a + (b - a) * t
+}
+
+/// The marcher's loop eight rays at a time, on AVX2: the same f32 operations as
+/// [`Kernel::march_scalar`], lane by lane (no fused multiply-adds), the eight corners read by
+/// gathers.
+#[cfg(target_arch = "x86_64")]
+#[allow(unsafe_code)]
+mod avx2 {
+    use super::{BLOCK, Kernel, LANES, RayGroup, Sums};
+    use std::arch::x86_64::*;
+
+    /// # Safety
+    /// The CPU must have AVX2, and `kernel`'s volume fewer than `i32::MAX` voxels.
+    #[target_feature(enable = "avx2")]
+    pub(super) unsafe fn march<const JAC: bool>(kernel: &Kernel<'_>, rays: &RayGroup) -> Sums {
+        let lane = |f: &dyn Fn(usize) -> f32| -> __m256 {
+            let v: [f32; LANES] = std::array::from_fn(f);
+            // SAFETY: an unaligned load of eight f32 from an array of eight.
+            unsafe { _mm256_loadu_ps(v.as_ptr()) }
+        };
+        let r = &rays.rays;
+        let (p0x, p0y, p0z) = (lane(&|l| r[l].p0[0]), lane(&|l| r[l].p0[1]), lane(&|l| r[l].p0[2]));
+        let (dpx, dpy, dpz) = (lane(&|l| r[l].dp[0]), lane(&|l| r[l].dp[1]), lane(&|l| r[l].dp[2]));
+        let n: [i32; LANES] = std::array::from_fn(|l| r[l].n as i32);
+        // SAFETY (all intrinsics below): register arithmetic, which AVX2 provides; the gathers
+        // read `data` at offsets clamped into the volume (see `offsets`).
+        let n = unsafe { _mm256_loadu_si256(n.as_ptr().cast()) };
+        let [mx, my, mz] = kernel.max_index().map(|m| _mm256_set1_epi32(m as i32));
+        let nx = kernel.padded[0];
+        let nxy = nx * kernel.padded[1];
+        let (vnx, vnxy) = (_mm256_set1_epi32(nx as i32), _mm256_set1_epi32(nxy as i32));
+        let zero_i = _mm256_setzero_si256();
+        let data = kernel.data.as_ptr();
+        let mut sums = Sums::default();
+        let most = rays.most_samples();
+        let mut k0 = 0;
+        while k0 < most {
+            let mut sum = _mm256_setzero_ps();
+            let mut g = [_mm256_setzero_ps(); 3];
+            let mut gj = [_mm256_setzero_ps(); 3];
+            for k in k0..most.min(k0 + BLOCK) {
+                let kf = _mm256_set1_ps(k as f32);
+                let jf = _mm256_set1_ps((k - k0) as f32);
+                let active = _mm256_castsi256_ps(_mm256_cmpgt_epi32(n, _mm256_set1_epi32(k as i32)));
+                let px = _mm256_add_ps(p0x, _mm256_mul_ps(dpx, kf));
+                let py = _mm256_add_ps(p0y, _mm256_mul_ps(dpy, kf));
+                let pz = _mm256_add_ps(p0z, _mm256_mul_ps(dpz, kf));
+                // Truncation, clamped to the volume on both sides: the scalar loop's floor inside
+                // the clip, and any lane past its ray's end (masked out below) reads in bounds.
+                let clamp =
+                    |p: __m256, m: __m256i| _mm256_min_epi32(_mm256_max_epi32(_mm256_cvttps_epi32(p), zero_i), m);
+                let (ix, iy, iz) = (clamp(px, mx), clamp(py, my), clamp(pz, mz));
+                let fx = _mm256_sub_ps(px, _mm256_cvtepi32_ps(ix));
+                let fy = _mm256_sub_ps(py, _mm256_cvtepi32_ps(iy));
+                let fz = _mm256_sub_ps(pz, _mm256_cvtepi32_ps(iz));
+                // The corner block's offset: at most max + 1 along each axis, inside the volume.
+                let b =
+                    _mm256_add_epi32(ix, _mm256_add_epi32(_mm256_mullo_epi32(iy, vnx), _mm256_mullo_epi32(iz, vnxy)));
+                let at = |o: __m256i| unsafe { _mm256_i32gather_ps::<4>(data, o) };
+                let one = _mm256_set1_epi32(1);
+                let b010 = _mm256_add_epi32(b, vnx);
+                let b001 = _mm256_add_epi32(b, vnxy);
+                let b011 = _mm256_add_epi32(b001, vnx);
+                let (c000, c100) = (at(b), at(_mm256_add_epi32(b, one)));
+                let (c010, c110) = (at(b010), at(_mm256_add_epi32(b010, one)));
+                let (c001, c101) = (at(b001), at(_mm256_add_epi32(b001, one)));
+                let (c011, c111) = (at(b011), at(_mm256_add_epi32(b011, one)));
+                let lerp = |a: __m256, b: __m256, t: __m256| _mm256_add_ps(a, _mm256_mul_ps(_mm256_sub_ps(b, a), t));
+                let c00 = lerp(c000, c100, fx);
+                let c10 = lerp(c010, c110, fx);
+                let c01 = lerp(c001, c101, fx);
+                let c11 = lerp(c011, c111, fx);
+                let c0 = lerp(c00, c10, fy);
+                let c1 = lerp(c01, c11, fy);
+                // Adding +0.0 where a lane is done leaves its sums' bits as the scalar loop's.
+                sum = _mm256_add_ps(sum, _mm256_and_ps(lerp(c0, c1, fz), active));
+                if JAC {
+                    let sub = _mm256_sub_ps;
+                    let dx = lerp(
+                        lerp(sub(c100, c000), sub(c110, c010), fy),
+                        lerp(sub(c101, c001), sub(c111, c011), fy),
+                        fz,
+                    );
+                    let dy = lerp(sub(c10, c00), sub(c11, c01), fz);
+                    let dz = sub(c1, c0);
+                    for (a, d) in [dx, dy, dz].into_iter().enumerate() {
+                        let d = _mm256_and_ps(d, active);
+                        g[a] = _mm256_add_ps(g[a], d);
+                        gj[a] = _mm256_add_ps(gj[a], _mm256_mul_ps(d, jf));
+                    }
+                }
+            }
+            let lanes = |v: __m256| -> [f32; LANES] {
+                let mut out = [0f32; LANES];
+                // SAFETY: an unaligned store of eight f32 into an array of eight.
+                unsafe { _mm256_storeu_ps(out.as_mut_ptr(), v) };
+                out
+            };
+            let (sum, g, gj) = (lanes(sum), g.map(lanes), gj.map(lanes));
+            for l in 0..LANES {
+                // A lane past its ray's end adds zeros, as the scalar loop adds no block.
+                if k0 < rays.rays[l].n {
+                    sums.flush(l, k0, sum[l], [g[0][l], g[1][l], g[2][l]], [gj[0][l], gj[1][l], gj[2][l]]);
+                }
+            }
+            k0 += BLOCK;
+        }
+        sums
     }
 }
 
@@ -632,7 +953,7 @@ mod tests {
             let render = |delta: &Vector6<f64>| {
                 let c = cam.with_pose(perturb(cam.world_to_camera(), &pivot, delta));
                 let mut out = vec![0f32; pixels.len()];
-                // f64 accuracy matters here: compare sums of f32 samples at a small step.
+                // The f32 sums round far below what the small steps h change.
                 rm.render_into(&vol, &c, &pivot, Some(&pixels), &mut out, None).unwrap();
                 out
             };
@@ -651,5 +972,67 @@ mod tests {
             }
         }
         assert!(checked > 200);
+    }
+
+    /// The AVX2 loop does the scalar loop's f32 operations lane by lane, so both give the same
+    /// bits: for full groups and a partial one, rays of different lengths and rays that miss.
+    #[cfg(target_arch = "x86_64")]
+    #[test]
+    fn the_avx2_loop_gives_the_scalar_loops_bits() {
+        if !std::is_x86_feature_detected!("avx2") {
+            eprintln!("no AVX2 on this CPU: nothing to compare");
+            return;
+        }
+        let (vol, cam, pivot, _) = setup();
+        // And a detector wide enough that the phantom leaves its edges.
+        let wide = cam.with_detector(Detector::square(24, 1500.0, 1020.0).unwrap());
+        let mut misses = 0;
+        for cam in [cam, wide] {
+            let kernel = Kernel::new(0.7, &vol, &cam, &pivot);
+            let n = cam.detector().num_pixels();
+            for first in (0..n).step_by(LANES).chain([n - 3]) {
+                let len = LANES.min(n - first);
+                let rays = RayGroup::new(&kernel, &cam, |l| first + l, len);
+                misses += rays.rays[..len].iter().filter(|r| r.n == 0).count();
+                for jac in [false, true] {
+                    let (a, b) = if jac {
+                        (Simd::Scalar.march::<true>(&kernel, &rays), Simd::Avx2.march::<true>(&kernel, &rays))
+                    } else {
+                        (Simd::Scalar.march::<false>(&kernel, &rays), Simd::Avx2.march::<false>(&kernel, &rays))
+                    };
+                    let bits = |s: &Sums| {
+                        let mut v: Vec<u64> = s.value.iter().map(|x| x.to_bits()).collect();
+                        if jac {
+                            v.extend(s.grad.iter().chain(&s.grad_k).flatten().map(|x| x.to_bits()));
+                        }
+                        v
+                    };
+                    assert_eq!(bits(&a), bits(&b), "pixels {first}.. (Jacobian: {jac})");
+                }
+            }
+        }
+        // The view's corners miss the phantom: the masked lanes were exercised.
+        assert!(misses > 0);
+    }
+
+    /// A whole-detector render (marched in tiles) equals the same pixels listed one by one.
+    #[test]
+    fn tiles_and_listed_pixels_render_alike() {
+        let (vol, cam, pivot, _) = setup();
+        let rm = RayMarcher::default().with_step_mm(0.7).unwrap();
+        let n = cam.detector().num_pixels();
+        let (mut v, mut j) = (vec![0f32; n], vec![[0f32; 6]; n]);
+        rm.render_into(&vol, &cam, &pivot, None, &mut v, Some(&mut j)).unwrap();
+        let listed: Vec<usize> = (0..n).rev().collect();
+        let (mut lv, mut lj) = (vec![0f32; n], vec![[0f32; 6]; n]);
+        rm.render_into(&vol, &cam, &pivot, Some(&listed), &mut lv, Some(&mut lj)).unwrap();
+        for (i, &p) in listed.iter().enumerate() {
+            assert_eq!(
+                (v[p].to_bits(), j[p].map(f32::to_bits)),
+                (lv[i].to_bits(), lj[i].map(f32::to_bits)),
+                "pixel {p}"
+            );
+        }
+        assert!(v.iter().any(|x| *x > 0.0));
     }
 }

@@ -1206,6 +1206,70 @@ impl Refiner {
         fov: Option<&Image>,
         initial: &Camera,
     ) -> Result<Refinement, RefineError> {
+        self.start(xray, fov, initial)?.finish()
+    }
+}
+
+/// A refinement under way, level by level ([`Refiner::start`]).
+pub struct RefineRun<'r> {
+    refiner: &'r Refiner,
+    images: Vec<LevelImage>,
+    p0: Pose,
+    pivot: Point3<f64>,
+    lr: Vector6<f64>,
+    adam: Adam,
+    history: Vec<f64>,
+    iteration: usize,
+    best: (f64, Vector6<f64>),
+    rng: Option<ChaCha8Rng>,
+    contrast: Option<FittedContrast>,
+    searched: Option<(Pose, f64, f64)>,
+    check: f64,
+    check_drop: f64,
+    /// The levels run so far.
+    done: usize,
+}
+
+impl std::fmt::Debug for RefineRun<'_> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("RefineRun")
+            .field("levels_done", &self.done)
+            .field("best_similarity", &self.best.0)
+            .field("iterations", &self.history.len())
+            .finish()
+    }
+}
+
+impl Refiner {
+    /// A refinement of `xray` from `initial` that runs level by level
+    /// ([`RefineRun::run_levels`]), so that several starts can be compared at a coarse level
+    /// and only the best refined further ([`RefineRun::finish`]); running every level and
+    /// finishing is [`refine_masked`](Self::refine_masked), with the same checks of the
+    /// X-ray and the mask, made here.
+    ///
+    /// ```
+    /// use rayemb_drr::{Phantom, Renderer, Siddon};
+    /// use rayemb_geom::{CArmPose, Camera, Detector, nalgebra::Vector3};
+    /// use rayemb_refine::{Level, RefineConfig, Refiner};
+    /// let mu = Phantom::builder().dims([48, 48, 48]).build()?.attenuation()?;
+    /// let truth = Camera::new(Detector::square(48, 300.0, 1020.0)?, CArmPose::ap(850.0, mu.center()).world_to_camera());
+    /// let xray = Siddon::default().render(&mu, &truth)?;
+    /// let levels = vec![Level::new(2, [2, 2, 2], 2.0, 40)?, Level::new(1, [1, 1, 1], 2.0, 30)?];
+    /// let config = RefineConfig::default().with_levels(levels)?.with_learning_rates(7e-3, 1.0)?;
+    /// let refiner = Refiner::new(&mu, config)?;
+    /// let near = truth.with_pose(CArmPose::ap(850.0, mu.center() + Vector3::new(3.0, 0.0, -2.0)).world_to_camera());
+    /// let far = truth.with_pose(CArmPose::ap(850.0, mu.center() + Vector3::new(40.0, 0.0, 30.0)).world_to_camera());
+    /// let (mut a, mut b) = (refiner.start(&xray, None, &near)?, refiner.start(&xray, None, &far)?);
+    /// // Both through the first level; only the better goes on.
+    /// a.run_levels(1)?;
+    /// b.run_levels(1)?;
+    /// assert!(a.best_similarity() > b.best_similarity());
+    /// let r = a.finish()?;
+    /// let (_, err_mm) = r.pose.distance(truth.world_to_camera());
+    /// assert!(err_mm < 2.0, "{err_mm}");
+    /// # Ok::<(), Box<dyn std::error::Error>>(())
+    /// ```
+    pub fn start(&self, xray: &Image, fov: Option<&Image>, initial: &Camera) -> Result<RefineRun<'_>, RefineError> {
         let det = *initial.detector();
         if xray.height() != det.height() || xray.width() != det.width() {
             return Err(RefineError::SizeMismatch {
@@ -1263,124 +1327,59 @@ impl Refiner {
             let (r, t) = (self.config.lr_rotation, self.config.lr_translation);
             Vector6::new(t, t, t, r, r, r)
         };
-        let mut adam = Adam::new(self.config.amsgrad);
-        let mut xi = Vector6::zeros();
-        let mut history = Vec::with_capacity(self.config.total_iterations());
-        let mut iteration = 0usize;
-        let mut best = (f64::NEG_INFINITY, xi);
-        let mut rng = self.config.sparse.map(|s| ChaCha8Rng::seed_from_u64(s.seed));
-        let mut contrast = None;
-        let mut searched = None;
-        let mut check = f64::NEG_INFINITY;
-        let mut check_drop = 0.0;
-        for (li, (level, LevelImage { image, mask, detector })) in self.config.levels.iter().zip(&images).enumerate() {
-            let (mask, detector) = (mask.as_ref(), *detector);
-            let marcher = RayMarcher::default().with_step_mm(level.step_mm)?;
-            let volume = &self.volumes[self.level_volume[li]];
-            // Scores of different levels are not comparable: each level restarts the search
-            // for its best pose from the previous level's best.
-            xi = best.1;
-            best = (f64::NEG_INFINITY, xi);
-            let (matched, mixed);
-            let (image, volume) = if level.match_intensity {
-                let camera = Camera::new(detector, perturb(&p0, &pivot, &xi));
-                let bone = if level.match_bone { self.bones[self.level_volume[li]].as_ref() } else { None };
-                let fit = match_contrast(&marcher, volume, bone, &camera, &pivot, image, mask)?;
-                contrast = Some(fit.contrast);
-                matched = fit.image;
-                match (bone, fit.contrast.bone_factor) {
-                    (Some(b), Some(k)) => {
-                        mixed = volume.mixed(b, (k - 1.0) as f32)?;
-                        (&matched, &mixed)
-                    }
-                    _ => (&matched, volume),
-                }
-            } else {
-                (image, volume)
-            };
-            let rejected;
-            let mask = match self.config.outlier_rejection {
-                None => mask,
-                Some(o) => {
-                    let camera = Camera::new(detector, perturb(&p0, &pivot, &xi));
-                    rejected = reject_outliers(&marcher, volume, &camera, &pivot, image, mask, o)?;
-                    Some(&rejected)
-                }
-            };
-            let covered;
-            let mask = match self.config.scan_coverage {
-                None => mask,
-                Some(f) => {
-                    let camera = Camera::new(detector, perturb(&p0, &pivot, &xi));
-                    covered = within_scan(volume.scan_coverage(&camera, f)?, mask);
-                    Some(&covered)
-                }
-            };
-            // After the matching and the rejection: the workspace follows the level's mask.
-            let mut ws = LevelWorkspace::new(image, mask, self.config.sparse);
-            let mut since_best = 0usize;
-            for _ in 0..level.iterations {
-                let pose = perturb(&p0, &pivot, &xi);
-                let camera = Camera::new(detector, pose);
-                let (score, grad_delta) = ws.score_and_gradient(
-                    &marcher,
-                    volume,
-                    &camera,
-                    &pivot,
-                    image,
-                    mask,
-                    &self.config.similarity,
-                    rng.as_mut(),
-                )?;
-                history.push(score);
-                if score > best.0 + self.config.early_stop.map_or(0.0, |e| e.min_improvement) {
-                    since_best = 0;
-                } else {
-                    since_best += 1;
-                }
-                if score > best.0 {
-                    best = (score, xi);
-                }
-                if let Some(e) = self.config.early_stop
-                    && since_best >= e.patience
-                {
-                    iteration += 1;
-                    break;
-                }
-                // Minimise -similarity; chain the perturbation gradient to the log parameters.
-                let grad_xi = left_jacobian(&xi).transpose() * grad_delta;
-                let factor = self.config.schedule.factor(iteration);
-                xi -= adam.step(&-grad_xi, &(lr * factor));
-                iteration += 1;
-            }
-            if li + 1 == self.config.levels.len()
-                && let Some(search) = self.config.depth_search
-            {
-                if let Some(rng) = rng.as_mut() {
-                    // One draw for every sample of the search, so that their scores compare.
-                    ws.draw(rng, image, mask);
-                }
-                let similarity = &self.config.similarity;
-                let base = perturb(&p0, &pivot, &best.1);
-                let (pose, score, shift) = search_depth(&search, &base, &self.center, |pose| {
-                    let camera = Camera::new(detector, *pose);
-                    ws.evaluate(&marcher, volume, &camera, &pivot, image, mask, similarity, false)
-                })?;
-                searched = Some((pose, score, shift));
-            }
-            if li + 1 == self.config.levels.len() {
-                let pose = searched.as_ref().map_or_else(|| perturb(&p0, &pivot, &best.1), |s| s.0);
-                let camera = Camera::new(detector, pose);
-                check = ws.evaluate(&marcher, volume, &camera, &pivot, image, mask, &Similarity::default(), false)?;
-                let mut moved = 0.0;
-                for delta in CHECK_MOVES {
-                    let camera = Camera::new(detector, perturb(&pose, &pivot, &delta));
-                    moved +=
-                        ws.evaluate(&marcher, volume, &camera, &pivot, image, mask, &Similarity::default(), false)?;
-                }
-                check_drop = check - moved / CHECK_MOVES.len() as f64;
-            }
+        Ok(RefineRun {
+            refiner: self,
+            images,
+            p0,
+            pivot,
+            lr,
+            adam: Adam::new(self.config.amsgrad),
+            history: Vec::with_capacity(self.config.total_iterations()),
+            iteration: 0,
+            best: (f64::NEG_INFINITY, Vector6::zeros()),
+            rng: self.config.sparse.map(|s| ChaCha8Rng::seed_from_u64(s.seed)),
+            contrast: None,
+            searched: None,
+            check: f64::NEG_INFINITY,
+            check_drop: 0.0,
+            done: 0,
+        })
+    }
+}
+
+impl RefineRun<'_> {
+    /// The levels run so far.
+    pub fn levels_done(&self) -> usize {
+        self.done
+    }
+
+    /// The best similarity of the last level run (`-inf` before any): starts compare by it at
+    /// the same level (the scores of different levels do not compare).
+    pub fn best_similarity(&self) -> f64 {
+        self.best.0
+    }
+
+    /// The best pose of the last level run (CT world -> camera; the start before any).
+    pub fn best_pose(&self) -> Pose {
+        perturb(&self.p0, &self.pivot, &self.best.1)
+    }
+
+    /// Runs the levels up to `levels` (of the schedule's; fewer than already run: nothing).
+    pub fn run_levels(&mut self, levels: usize) -> Result<(), RefineError> {
+        let config = &self.refiner.config;
+        let levels = levels.min(config.levels.len());
+        while self.done < levels {
+            self.run_level(self.done)?;
+            self.done += 1;
         }
+        Ok(())
+    }
+
+    /// Runs the remaining levels, the last one's depth search and the confidence check.
+    pub fn finish(mut self) -> Result<Refinement, RefineError> {
+        let n = self.refiner.config.levels.len();
+        self.run_levels(n)?;
+        let RefineRun { p0, pivot, best, searched, history, check, check_drop, contrast, .. } = self;
         let (pose, similarity, depth_shift_mm) = match searched {
             Some((pose, score, shift)) => (pose, score, Some(shift)),
             None => (perturb(&p0, &pivot, &best.1), best.0, None),
@@ -1395,6 +1394,129 @@ impl Refiner {
             contrast,
             depth_shift_mm,
         })
+    }
+
+    /// Runs level `li`. After an error the run is spent: its state is left as it was.
+    fn run_level(&mut self, li: usize) -> Result<(), RefineError> {
+        let refiner = self.refiner;
+        let config = &refiner.config;
+        let level = &config.levels[li];
+        let LevelImage { image, mask, detector } = &self.images[li];
+        let (p0, pivot, lr) = (self.p0, self.pivot, self.lr);
+        let (mut best, mut iteration) = (self.best, self.iteration);
+        let (mut adam, mut rng, mut contrast) = (self.adam.clone(), self.rng.clone(), self.contrast);
+        let (mut searched, mut check, mut check_drop) = (self.searched, self.check, self.check_drop);
+        let mut history = std::mem::take(&mut self.history);
+        let (mask, detector) = (mask.as_ref(), *detector);
+        let marcher = RayMarcher::default().with_step_mm(level.step_mm)?;
+        let volume = &refiner.volumes[refiner.level_volume[li]];
+        // Scores of different levels are not comparable: each level restarts the search
+        // for its best pose from the previous level's best.
+        let mut xi = best.1;
+        best = (f64::NEG_INFINITY, xi);
+        let (matched, mixed);
+        let (image, volume) = if level.match_intensity {
+            let camera = Camera::new(detector, perturb(&p0, &pivot, &xi));
+            let bone = if level.match_bone { refiner.bones[refiner.level_volume[li]].as_ref() } else { None };
+            let fit = match_contrast(&marcher, volume, bone, &camera, &pivot, image, mask)?;
+            contrast = Some(fit.contrast);
+            matched = fit.image;
+            match (bone, fit.contrast.bone_factor) {
+                (Some(b), Some(k)) => {
+                    mixed = volume.mixed(b, (k - 1.0) as f32)?;
+                    (&matched, &mixed)
+                }
+                _ => (&matched, volume),
+            }
+        } else {
+            (image, volume)
+        };
+        let rejected;
+        let mask = match config.outlier_rejection {
+            None => mask,
+            Some(o) => {
+                let camera = Camera::new(detector, perturb(&p0, &pivot, &xi));
+                rejected = reject_outliers(&marcher, volume, &camera, &pivot, image, mask, o)?;
+                Some(&rejected)
+            }
+        };
+        let covered;
+        let mask = match config.scan_coverage {
+            None => mask,
+            Some(f) => {
+                let camera = Camera::new(detector, perturb(&p0, &pivot, &xi));
+                covered = within_scan(volume.scan_coverage(&camera, f)?, mask);
+                Some(&covered)
+            }
+        };
+        // After the matching and the rejection: the workspace follows the level's mask.
+        let mut ws = LevelWorkspace::new(image, mask, config.sparse);
+        let mut since_best = 0usize;
+        for _ in 0..level.iterations {
+            let pose = perturb(&p0, &pivot, &xi);
+            let camera = Camera::new(detector, pose);
+            let (score, grad_delta) = ws.score_and_gradient(
+                &marcher,
+                volume,
+                &camera,
+                &pivot,
+                image,
+                mask,
+                &config.similarity,
+                rng.as_mut(),
+            )?;
+            history.push(score);
+            if score > best.0 + config.early_stop.map_or(0.0, |e| e.min_improvement) {
+                since_best = 0;
+            } else {
+                since_best += 1;
+            }
+            if score > best.0 {
+                best = (score, xi);
+            }
+            if let Some(e) = config.early_stop
+                && since_best >= e.patience
+            {
+                iteration += 1;
+                break;
+            }
+            // Minimise -similarity; chain the perturbation gradient to the log parameters.
+            let grad_xi = left_jacobian(&xi).transpose() * grad_delta;
+            let factor = config.schedule.factor(iteration);
+            xi -= adam.step(&-grad_xi, &(lr * factor));
+            iteration += 1;
+        }
+        if li + 1 == config.levels.len()
+            && let Some(search) = config.depth_search
+        {
+            if let Some(rng) = rng.as_mut() {
+                // One draw for every sample of the search, so that their scores compare.
+                ws.draw(rng, image, mask);
+            }
+            let similarity = &config.similarity;
+            let base = perturb(&p0, &pivot, &best.1);
+            let (pose, score, shift) = search_depth(&search, &base, &refiner.center, |pose| {
+                let camera = Camera::new(detector, *pose);
+                ws.evaluate(&marcher, volume, &camera, &pivot, image, mask, similarity, false)
+            })?;
+            searched = Some((pose, score, shift));
+        }
+        if li + 1 == config.levels.len() {
+            let pose = searched.as_ref().map_or_else(|| perturb(&p0, &pivot, &best.1), |s| s.0);
+            let camera = Camera::new(detector, pose);
+            check = ws.evaluate(&marcher, volume, &camera, &pivot, image, mask, &Similarity::default(), false)?;
+            let mut moved = 0.0;
+            for delta in CHECK_MOVES {
+                let camera = Camera::new(detector, perturb(&pose, &pivot, &delta));
+                moved += ws.evaluate(&marcher, volume, &camera, &pivot, image, mask, &Similarity::default(), false)?;
+            }
+            check_drop = check - moved / CHECK_MOVES.len() as f64;
+        }
+        (self.best, self.iteration) = (best, iteration);
+        (self.adam, self.rng, self.contrast) = (adam, rng, contrast);
+        (self.searched, self.check, self.check_drop) = (searched, check, check_drop);
+        self.history = history;
+        Ok(())
     }
 }
 

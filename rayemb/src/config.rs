@@ -70,10 +70,20 @@ pub struct RegistrationConfig {
     /// (without refinement, whichever has the higher
     /// [`agreement`](crate::RegistrationResult::agreement)). A consensus of a few hundred landmarks
     /// can still be a wrong pose, tens of degrees off, from which no refinement recovers; the
-    /// right pose's landmarks are then among the outliers. It costs a second refinement. The
+    /// right pose's landmarks are then among the outliers. It costs a second refinement, of the
+    /// coarser levels only when the two starts part there ([`prune_hypotheses`](Self::prune_hypotheses)). The
     /// Fixed Landmark baseline (`rayemb::fixed_landmark`, feature `eval`) follows the same rule
     /// with its own landmarks. Default `true`.
     pub second_hypothesis: bool,
+    /// With [`second_hypothesis`](Self::second_hypothesis) and a refinement of several levels:
+    /// whether both starts run through every level but the finest and, when they end there in
+    /// different places (a wrong consensus and its rival), only the one scoring higher runs the
+    /// finest (`true`); or both always run every level and are compared at the finest
+    /// (`false`). The finest level costs about as much as the coarser ones together, and the
+    /// confidence check runs there. Two starts that end the coarse levels at one optimum (within
+    /// 10 mm and 2 degrees) both run it: the better of two nearly equal optima is worth it.
+    /// docs/speed.md has what it saves and costs. Default `true`.
+    pub prune_hypotheses: bool,
     /// Seed of the bone points' draw. [`with_seed`](Self::with_seed) sets it and the seeds of
     /// [`tta`](Self::tta) and [`pnp`](Self::pnp); each is used as it stands, none overwrites another.
     pub seed: u64,
@@ -109,6 +119,7 @@ impl Default for RegistrationConfig {
             working_size: 256,
             bone_depth: Some([0.0, 1.0]),
             second_hypothesis: true,
+            prune_hypotheses: true,
             seed: 0,
             low_similarity: Some(LOW_SIMILARITY),
             flat_similarity: Some(FLAT_SIMILARITY),
@@ -219,6 +230,12 @@ impl RegistrationConfig {
     /// Sets [`second_hypothesis`](Self::second_hypothesis) (default `true`).
     pub fn with_second_hypothesis(mut self, second_hypothesis: bool) -> Self {
         self.second_hypothesis = second_hypothesis;
+        self
+    }
+
+    /// Sets [`prune_hypotheses`](Self::prune_hypotheses) (default `true`).
+    pub fn with_prune_hypotheses(mut self, prune_hypotheses: bool) -> Self {
+        self.prune_hypotheses = prune_hypotheses;
         self
     }
 

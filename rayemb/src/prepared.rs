@@ -381,6 +381,7 @@ impl PreparedCt {
         preparation.pnp = self.info.config.pnp;
         preparation.bone_depth = self.info.config.bone_depth;
         preparation.second_hypothesis = self.info.config.second_hypothesis;
+        preparation.prune_hypotheses = self.info.config.prune_hypotheses;
         preparation.low_similarity = self.info.config.low_similarity;
         preparation.flat_similarity = self.info.config.flat_similarity;
         preparation.refine = self.info.config.refine.clone();

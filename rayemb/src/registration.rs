@@ -18,7 +18,7 @@ use crate::image::Image;
 use crate::landmarks::{Landmark, SimilarityMap, Templates, detect, similarity_maps};
 use crate::pnp::{Correspondences, Intrinsics, PnpResult, PnpSolver};
 use crate::prepared::PreparedCt;
-use crate::refine::{Refinement, Refiner, global_ncc};
+use crate::refine::{RefineRun, Refinement, Refiner, global_ncc};
 use crate::subspace::{TemplateBank, TtaConfig};
 use crate::xray::{WorkingXray, Xray};
 
@@ -80,7 +80,9 @@ pub struct RegistrationResult {
     pub second_pnp: Option<PnpResult>,
     /// Which PnP solve the pose comes from: [`pnp`](Self::pnp), or
     /// [`second_pnp`](Self::second_pnp) when the refinement scores its refined pose higher
-    /// (by [`agreement`](Self::agreement) without refinement).
+    /// (after the coarser levels when the starts differ there,
+    /// [`RegistrationConfig::prune_hypotheses`]; by [`agreement`](Self::agreement) without
+    /// refinement).
     pub hypothesis: Hypothesis,
     /// The refinement, when configured.
     pub refinement: Option<Refinement>,
@@ -226,6 +228,22 @@ fn better(a: &Finished, b: &Finished) -> bool {
         (Some(ra), Some(rb)) => ra.similarity > rb.similarity,
         _ => a.agreement > b.agreement,
     }
+}
+
+/// Two refinement starts whose best poses after the coarse levels put the CT's centre closer
+/// than this (mm, camera frame) and differ by less than [`SAME_BASIN_RAD`] in rotation have
+/// found one optimum: a restart rather than a rival ([`RegistrationConfig::prune_hypotheses`]).
+/// Wide enough for the depth the coarse levels leave open (a few millimetres), far below the
+/// tens of millimetres and degrees between a wrong consensus and the right one.
+const SAME_BASIN_MM: f64 = 10.0;
+
+/// See [`SAME_BASIN_MM`]: 2 degrees.
+const SAME_BASIN_RAD: f64 = 2.0 * std::f64::consts::PI / 180.0;
+
+/// Whether poses `a` and `b` (CT world -> camera) are one optimum ([`SAME_BASIN_MM`]).
+fn same_basin(a: &Pose, b: &Pose, center: &Point3<f64>) -> bool {
+    let (rotation, _) = a.distance(b);
+    (a.apply(center) - b.apply(center)).norm() < SAME_BASIN_MM && rotation < SAME_BASIN_RAD
 }
 
 /// `result`, a solve on the landmarks `subset` (indices into `n` landmarks), with its weights
@@ -561,15 +579,18 @@ impl Registration {
         let pnp_ms = ms_since(t);
 
         let (mut refine_ms, mut check_ms) = (0.0, 0.0);
-        let mut finish = |pnp: &PnpResult| -> Result<Finished, RayembError> {
+        // The coarse levels of pruned starts, timed apart from `finish`'s.
+        let mut coarse_ms = 0.0;
+        let mut finish = |pnp: &PnpResult, run: Option<RefineRun<'_>>| -> Result<Finished, RayembError> {
             let t = Instant::now();
-            let refinement = match &self.refiner {
-                Some(r) => Some(r.refine_masked(
+            let refinement = match (run, &self.refiner) {
+                (Some(run), _) => Some(run.finish()?),
+                (None, Some(r)) => Some(r.refine_masked(
                     &working.image,
                     working.fov.as_ref(),
                     &Camera::new(working.detector, pnp.pose),
                 )?),
-                None => None,
+                (None, None) => None,
             };
             refine_ms += if refinement.is_some() { ms_since(t) } else { 0.0 };
             let pose = refinement.as_ref().map_or(pnp.pose, |r| r.pose);
@@ -583,18 +604,63 @@ impl Registration {
             };
             Ok(Finished { refinement, pose, agreement })
         };
-        let mut chosen = finish(&pnp)?;
         let mut hypothesis = Hypothesis::First;
-        if let Some(second) = &second_pnp {
-            // A second start the refinement cannot take (a pose far off, whose DRR misses the
-            // field of view) is dropped: the first hypothesis stands.
-            if let Ok(other) = finish(second)
-                && better(&other, &chosen)
-            {
-                chosen = other;
-                hypothesis = Hypothesis::Second;
+        let pruned = match (&self.refiner, &second_pnp) {
+            (Some(r), Some(second)) if self.config.prune_hypotheses && r.config().levels().len() > 1 => {
+                // Both starts through every level but the finest; then the better alone, unless
+                // both ended at one optimum.
+                let t = Instant::now();
+                let coarse = r.config().levels().len() - 1;
+                let start = |pnp: &PnpResult| {
+                    let mut run =
+                        r.start(&working.image, working.fov.as_ref(), &Camera::new(working.detector, pnp.pose))?;
+                    run.run_levels(coarse)?;
+                    Ok::<_, RayembError>(run)
+                };
+                let first = start(&pnp)?;
+                // A second start the refinement cannot take (a pose far off, whose DRR misses the
+                // field of view) is dropped: the first hypothesis stands.
+                let other = start(second).ok();
+                coarse_ms = ms_since(t);
+                match other {
+                    // Two starts in one basin are a restart: both run the finest level, where
+                    // the better of two nearly equal optima is worth its cost.
+                    Some(other) if same_basin(&first.best_pose(), &other.best_pose(), &self.attenuation.center()) => {
+                        let a = finish(&pnp, Some(first))?;
+                        match finish(second, Some(other)) {
+                            Ok(b) if better(&b, &a) => {
+                                hypothesis = Hypothesis::Second;
+                                Some(b)
+                            }
+                            _ => Some(a),
+                        }
+                    }
+                    Some(other) if other.best_similarity() > first.best_similarity() => {
+                        hypothesis = Hypothesis::Second;
+                        Some(finish(second, Some(other))?)
+                    }
+                    _ => Some(finish(&pnp, Some(first))?),
+                }
             }
-        }
+            _ => None,
+        };
+        let chosen = match pruned {
+            Some(chosen) => chosen,
+            None => {
+                let mut chosen = finish(&pnp, None)?;
+                if let Some(second) = &second_pnp {
+                    // A second start the refinement cannot take is dropped, as above.
+                    if let Ok(other) = finish(second, None)
+                        && better(&other, &chosen)
+                    {
+                        chosen = other;
+                        hypothesis = Hypothesis::Second;
+                    }
+                }
+                chosen
+            }
+        };
+        refine_ms += coarse_ms;
         let Finished { refinement, pose, agreement } = chosen;
         let agreement = match agreement {
             Some(a) => a,
