@@ -1216,7 +1216,6 @@ pub struct RefineRun<'r> {
     images: Vec<LevelImage>,
     p0: Pose,
     pivot: Point3<f64>,
-    lr: Vector6<f64>,
     adam: Adam,
     history: Vec<f64>,
     iteration: usize,
@@ -1263,6 +1262,7 @@ impl Refiner {
     /// // Both through the first level; only the better goes on.
     /// a.run_levels(1)?;
     /// b.run_levels(1)?;
+    /// assert_eq!((a.levels_done(), b.levels_done()), (1, 1));
     /// assert!(a.best_similarity() > b.best_similarity());
     /// let r = a.finish()?;
     /// let (_, err_mm) = r.pose.distance(truth.world_to_camera());
@@ -1323,16 +1323,11 @@ impl Refiner {
             .collect::<Result<Vec<_>, RefineError>>()?;
         let p0 = *initial.world_to_camera();
         let pivot = p0.apply(&self.center);
-        let lr = {
-            let (r, t) = (self.config.lr_rotation, self.config.lr_translation);
-            Vector6::new(t, t, t, r, r, r)
-        };
         Ok(RefineRun {
             refiner: self,
             images,
             p0,
             pivot,
-            lr,
             adam: Adam::new(self.config.amsgrad),
             history: Vec::with_capacity(self.config.total_iterations()),
             iteration: 0,
@@ -1396,30 +1391,46 @@ impl RefineRun<'_> {
         })
     }
 
-    /// Runs level `li`. After an error the run is spent: its state is left as it was.
+    /// Runs level `li`. A run whose level returned an error is spent: it holds that level's
+    /// partial state.
     fn run_level(&mut self, li: usize) -> Result<(), RefineError> {
-        let refiner = self.refiner;
+        let RefineRun {
+            refiner,
+            images,
+            p0,
+            pivot,
+            adam,
+            history,
+            iteration,
+            best,
+            rng,
+            contrast,
+            searched,
+            check,
+            check_drop,
+            ..
+        } = self;
+        let (refiner, p0, pivot): (&Refiner, Pose, Point3<f64>) = (refiner, *p0, *pivot);
         let config = &refiner.config;
         let level = &config.levels[li];
-        let LevelImage { image, mask, detector } = &self.images[li];
-        let (p0, pivot, lr) = (self.p0, self.pivot, self.lr);
-        let (mut best, mut iteration) = (self.best, self.iteration);
-        let (mut adam, mut rng, mut contrast) = (self.adam.clone(), self.rng.clone(), self.contrast);
-        let (mut searched, mut check, mut check_drop) = (self.searched, self.check, self.check_drop);
-        let mut history = std::mem::take(&mut self.history);
+        let LevelImage { image, mask, detector } = &images[li];
+        let lr = {
+            let (r, t) = (config.lr_rotation, config.lr_translation);
+            Vector6::new(t, t, t, r, r, r)
+        };
         let (mask, detector) = (mask.as_ref(), *detector);
         let marcher = RayMarcher::default().with_step_mm(level.step_mm)?;
         let volume = &refiner.volumes[refiner.level_volume[li]];
         // Scores of different levels are not comparable: each level restarts the search
         // for its best pose from the previous level's best.
         let mut xi = best.1;
-        best = (f64::NEG_INFINITY, xi);
+        *best = (f64::NEG_INFINITY, xi);
         let (matched, mixed);
         let (image, volume) = if level.match_intensity {
             let camera = Camera::new(detector, perturb(&p0, &pivot, &xi));
             let bone = if level.match_bone { refiner.bones[refiner.level_volume[li]].as_ref() } else { None };
             let fit = match_contrast(&marcher, volume, bone, &camera, &pivot, image, mask)?;
-            contrast = Some(fit.contrast);
+            *contrast = Some(fit.contrast);
             matched = fit.image;
             match (bone, fit.contrast.bone_factor) {
                 (Some(b), Some(k)) => {
@@ -1472,19 +1483,19 @@ impl RefineRun<'_> {
                 since_best += 1;
             }
             if score > best.0 {
-                best = (score, xi);
+                *best = (score, xi);
             }
             if let Some(e) = config.early_stop
                 && since_best >= e.patience
             {
-                iteration += 1;
+                *iteration += 1;
                 break;
             }
             // Minimise -similarity; chain the perturbation gradient to the log parameters.
             let grad_xi = left_jacobian(&xi).transpose() * grad_delta;
-            let factor = config.schedule.factor(iteration);
+            let factor = config.schedule.factor(*iteration);
             xi -= adam.step(&-grad_xi, &(lr * factor));
-            iteration += 1;
+            *iteration += 1;
         }
         if li + 1 == config.levels.len()
             && let Some(search) = config.depth_search
@@ -1499,23 +1510,19 @@ impl RefineRun<'_> {
                 let camera = Camera::new(detector, *pose);
                 ws.evaluate(&marcher, volume, &camera, &pivot, image, mask, similarity, false)
             })?;
-            searched = Some((pose, score, shift));
+            *searched = Some((pose, score, shift));
         }
         if li + 1 == config.levels.len() {
             let pose = searched.as_ref().map_or_else(|| perturb(&p0, &pivot, &best.1), |s| s.0);
             let camera = Camera::new(detector, pose);
-            check = ws.evaluate(&marcher, volume, &camera, &pivot, image, mask, &Similarity::default(), false)?;
+            *check = ws.evaluate(&marcher, volume, &camera, &pivot, image, mask, &Similarity::default(), false)?;
             let mut moved = 0.0;
             for delta in CHECK_MOVES {
                 let camera = Camera::new(detector, perturb(&pose, &pivot, &delta));
                 moved += ws.evaluate(&marcher, volume, &camera, &pivot, image, mask, &Similarity::default(), false)?;
             }
-            check_drop = check - moved / CHECK_MOVES.len() as f64;
+            *check_drop = *check - moved / CHECK_MOVES.len() as f64;
         }
-        (self.best, self.iteration) = (best, iteration);
-        (self.adam, self.rng, self.contrast) = (adam, rng, contrast);
-        (self.searched, self.check, self.check_drop) = (searched, check, check_drop);
-        self.history = history;
         Ok(())
     }
 }
