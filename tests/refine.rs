@@ -85,8 +85,7 @@ fn refinement_recovers_a_perturbed_pose_on_the_phantom() {
     );
     let xray = Siddon::default().render(&mu, &truth).unwrap();
     let config = RefineConfig::default()
-        .with_levels(vec![Level::new(4, [2, 2, 2], 2.0, 60).unwrap(), Level::new(2, [1, 1, 1], 1.0, 40).unwrap()])
-        .unwrap();
+        .with_levels(vec![Level::new(4, [2, 2, 2], 2.0, 60).unwrap(), Level::new(2, [1, 1, 1], 1.0, 40).unwrap()]);
     let refiner = Refiner::new(&mu, config).unwrap();
     let pts = targets(mu.center());
     for seed in 0..2 {
@@ -122,7 +121,7 @@ fn intensity_matching_undoes_an_xray_response_curve() {
     // One iteration: the score at the pose the level starts from.
     let score = |image: &Image, matching: bool, start: &Camera| {
         let level = Level::new(1, [1, 1, 1], 1.0, 1).unwrap().with_intensity_matching(matching);
-        let refiner = Refiner::new(&mu, RefineConfig::default().with_levels(vec![level]).unwrap()).unwrap();
+        let refiner = Refiner::new(&mu, RefineConfig::default().with_levels(vec![level])).unwrap();
         refiner.refine(image, start).unwrap().similarity
     };
     let (straight, bent, matched) =
@@ -169,7 +168,7 @@ fn bone_matching_recovers_the_xrays_bone_contrast() {
     let refine = |bone_matching: bool, start: &Camera| {
         let level = Level::new(1, [1, 1, 1], 1.0, 1).unwrap().with_intensity_matching(true);
         let level = level.with_bone_matching(bone_matching);
-        let config = RefineConfig::default().with_levels(vec![level]).unwrap();
+        let config = RefineConfig::default().with_levels(vec![level]);
         Refiner::with_bone_part(&density, &bone, config).unwrap().refine(&xray, start).unwrap()
     };
     let (curve_only, both) = (refine(false, &truth), refine(true, &truth));
@@ -194,7 +193,7 @@ fn bone_matching_recovers_the_xrays_bone_contrast() {
     assert!(both_peak.abs() <= 0.5 && both_peak.abs() < curve_peak.abs(), "{curve_peak} vs {both_peak}");
     // Without the bone part a bone-matching level is refused, not silently dropped.
     let level = Level::new(1, [1, 1, 1], 1.0, 1).unwrap().with_bone_matching(true);
-    let config = RefineConfig::default().with_levels(vec![level]).unwrap();
+    let config = RefineConfig::default().with_levels(vec![level]);
     assert!(matches!(Refiner::new(&density, config), Err(RefineError::InvalidParameter { .. })));
 }
 
@@ -210,8 +209,8 @@ fn the_depth_search_moves_a_pose_back_along_the_ray() {
     // 2 mm too far from the source; one iteration, so the level's best pose is the start.
     let start = truth.world_to_camera().then(&rayemb::geom::RigidTransform::new(Default::default(), ray * 2.0));
     let level = Level::new(1, [1, 1, 1], 1.0, 1).unwrap();
-    let plain = RefineConfig::default().with_levels(vec![level]).unwrap();
-    let searched = plain.clone().with_depth_search(Some(rayemb::refine::DepthSearch::default())).unwrap();
+    let plain = RefineConfig::default().with_levels(vec![level]);
+    let searched = plain.clone().with_depth_search(Some(rayemb::refine::DepthSearch::default()));
     let r0 = Refiner::new(&mu, plain).unwrap().refine(&xray, &truth.with_pose(start)).unwrap();
     let r = Refiner::new(&mu, searched).unwrap().refine(&xray, &truth.with_pose(start)).unwrap();
     let depth =
@@ -233,9 +232,7 @@ fn sparse_refinement_also_converges() {
     let xray = Siddon::default().render(&mu, &truth).unwrap();
     let config = RefineConfig::default()
         .with_levels(vec![Level::new(1, [1, 1, 1], 1.5, 80).unwrap()])
-        .unwrap()
-        .with_sparse(Some(Sparse { fraction: 0.3, seed: 5 }))
-        .unwrap();
+        .with_sparse(Some(Sparse { fraction: 0.3, seed: 5 }));
     let start = perturbed_pose(truth.world_to_camera(), &mu.center(), 3f64.to_radians(), 8.0, 9);
     let r = Refiner::new(&mu, config).unwrap().refine(&xray, &truth.with_pose(start)).unwrap();
     let pts = targets(mu.center());

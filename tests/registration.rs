@@ -33,20 +33,22 @@ fn registration_on_the_example_ct_reaches_two_millimetres_from_the_xray_alone() 
         let case = set.load(i).unwrap();
         let truth = *case.camera.world_to_camera();
         let r = reg.register(&case.image).unwrap();
-        let (err, err_pnp) =
-            (mtre(&landmarks, &truth, &r.pose).unwrap(), mtre(&landmarks, &truth, &r.pnp.pose).unwrap());
-        eprintln!("{}: mTRE {err:.2} mm (PnP {err_pnp:.2} mm, {} inliers)", case.name, r.pnp.num_inliers);
+        let (err, err_pnp) = (
+            mtre(&landmarks, &truth, &r.estimate.pose).unwrap(),
+            mtre(&landmarks, &truth, &r.estimate.pnp.pose).unwrap(),
+        );
+        eprintln!("{}: mTRE {err:.2} mm (PnP {err_pnp:.2} mm, {} inliers)", case.name, r.estimate.pnp.num_inliers);
         assert!(err < 2.0, "{}: mTRE {err:.2} mm after refinement (PnP {err_pnp:.2} mm)", case.name);
         assert!(err_pnp < 100.0, "{}: PnP mTRE {err_pnp:.2} mm", case.name);
         assert_eq!(r.landmarks.len(), 600);
-        assert!(r.pnp.num_inliers >= 100, "{}: {} PnP inliers", case.name, r.pnp.num_inliers);
-        assert!(r.refinement.is_some() && r.timings.refine_ms > 0.0);
+        assert!(r.estimate.pnp.num_inliers >= 100, "{}: {} PnP inliers", case.name, r.estimate.pnp.num_inliers);
+        assert!(r.estimate.refinement.is_some() && r.timings.refine_ms > 0.0);
     }
 
     // Same inputs and seed, same pose.
     let case = set.load(0).unwrap();
     let (a, b) = (reg.register(&case.image).unwrap(), reg.register(&case.image).unwrap());
-    assert_eq!(a.pose, b.pose);
+    assert_eq!(a.estimate.pose, b.estimate.pose);
 
     // Bad X-rays are errors that name the problem.
     let small = Image::new(64, 64, vec![0.5; 64 * 64]).unwrap();
@@ -76,24 +78,30 @@ fn registration_of_a_phantom_xray_recovers_its_pose() {
     let reg = Registration::from_prepared(w.clone(), prepared.clone(), &det, config.clone()).unwrap();
     let r = reg.register(&xray).unwrap();
     let check = rayemb::landmarks::sample_points(&phantom.bone_mask(), 100, 7).unwrap();
-    let (err, err_pnp) = (mtre(&check, &truth, &r.pose).unwrap(), mtre(&check, &truth, &r.pnp.pose).unwrap());
-    eprintln!("phantom: mTRE {err:.2} mm (PnP {err_pnp:.2} mm, {} inliers)", r.pnp.num_inliers);
+    let (err, err_pnp) =
+        (mtre(&check, &truth, &r.estimate.pose).unwrap(), mtre(&check, &truth, &r.estimate.pnp.pose).unwrap());
+    eprintln!("phantom: mTRE {err:.2} mm (PnP {err_pnp:.2} mm, {} inliers)", r.estimate.pnp.num_inliers);
     assert!(err < 1.0, "mTRE {err:.2} mm after refinement (PnP {err_pnp:.2} mm)");
     assert!(err < err_pnp, "refinement made it worse: {err_pnp:.2} -> {err:.2} mm");
-    assert!(r.agreement > 0.5 && r.warnings.is_empty(), "agreement {}, {:?}", r.agreement, r.warnings);
+    assert!(
+        r.estimate.agreement > 0.5 && r.warnings.is_empty(),
+        "agreement {}, {:?}",
+        r.estimate.agreement,
+        r.warnings
+    );
 
     // The second hypothesis is solved from the first one's outliers only, and the pose is the
     // one of the two that agrees better with the X-ray.
-    if let Some(second) = &r.second_pnp {
+    if let Some(second) = &r.estimate.second_pnp {
         assert_eq!(second.weights.len(), r.landmarks.len());
-        assert!((0..r.landmarks.len()).all(|i| !(r.pnp.is_inlier(i) && second.is_inlier(i))));
+        assert!((0..r.landmarks.len()).all(|i| !(r.estimate.pnp.is_inlier(i) && second.is_inlier(i))));
     }
     let mut single = config.clone().with_second_hypothesis(false);
     // Confidence thresholds no similarity reaches flag the result, and only with them.
     single.low_similarity = Some(1.01);
     single.flat_similarity = Some(1.0);
     let one = Registration::from_prepared(w.clone(), prepared.clone(), &det, single).unwrap().register(&xray).unwrap();
-    assert!(one.second_pnp.is_none() && one.hypothesis == Hypothesis::First);
+    assert!(one.estimate.second_pnp.is_none() && one.estimate.hypothesis == Hypothesis::First);
     assert!(
         matches!(
             one.warnings[..],
@@ -103,9 +111,9 @@ fn registration_of_a_phantom_xray_recovers_its_pose() {
         "{:?}",
         one.warnings
     );
-    assert_eq!(one.pnp.pose, r.pnp.pose);
+    assert_eq!(one.estimate.pnp.pose, r.estimate.pnp.pose);
     // The first start's refinement is the same, so the pose kept scores at least as high.
-    let similarity = |r: &rayemb::RegistrationResult| r.refinement.as_ref().map_or(f64::NAN, |f| f.similarity);
+    let similarity = |r: &rayemb::RegistrationResult| r.estimate.refinement.as_ref().map_or(f64::NAN, |f| f.similarity);
     assert!(similarity(&r) >= similarity(&one), "{} < {}", similarity(&r), similarity(&one));
 
     // The phantom is 880 mm from the source; a bone depth prior of at most half the 1020 mm
@@ -119,7 +127,7 @@ fn registration_of_a_phantom_xray_recovers_its_pose() {
         Ok(r) => {
             let points: Vec<_> = r.landmarks.iter().map(|l| reg.points()[l.point].coords).collect();
             let centroid = points.iter().sum::<rayemb::pnp::nalgebra::Vector3<f64>>() / points.len() as f64;
-            let depth = r.pose.apply(&centroid.into()).z;
+            let depth = r.estimate.pose.apply(&centroid.into()).z;
             assert!((0.0..=510.0).contains(&depth), "the PnP pose puts the bone {depth:.0} mm deep");
         }
         Err(e) => panic!("{e}"),
@@ -225,10 +233,15 @@ fn a_c_arm_style_xray_registers_like_its_line_integrals() {
     assert_eq!(reg_large.working_detector().width(), 256);
     let xray = Xray::new(raw.clone()).with_intensity(IntensityModel::Raw { air_level: None }).with_fov(fov.clone());
     let r = reg_large.register_xray(&xray).unwrap();
-    let err = mtre(&check, &truth, &r.pose).unwrap();
-    eprintln!("C-arm style: mTRE {err:.2} mm, agreement {:.2}, {:?}", r.agreement, r.timings);
+    let err = mtre(&check, &truth, &r.estimate.pose).unwrap();
+    eprintln!("C-arm style: mTRE {err:.2} mm, agreement {:.2}, {:?}", r.estimate.agreement, r.timings);
     assert!(err < 1.0, "mTRE {err:.2} mm");
-    assert!(r.agreement > 0.5 && r.warnings.is_empty(), "agreement {}, {:?}", r.agreement, r.warnings);
+    assert!(
+        r.estimate.agreement > 0.5 && r.warnings.is_empty(),
+        "agreement {}, {:?}",
+        r.estimate.agreement,
+        r.warnings
+    );
     // Landmarks come back in the 1024 px frame, inside the collimator.
     assert!(r.landmarks.iter().all(|l| (l.pixel.x - 512.0).hypot(l.pixel.y - 512.0) < 470.0 + 4.0));
 
@@ -237,7 +250,7 @@ fn a_c_arm_style_xray_registers_like_its_line_integrals() {
     // landmarks' disagreement is what gives it away.)
     let wrong = reg_large.register_xray(&Xray::new(raw).with_fov(fov));
     if let Ok(w) = wrong {
-        eprintln!("raw as line integrals: agreement {:.2}, {:?}", w.agreement, w.warnings);
+        eprintln!("raw as line integrals: agreement {:.2}, {:?}", w.estimate.agreement, w.warnings);
         assert!(w.warnings.iter().any(|w| w.to_string().contains("intensity model")), "{:?}", w.warnings);
     }
 }

@@ -81,7 +81,7 @@ pub(crate) fn evaluate(args: EvaluateArgs) -> Result<(), CliError> {
     let weights = load_weights(args.setup.weights.as_deref())?;
     let fixed = fixed_landmarks(&args, &set)?;
     let config = config_for(&args.setup, RegistrationConfig::default())?;
-    let working_size = config.working_size;
+    let working_size = config.prepare.working_size;
     let bar = crate::spinner("preparing the CT (templates, bone points, refinement volumes)");
     let t = Instant::now();
     let registration = Registration::new(weights, &ct, &bone, first.camera.detector(), config);
@@ -90,7 +90,7 @@ pub(crate) fn evaluate(args: EvaluateArgs) -> Result<(), CliError> {
     let baseline = if args.no_baseline {
         None
     } else {
-        Some(ApBaseline::new(&ct, registration.config().bone_multiplier).map_err(input("baseline"))?)
+        Some(ApBaseline::new(&ct, registration.config().prepare.bone_multiplier).map_err(input("baseline"))?)
     };
     let prepare_ms = ms(t);
 
@@ -124,12 +124,13 @@ pub(crate) fn evaluate(args: EvaluateArgs) -> Result<(), CliError> {
                 pnp_ms.push(tm.input_ms + tm.landmarks_ms + tm.pnp_ms);
                 refined_ms.push(total);
                 line["rayemb"] = view_json(&v.pnp);
-                line["rayemb"]["pnp_inliers"] = v.result.pnp.num_inliers.into();
+                line["rayemb"]["pnp_inliers"] = v.result.estimate.pnp.num_inliers.into();
                 line["rayemb"]["landmark_median_px"] = percentile(&v.pnp.landmark_errors_px, 50.0).ok().into();
                 line["rayemb_refined"] = view_json(&v.registered);
-                line["rayemb_refined"]["agreement"] = v.result.agreement.into();
-                line["rayemb_refined"]["hypothesis"] = v.result.hypothesis.index().into();
-                line["rayemb_refined"]["similarity"] = v.result.refinement.as_ref().map(|r| r.similarity).into();
+                line["rayemb_refined"]["agreement"] = v.result.estimate.agreement.into();
+                line["rayemb_refined"]["hypothesis"] = v.result.estimate.hypothesis.index().into();
+                line["rayemb_refined"]["similarity"] =
+                    v.result.estimate.refinement.as_ref().map(|r| r.similarity).into();
                 line["ms"] = total.into();
                 if let Some(dir) = &args.figures {
                     for (&i, (found, truth)) in v.seen.iter().zip(v.found_px.iter().zip(&v.true_px)) {

@@ -436,17 +436,14 @@ fn config_for(setup: &SetupArgs, base: RegistrationConfig) -> Result<Registratio
     };
     let config = match (&config.refine, setup.reject_outliers) {
         (Some(r), true) => {
-            let r = r
-                .clone()
-                .with_outlier_rejection(Some(OutlierRejection::default()))
-                .map_err(input("--reject-outliers"))?;
+            let r = r.clone().with_outlier_rejection(Some(OutlierRejection::default()));
             config.with_refine(Some(r))
         }
         _ => config,
     };
     Ok(match (&config.refine, setup.keep_beyond_scan) {
         (Some(r), true) => {
-            let r = r.clone().with_scan_coverage(None).map_err(input("--keep-beyond-scan"))?;
+            let r = r.clone().with_scan_coverage(None);
             config.with_refine(Some(r))
         }
         _ => config,
@@ -550,11 +547,11 @@ fn register(args: RegisterArgs) -> Result<(), CliError> {
     if let Some(path) = &args.overlay {
         overlay::write(path, &registration, &xray, &result).map_err(input(format!("--overlay {}", path.display())))?;
     }
-    let sid = (result.pose.inverse().translation() - ct_center.coords).norm();
-    let carm = CArmPose::from_pose(&result.pose, sid);
+    let sid = (result.estimate.pose.inverse().translation() - ct_center.coords).norm();
+    let carm = CArmPose::from_pose(&result.estimate.pose, sid);
     let json = serde_json::json!({
-        "world_to_camera": rows(&result.pose),
-        "pnp_world_to_camera": rows(&result.pnp.pose),
+        "world_to_camera": rows(&result.estimate.pose),
+        "pnp_world_to_camera": rows(&result.estimate.pnp.pose),
         "carm": {
             "lao_rao_deg": carm.lao_rao.to_degrees(),
             "cra_cau_deg": carm.cra_cau.to_degrees(),
@@ -563,13 +560,13 @@ fn register(args: RegisterArgs) -> Result<(), CliError> {
             "isocenter_mm": [carm.isocenter.x, carm.isocenter.y, carm.isocenter.z],
         },
         "landmarks": result.landmarks.len(),
-        "pnp_inliers": result.pnp.num_inliers,
-        "pnp_rmse_px": result.pnp.rmse_px,
-        "refined": result.refinement.is_some(),
-        "hypothesis": result.hypothesis.index(),
-        "check_similarity": result.refinement.as_ref().map(|r| r.check_similarity),
-        "check_drop": result.refinement.as_ref().map(|r| r.check_drop),
-        "agreement": result.agreement,
+        "pnp_inliers": result.estimate.pnp.num_inliers,
+        "pnp_rmse_px": result.estimate.pnp.rmse_px,
+        "refined": result.estimate.refinement.is_some(),
+        "hypothesis": result.estimate.hypothesis.index(),
+        "check_similarity": result.estimate.refinement.as_ref().map(|r| r.check_similarity),
+        "check_drop": result.estimate.refinement.as_ref().map(|r| r.check_drop),
+        "agreement": result.estimate.agreement,
         "warnings": result.warnings.iter().map(warning_text).collect::<Vec<_>>(),
         "intensity": intensity.name(),
         "fov": {
@@ -622,7 +619,7 @@ fn prepare(args: PrepareArgs) -> Result<(), CliError> {
             "mask_sha256": info.mask_sha256,
             "weights_sha256": info.weights_sha256,
             "points": prepared.points().len(),
-            "templates": info.config.templates.len(),
+            "templates": info.config.prepare.templates.len(),
             "working_detector": info.working_detector,
             "ms": ms(start),
         })

@@ -24,7 +24,8 @@ pub fn write(
     // integrals and the field of view's fill only.
     let full = WorkingXray::new(xray, registration.detector(), h.max(w))?;
     // The DRR of the bone fraction is the bone's thickness along each ray (mm).
-    let drr = Siddon::default().render(registration.bone_fraction(), &Camera::new(full.detector, result.pose))?;
+    let drr =
+        Siddon::default().render(registration.bone_fraction(), &Camera::new(full.detector, result.estimate.pose))?;
     let grey = full.image.normalized();
     let mut rgb = image::RgbImage::new(w as u32, h as u32);
     for r in 0..h {
@@ -45,7 +46,7 @@ pub fn write(
     // Crosses a 256th of the long side in arm length, so they show at any resolution.
     let arm = (h.max(w) / 256).max(1) as i64;
     for (i, l) in result.landmarks.iter().enumerate() {
-        let inlier = result.pnp.weights.get(i).is_some_and(|w| *w > 0.0);
+        let inlier = result.estimate.pnp.weights.get(i).is_some_and(|w| *w > 0.0);
         let colour = if inlier { image::Rgb([230, 40, 40]) } else { image::Rgb([240, 210, 40]) };
         let (u, v) = (l.pixel.x.floor() as i64, l.pixel.y.floor() as i64);
         for d in -arm..=arm {

@@ -14,11 +14,12 @@ use std::fs::File;
 use std::io::{BufReader, Read, Seek, SeekFrom};
 use std::path::{Path, PathBuf};
 
-use dicom_core::header::HasLength;
-use dicom_dictionary_std::{tags, uids};
-use dicom_object::{FileMetaTable, InMemDicomObject, Tag};
+use dicom_dictionary_std::uids;
+use dicom_object::FileMetaTable;
 use dicom_pixeldata::PixelDecoder;
 use nalgebra::{Matrix4, Vector3};
+use rayemb_image::ImageError;
+use rayemb_image::dicom::{DicomFile, attr, check_transfer_syntax, error_chain};
 use rayon::prelude::*;
 
 use crate::error::DrrError;
@@ -34,43 +35,6 @@ const COSINE_TOL: f64 = 1e-4;
 const UNIT_TOL: f64 = 1e-3;
 /// Relative tolerance on pixel spacings between slices.
 const SPACING_REL_TOL: f64 = 1e-4;
-
-/// The transfer syntaxes whose pixel data is decoded (native, little-endian).
-const SUPPORTED_TRANSFER_SYNTAXES: [&str; 2] = [uids::IMPLICIT_VR_LITTLE_ENDIAN, uids::EXPLICIT_VR_LITTLE_ENDIAN];
-
-/// A readable name for a transfer syntax UID (for error messages).
-fn transfer_syntax_name(uid: &str) -> &'static str {
-    match uid {
-        uids::IMPLICIT_VR_LITTLE_ENDIAN => "Implicit VR Little Endian",
-        uids::EXPLICIT_VR_LITTLE_ENDIAN => "Explicit VR Little Endian",
-        "1.2.840.10008.1.2.2" => "Explicit VR Big Endian (retired)",
-        uids::ENCAPSULATED_UNCOMPRESSED_EXPLICIT_VR_LITTLE_ENDIAN => {
-            "Encapsulated Uncompressed Explicit VR Little Endian"
-        }
-        uids::DEFLATED_EXPLICIT_VR_LITTLE_ENDIAN => "Deflated Explicit VR Little Endian",
-        uids::DEFLATED_IMAGE_FRAME_COMPRESSION => "Deflated Image Frame Compression",
-        uids::JPEG_BASELINE8_BIT => "JPEG Baseline (Process 1)",
-        uids::JPEG_EXTENDED12_BIT => "JPEG Extended (Process 2 & 4)",
-        uids::JPEG_LOSSLESS => "JPEG Lossless, Non-Hierarchical (Process 14)",
-        uids::JPEG_LOSSLESS_SV1 => "JPEG Lossless, Non-Hierarchical, First-Order Prediction (Process 14, SV1)",
-        uids::JPEGLS_LOSSLESS => "JPEG-LS Lossless",
-        uids::JPEGLS_NEAR_LOSSLESS => "JPEG-LS Lossy (Near-Lossless)",
-        uids::JPEG2000_LOSSLESS => "JPEG 2000 (Lossless Only)",
-        uids::JPEG2000 => "JPEG 2000",
-        uids::JPEG2000MC_LOSSLESS => "JPEG 2000 Part 2 Multi-component (Lossless Only)",
-        uids::JPEG2000MC => "JPEG 2000 Part 2 Multi-component",
-        uids::HTJ2K_LOSSLESS => "High-Throughput JPEG 2000 (Lossless Only)",
-        uids::HTJ2K_LOSSLESS_RPCL => "High-Throughput JPEG 2000 with RPCL Options (Lossless Only)",
-        uids::HTJ2K => "High-Throughput JPEG 2000",
-        uids::JPEGXL_LOSSLESS => "JPEG XL Lossless",
-        uids::JPEGXLJPEG_RECOMPRESSION => "JPEG XL JPEG Recompression",
-        uids::JPEGXL => "JPEG XL",
-        uids::RLE_LOSSLESS => "RLE Lossless",
-        uids::JPIP_REFERENCED | uids::JPIP_REFERENCED_DEFLATE => "JPIP Referenced",
-        u if u.starts_with("1.2.840.10008.1.2.4.10") => "MPEG / HEVC video",
-        _ => "unknown",
-    }
-}
 
 /// The facts of one slice needed to place it, read without its pixel data.
 #[derive(Debug, Clone)]
@@ -89,41 +53,8 @@ struct SliceHeader {
     thickness: Option<f64>,
 }
 
-/// The whole message of an error and its sources.
-fn chain(e: &dyn std::error::Error) -> String {
-    let mut s = e.to_string();
-    let mut source = e.source();
-    while let Some(cause) = source {
-        let t = cause.to_string();
-        if !s.contains(&t) {
-            s.push_str(": ");
-            s.push_str(&t);
-        }
-        source = cause.source();
-    }
-    s
-}
-
 /// The largest CT slice file read (bytes): a 4096 x 4096 slice of 16-bit samples is 32 MiB.
 const MAX_SLICE_BYTES: u64 = 256 << 20;
-
-/// Opens one slice as the X-ray reader opens its files: the whole file read (at most
-/// [`MAX_SLICE_BYTES`]), every element's declared length checked against the bytes that follow
-/// ([`rayemb_image::check_dicom_lengths`]) before dicom-object allocates what a length field
-/// claims, then parsed.
-fn open_guarded(path: &Path) -> Result<dicom_object::DefaultDicomObject, DrrError> {
-    let size = std::fs::metadata(path).map_err(|e| DrrError::io(path, e))?.len();
-    if size > MAX_SLICE_BYTES {
-        return Err(dicom_err(path, format!("{size} bytes, more than the {MAX_SLICE_BYTES} a CT slice may have")));
-    }
-    let bytes = std::fs::read(path).map_err(|e| DrrError::io(path, e))?;
-    rayemb_image::check_dicom_lengths(&bytes).map_err(|reason| dicom_err(path, reason))?;
-    let body = bytes.get(128..).unwrap_or_default();
-    dicom_object::OpenFileOptions::new()
-        .read_preamble(dicom_object::file::ReadPreamble::Never)
-        .from_reader(body)
-        .map_err(|e| dicom_err(path, chain(&e)))
-}
 
 fn dicom_err(path: &Path, reason: impl Into<String>) -> DrrError {
     DrrError::Dicom { path: path.to_path_buf(), reason: reason.into() }
@@ -131,81 +62,6 @@ fn dicom_err(path: &Path, reason: impl Into<String>) -> DrrError {
 
 fn has_dcm_extension(path: &Path) -> bool {
     path.extension().is_some_and(|e| e.eq_ignore_ascii_case("dcm"))
-}
-
-fn element_text(obj: &InMemDicomObject, tag: Tag) -> String {
-    obj.get(tag)
-        .and_then(|e| e.to_str().ok())
-        .map(|s| s.trim_matches(|c: char| c == '\0' || c == ' ').to_string())
-        .unwrap_or_default()
-}
-
-/// The numbers of an element, `None` if it is absent or empty (DICOM type 2).
-fn floats_opt(
-    obj: &InMemDicomObject,
-    path: &Path,
-    tag: Tag,
-    element: &'static str,
-) -> Result<Option<Vec<f64>>, DrrError> {
-    let Some(e) = obj.get(tag) else { return Ok(None) };
-    if e.is_empty() {
-        return Ok(None);
-    }
-    let bad = |reason: String| DrrError::BadDicomElement {
-        path: path.to_path_buf(),
-        element,
-        value: element_text(obj, tag),
-        reason,
-    };
-    let v = e.to_multi_float64().map_err(|err| bad(format!("not numbers ({})", chain(&err))))?;
-    if v.iter().any(|x| !x.is_finite()) {
-        return Err(bad("not finite".into()));
-    }
-    Ok(Some(v))
-}
-
-/// Exactly `N` numbers, required.
-fn floats<const N: usize>(
-    obj: &InMemDicomObject,
-    path: &Path,
-    tag: Tag,
-    element: &'static str,
-) -> Result<[f64; N], DrrError> {
-    let v = floats_opt(obj, path, tag, element)?
-        .ok_or_else(|| DrrError::MissingDicomElement { path: path.to_path_buf(), element })?;
-    <[f64; N]>::try_from(v.as_slice()).map_err(|_| DrrError::BadDicomElement {
-        path: path.to_path_buf(),
-        element,
-        value: element_text(obj, tag),
-        reason: format!("expected {N} values, got {}", v.len()),
-    })
-}
-
-fn uint(obj: &InMemDicomObject, path: &Path, tag: Tag, element: &'static str) -> Result<Option<u32>, DrrError> {
-    let Some(e) = obj.get(tag) else { return Ok(None) };
-    if e.is_empty() {
-        return Ok(None);
-    }
-    e.to_int::<u32>().map(Some).map_err(|err| DrrError::BadDicomElement {
-        path: path.to_path_buf(),
-        element,
-        value: element_text(obj, tag),
-        reason: format!("not a non-negative integer ({})", chain(&err)),
-    })
-}
-
-fn positive_dim(obj: &InMemDicomObject, path: &Path, tag: Tag, element: &'static str) -> Result<u32, DrrError> {
-    let n = uint(obj, path, tag, element)?
-        .ok_or_else(|| DrrError::MissingDicomElement { path: path.to_path_buf(), element })?;
-    if n == 0 {
-        return Err(DrrError::BadDicomElement {
-            path: path.to_path_buf(),
-            element,
-            value: "0".into(),
-            reason: "must be > 0".into(),
-        });
-    }
-    Ok(n)
 }
 
 /// Reads the file meta and the header of one file. `Ok(None)`: not a DICOM image file (no
@@ -228,88 +84,60 @@ fn read_header(path: &Path) -> Result<Option<SliceHeader>, DrrError> {
         }
         return Ok(None);
     }
+    // The meta group alone first: DICOMDIRs and compressed slices are told apart without
+    // reading the pixel data.
     file.seek(SeekFrom::Start(128)).map_err(|e| DrrError::io(path, e))?;
     let meta = FileMetaTable::from_reader(BufReader::new(file))
-        .map_err(|e| dicom_err(path, format!("file meta group: {}", chain(&e))))?;
+        .map_err(|e| dicom_err(path, format!("file meta group: {}", error_chain(&e))))?;
     if meta.media_storage_sop_class_uid() == uids::MEDIA_STORAGE_DIRECTORY_STORAGE {
         return Ok(None);
     }
-    let ts = meta.transfer_syntax();
-    if !SUPPORTED_TRANSFER_SYNTAXES.contains(&ts) {
-        return Err(DrrError::UnsupportedTransferSyntax {
-            path: path.to_path_buf(),
-            uid: ts.to_string(),
-            name: transfer_syntax_name(ts),
-        });
-    }
+    check_transfer_syntax(meta.transfer_syntax(), path)?;
     // The whole file, pixel data included: dicom-rs ends a data set quietly at the end of the
     // file, so a file cut between two elements reads as a shorter one, and only the presence
     // of PixelData (the last element of an image) shows that it is complete.
-    let obj = open_guarded(path)?;
-    if obj.get(tags::PIXEL_DATA).is_none() {
-        return Err(DrrError::MissingDicomElement { path: path.to_path_buf(), element: "PixelData" });
+    let f = DicomFile::open(path, MAX_SLICE_BYTES)?;
+    if f.get(attr::PIXEL_DATA).is_none() {
+        return Err(f.missing(attr::PIXEL_DATA).into());
     }
-    header_of(&obj, path).map(Some)
+    header_of(&f).map(Some)
 }
 
-fn header_of(obj: &InMemDicomObject, path: &Path) -> Result<SliceHeader, DrrError> {
-    let series_uid = element_text(obj, tags::SERIES_INSTANCE_UID);
-    if series_uid.is_empty() {
-        return Err(DrrError::MissingDicomElement { path: path.to_path_buf(), element: "SeriesInstanceUID" });
+fn header_of(f: &DicomFile) -> Result<SliceHeader, DrrError> {
+    let series_uid = f.required_text(attr::SERIES_INSTANCE_UID)?;
+    if f.uint(attr::NUMBER_OF_FRAMES)?.is_some_and(|n| n > 1) {
+        let reason = "multi-frame (enhanced) images are not supported; one slice per file";
+        return Err(f.invalid(attr::NUMBER_OF_FRAMES, reason).into());
     }
-    if let Some(frames) = uint(obj, path, tags::NUMBER_OF_FRAMES, "NumberOfFrames")?
-        && frames > 1
-    {
-        return Err(DrrError::BadDicomElement {
-            path: path.to_path_buf(),
-            element: "NumberOfFrames",
-            value: frames.to_string(),
-            reason: "multi-frame (enhanced) images are not supported; one slice per file".into(),
-        });
+    if f.uint(attr::SAMPLES_PER_PIXEL)?.is_some_and(|n| n != 1) {
+        return Err(f.invalid(attr::SAMPLES_PER_PIXEL, "a CT slice has one sample per pixel").into());
     }
-    if let Some(samples) = uint(obj, path, tags::SAMPLES_PER_PIXEL, "SamplesPerPixel")?
-        && samples != 1
-    {
-        return Err(DrrError::BadDicomElement {
-            path: path.to_path_buf(),
-            element: "SamplesPerPixel",
-            value: samples.to_string(),
-            reason: "a CT slice has one sample per pixel".into(),
-        });
-    }
-    let rows = positive_dim(obj, path, tags::ROWS, "Rows")?;
-    let columns = positive_dim(obj, path, tags::COLUMNS, "Columns")?;
-    let pixel_spacing = floats::<2>(obj, path, tags::PIXEL_SPACING, "PixelSpacing")?;
+    let positive_dim = |a| match f.uint(a)? {
+        None => Err(f.missing(a)),
+        Some(0) => Err(f.invalid(a, "must be > 0")),
+        Some(n) => Ok(n),
+    };
+    let rows = positive_dim(attr::ROWS)?;
+    let columns = positive_dim(attr::COLUMNS)?;
+    let pixel_spacing = f.floats_n::<2>(attr::PIXEL_SPACING)?;
     if pixel_spacing.iter().any(|s| *s <= 0.0) {
-        return Err(DrrError::BadDicomElement {
-            path: path.to_path_buf(),
-            element: "PixelSpacing",
-            value: element_text(obj, tags::PIXEL_SPACING),
-            reason: "spacings must be > 0".into(),
-        });
+        return Err(f.invalid(attr::PIXEL_SPACING, "spacings must be > 0").into());
     }
-    let iop = floats::<6>(obj, path, tags::IMAGE_ORIENTATION_PATIENT, "ImageOrientationPatient")?;
+    let iop = f.floats_n::<6>(attr::IMAGE_ORIENTATION_PATIENT)?;
     let row_dir = Vector3::new(iop[0], iop[1], iop[2]);
     let col_dir = Vector3::new(iop[3], iop[4], iop[5]);
     let (nr, nc) = (row_dir.norm(), col_dir.norm());
     let dot = row_dir.dot(&col_dir) / (nr * nc);
     if (nr - 1.0).abs() > UNIT_TOL || (nc - 1.0).abs() > UNIT_TOL || !dot.is_finite() || dot.abs() > UNIT_TOL {
-        return Err(DrrError::BadDicomElement {
-            path: path.to_path_buf(),
-            element: "ImageOrientationPatient",
-            value: element_text(obj, tags::IMAGE_ORIENTATION_PATIENT),
-            reason: format!("direction cosines must be unit and orthogonal (norms {nr:.6}, {nc:.6}, cosine {dot:.6})"),
-        });
+        let reason = format!("direction cosines must be unit and orthogonal (norms {nr:.6}, {nc:.6}, cosine {dot:.6})");
+        return Err(f.invalid(attr::IMAGE_ORIENTATION_PATIENT, reason).into());
     }
-    let ipp = floats::<3>(obj, path, tags::IMAGE_POSITION_PATIENT, "ImagePositionPatient")?;
-    let thickness = [(tags::SLICE_THICKNESS, "SliceThickness"), (tags::SPACING_BETWEEN_SLICES, "SpacingBetweenSlices")]
+    let ipp = f.floats_n::<3>(attr::IMAGE_POSITION_PATIENT)?;
+    let thickness = [attr::SLICE_THICKNESS, attr::SPACING_BETWEEN_SLICES]
         .into_iter()
-        .find_map(|(tag, name)| match floats_opt(obj, path, tag, name) {
-            Ok(Some(v)) => v.first().copied().filter(|t| *t > 0.0),
-            _ => None,
-        });
+        .find_map(|a| f.floats(a).ok().flatten().and_then(|v| v.first().copied()).filter(|t| *t > 0.0));
     Ok(SliceHeader {
-        path: path.to_path_buf(),
+        path: f.path().to_path_buf(),
         series_uid,
         rows,
         columns,
@@ -394,9 +222,11 @@ fn arrange(dir: &Path, mut slices: Vec<SliceHeader>) -> Result<(Vec<SliceHeader>
     slices.sort_by(|a, b| along(a).total_cmp(&along(b)));
     let n = slices.len();
     let step = if n == 1 {
-        let t = reference
-            .thickness
-            .ok_or_else(|| DrrError::MissingDicomElement { path: reference.path.clone(), element: "SliceThickness" })?;
+        let t = reference.thickness.ok_or_else(|| ImageError::MissingElement {
+            path: reference.path.clone(),
+            name: attr::SLICE_THICKNESS.keyword,
+            tag: (attr::SLICE_THICKNESS.tag.group(), attr::SLICE_THICKNESS.tag.element()),
+        })?;
         normal * t
     } else {
         let gaps: Vec<f64> = slices.windows(2).map(|w| along(&w[1]) - along(&w[0])).collect();
@@ -455,12 +285,13 @@ fn arrange(dir: &Path, mut slices: Vec<SliceHeader>) -> Result<(Vec<SliceHeader>
 
 /// Decodes one slice's pixels (rescaled to modality units) into `out` (row-major, `columns` fastest).
 fn read_pixels(s: &SliceHeader, out: &mut [f32]) -> Result<(), DrrError> {
-    let obj = open_guarded(&s.path)?;
-    if obj.get(tags::PIXEL_DATA).is_none() {
-        return Err(DrrError::MissingDicomElement { path: s.path.clone(), element: "PixelData" });
+    let f = DicomFile::open(&s.path, MAX_SLICE_BYTES)?;
+    if f.get(attr::PIXEL_DATA).is_none() {
+        return Err(f.missing(attr::PIXEL_DATA).into());
     }
-    let decoded = obj.decode_pixel_data().map_err(|e| dicom_err(&s.path, format!("pixel data: {}", chain(&e))))?;
-    let values: Vec<f32> = decoded.to_vec().map_err(|e| dicom_err(&s.path, format!("pixel data: {}", chain(&e))))?;
+    let pixel_error = |e: &dyn std::error::Error| dicom_err(&s.path, format!("pixel data: {}", error_chain(e)));
+    let decoded = f.object().decode_pixel_data().map_err(|e| pixel_error(&e))?;
+    let values: Vec<f32> = decoded.to_vec().map_err(|e| pixel_error(&e))?;
     if values.len() != out.len() {
         return Err(dicom_err(
             &s.path,
@@ -509,9 +340,11 @@ impl Volume<f32> {
     /// skipped, unless their name ends in `.dcm`, which makes them an error. DICOMDIR index files
     /// are skipped. The files must hold one series; several SeriesInstanceUIDs are
     /// [`DrrError::MultipleSeries`] (pick one with
-    /// [`from_dicom_series_uid`](Self::from_dicom_series_uid)). Only uncompressed data (Implicit
-    /// or Explicit VR Little Endian) is decoded; any other transfer syntax is
-    /// [`DrrError::UnsupportedTransferSyntax`] naming it.
+    /// [`from_dicom_series_uid`](Self::from_dicom_series_uid)). Files are opened and their
+    /// attributes read by [`rayemb_image::dicom`], the layer the X-ray reader uses: only
+    /// uncompressed pixel data is decoded, and another transfer syntax, a missing or unusable
+    /// attribute, or a length field larger than the file is a [`DrrError::Image`] naming the
+    /// file.
     ///
     /// **Grid.** Every slice needs Rows, Columns, PixelSpacing, ImageOrientationPatient,
     /// ImagePositionPatient and PixelData, and all must agree on the first four
@@ -595,24 +428,5 @@ impl Volume<f32> {
     pub fn open(path: impl AsRef<Path>) -> Result<Self, DrrError> {
         let path = path.as_ref();
         if path.is_dir() { Self::from_dicom_series(path) } else { Self::from_nifti(path) }
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn transfer_syntax_names() {
-        assert_eq!(transfer_syntax_name("1.2.840.10008.1.2.4.50"), "JPEG Baseline (Process 1)");
-        assert_eq!(transfer_syntax_name("1.2.840.10008.1.2.5"), "RLE Lossless");
-        assert_eq!(transfer_syntax_name("1.2.3"), "unknown");
-    }
-
-    #[test]
-    fn error_chain_keeps_sources() {
-        let inner = std::io::Error::other("disk on fire");
-        let outer = std::io::Error::new(std::io::ErrorKind::InvalidData, inner);
-        assert!(chain(&outer).contains("disk on fire"));
     }
 }

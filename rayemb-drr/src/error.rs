@@ -180,40 +180,9 @@ pub enum DrrError {
         /// Their position along the slice normal (mm, DICOM patient frame).
         position_mm: f64,
     },
-    /// A DICOM file in a transfer syntax this build cannot decode (compressed pixel data).
-    #[error(
-        "{path}: transfer syntax {name} ({uid}) is not supported; only uncompressed (Implicit or Explicit VR Little Endian) DICOM is read"
-    )]
-    UnsupportedTransferSyntax {
-        /// The file.
-        path: PathBuf,
-        /// The transfer syntax UID.
-        uid: String,
-        /// Its name.
-        name: &'static str,
-    },
-    /// A DICOM slice without an element a CT volume needs.
-    #[error("{path}: DICOM element {element} is missing")]
-    MissingDicomElement {
-        /// The file.
-        path: PathBuf,
-        /// The element's keyword (for example `ImagePositionPatient`).
-        element: &'static str,
-    },
-    /// A DICOM element whose value is unusable (not numbers, the wrong count, not finite,
-    /// direction cosines that are not unit or not orthogonal).
-    #[error("{path}: DICOM element {element} = {value:?}: {reason}")]
-    BadDicomElement {
-        /// The file.
-        path: PathBuf,
-        /// The element's keyword.
-        element: &'static str,
-        /// Its value as text.
-        value: String,
-        /// What is wrong with it.
-        reason: String,
-    },
-    /// An image error (size, pixels, PNG export).
+    /// An image error (size, pixels, PNG export), and the errors of a DICOM file that the DICOM
+    /// layer ([`rayemb_image::dicom`]) reports: an unsupported transfer syntax, a missing or
+    /// unusable attribute, a length field larger than the file.
     #[error(transparent)]
     Image(#[from] ImageError),
     /// A geometry error (detector, pose).

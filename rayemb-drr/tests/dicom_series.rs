@@ -9,6 +9,7 @@ use dicom_dictionary_std::{tags, uids};
 use dicom_object::{FileMetaTableBuilder, InMemDicomObject};
 use rayemb_drr::nalgebra::{Matrix3, Matrix4, Point3, Rotation3, Vector3};
 use rayemb_drr::{DrrError, Volume, nifti_bytes};
+use rayemb_image::ImageError;
 
 /// One synthetic CT slice; pixel `(col, row)` stores `hu(col, row) + 1024` with
 /// RescaleIntercept -1024.
@@ -209,7 +210,13 @@ fn a_single_slice_takes_its_thickness() {
     slices[0].thickness = None;
     write_all(dir.path(), &slices, &["only.dcm"]);
     let err = Volume::from_dicom_series(dir.path()).unwrap_err();
-    assert!(matches!(err, DrrError::MissingDicomElement { element: "SliceThickness", .. }), "{err}");
+    assert!(
+        matches!(
+            err,
+            DrrError::Image(ImageError::MissingElement { name: "SliceThickness", tag: (0x0018, 0x0050), .. })
+        ),
+        "{err}"
+    );
 }
 
 #[test]
@@ -302,9 +309,10 @@ fn truncated_files_are_refused_naming_the_file() {
         std::fs::write(&paths[1], &whole[..cut]).unwrap_or_else(|e| panic!("{e}"));
         let err = Volume::from_dicom_series(dir.path()).unwrap_err();
         let names_it = match &err {
-            DrrError::Dicom { path, .. } | DrrError::MissingDicomElement { path, element: "PixelData" } => {
-                path == &paths[1]
-            }
+            DrrError::Dicom { path, .. }
+            | DrrError::Image(
+                ImageError::Decode { path, .. } | ImageError::MissingElement { path, name: "PixelData", .. },
+            ) => path == &paths[1],
             _ => false,
         };
         assert!(names_it, "cut at {cut} of {}: {err}", whole.len());
@@ -331,10 +339,10 @@ fn compressed_transfer_syntaxes_are_refused_naming_them() {
     patch_transfer_syntax(&paths[2], uids::EXPLICIT_VR_LITTLE_ENDIAN, uids::RLE_LOSSLESS);
     let err = Volume::from_dicom_series(dir.path()).unwrap_err();
     match &err {
-        DrrError::UnsupportedTransferSyntax { path, uid, name } => {
+        DrrError::Image(ImageError::UnsupportedTransferSyntax { path, uid, name }) => {
             assert_eq!(path, &paths[2]);
             assert_eq!(uid, "1.2.840.10008.1.2.5");
-            assert_eq!(*name, "RLE Lossless");
+            assert_eq!(name, "RLE Lossless");
         }
         other => panic!("expected UnsupportedTransferSyntax, got {other}"),
     }
@@ -356,7 +364,7 @@ fn a_length_field_claiming_gigabytes_is_refused_before_any_allocation() {
     std::fs::write(&paths[1], &bytes).unwrap_or_else(|e| panic!("{e}"));
     let err = Volume::from_dicom_series(dir.path()).unwrap_err();
     match &err {
-        DrrError::Dicom { path, reason } => {
+        DrrError::Image(ImageError::Decode { path, reason, .. }) => {
             assert_eq!(path, &paths[1]);
             assert!(reason.contains("(7FE0,0010)") && reason.contains("4294967280"), "{reason}");
         }
@@ -398,7 +406,10 @@ fn slices_on_another_grid_or_without_a_position_are_refused() {
     slices[0].iop = [1.0, 0.0, 0.0, 1.0, 0.0, 0.0];
     write_all(dir.path(), &slices, &SHUFFLED);
     let err = Volume::from_dicom_series(dir.path()).unwrap_err();
-    assert!(matches!(err, DrrError::BadDicomElement { element: "ImageOrientationPatient", .. }), "{err}");
+    assert!(
+        matches!(err, DrrError::Image(ImageError::InvalidElement { name: "ImageOrientationPatient", .. })),
+        "{err}"
+    );
 
     // A slice without ImagePositionPatient.
     let dir = tempdir();
@@ -410,7 +421,7 @@ fn slices_on_another_grid_or_without_a_position_are_refused() {
     obj.with_exact_meta(meta).write_to_file(&paths[0]).unwrap_or_else(|e| panic!("{e}"));
     let err = Volume::from_dicom_series(dir.path()).unwrap_err();
     assert!(
-        matches!(&err, DrrError::MissingDicomElement { path, element: "ImagePositionPatient" } if path == &paths[0]),
+        matches!(&err, DrrError::Image(ImageError::MissingElement { path, name: "ImagePositionPatient", .. }) if path == &paths[0]),
         "{err}"
     );
 }

@@ -67,6 +67,7 @@ pub enum EmbedError {
     /// An image error (size, pixels, PNG export).
     #[error(transparent)]
     ImageData(#[from] rayemb_image::ImageError),
+    #[cfg(feature = "train")]
     /// Simulating a physical X-ray failed.
     #[error(transparent)]
     Physics(#[from] rayemb_physics::PhysicsError),

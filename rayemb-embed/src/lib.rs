@@ -56,22 +56,30 @@
 //! of each kernel.
 #![deny(missing_docs)]
 
+#[cfg(feature = "train")]
 mod anatomy;
+#[cfg(feature = "train")]
 mod augment;
 mod contrast;
 mod encoder;
 mod ensemble;
 mod error;
 mod layers;
+#[cfg(feature = "train")]
 mod loss;
+#[cfg(feature = "train")]
 mod manifest;
 pub(crate) mod ops;
 mod preprocess;
+#[cfg(feature = "train")]
 mod scene;
+#[cfg(feature = "train")]
 mod training;
 mod weights;
 
+#[cfg(feature = "train")]
 pub use anatomy::{AnatomyAugmentation, AnatomyTransform};
+#[cfg(feature = "train")]
 pub use augment::{Augmentation, Range};
 /// The candle device type [`Encoder::new`] and [`Weights::load`] take (only `Device::Cpu` runs).
 pub use candle_core::Device;
@@ -79,14 +87,18 @@ pub use contrast::LocalContrast;
 pub use encoder::{Encoder, EncoderConfig};
 pub use ensemble::ShiftEnsemble;
 pub use error::EmbedError;
+#[cfg(feature = "train")]
 pub use loss::{
     bilinear_sampling_matrix, gram_schmidt, info_nce, subspace_info_nce, subspace_info_nce_cells,
     subspace_info_nce_queries, subspace_similarity,
 };
+#[cfg(feature = "train")]
 pub use manifest::{SceneEntry, SceneManifest};
 pub use ops::{KernelTimes, take_kernel_times};
 pub use preprocess::{Normalization, Preprocess};
+#[cfg(feature = "train")]
 pub use scene::{BODY_EXTENSION_MM, BoneContrast, TrainingScene};
+#[cfg(feature = "train")]
 pub use training::{
     FixedDetection, FixedLandmark, FixedLandmarkDetector, FixedLandmarkTrainer, StepRecord, TrainConfig, Trainer,
 };

@@ -14,7 +14,8 @@
 //!   they are, raw intensities by `-ln(I / I0)`, display-inverted images by a flip), with
 //!   [`IntensityModel::from_meta`] for what a file's tags imply, and the [`FieldOfView`] (a
 //!   border, a circle, a mask) as per-pixel weights;
-//! - a DICOM writer for tests and examples ([`Image::save_dicom`], [`DicomXrayOptions`]).
+//! - the DICOM layer every reader of rayemb opens files through ([`dicom`]), and, with the
+//!   feature `dicom-write`, a writer for tests and examples (`Image::save_dicom`).
 //!
 //! The crate sits at the bottom of the workspace, beside `rayemb-geom`, and depends on neither
 //! of them: an image knows its pixels, a `rayemb_geom::Detector` knows their geometry, and
@@ -30,7 +31,7 @@
 #![deny(missing_docs)]
 
 mod atomic;
-mod dicom;
+pub mod dicom;
 mod error;
 mod filter;
 mod format;
@@ -45,7 +46,9 @@ mod resample;
 mod xray_file;
 
 pub use atomic::write_atomically;
-pub use dicom::{DicomXrayOptions, check_dicom_lengths};
+#[cfg(feature = "dicom-write")]
+pub use dicom::DicomXrayOptions;
+pub use dicom::check_dicom_lengths;
 pub use error::ImageError;
 pub use filter::gaussian_blur;
 pub use fov::{Circle, FieldOfView};

@@ -34,8 +34,8 @@
 //! let xray = Siddon::default().render(&mu, &truth)?;           // the "X-ray"
 //! let start = truth.with_pose(CArmPose::new(0.23, 0.02, 0.0, 850.0, mu.center()).world_to_camera());
 //! let config = RefineConfig::default()
-//!     .with_levels(vec![Level::new(2, [1, 1, 1], 2.0, 60)?])?
-//!     .with_learning_rates(7e-3, 1.0)?;
+//!     .with_levels(vec![Level::new(2, [1, 1, 1], 2.0, 60)?])
+//!     .with_learning_rates(7e-3, 1.0);
 //! let refined = Refiner::new(&mu, config)?.refine(&xray, &start)?;
 //! let corners = [mu.center(), mu.center() + rayemb_geom::nalgebra::Vector3::new(50.0, 50.0, 50.0)];
 //! let before = mtre(&corners, truth.world_to_camera(), start.world_to_camera())?;
@@ -46,18 +46,22 @@
 #![deny(missing_docs)]
 
 mod adam;
+mod config;
+mod depth;
 mod error;
 mod intensity;
+mod level;
+mod level_setup;
 mod ncc;
+mod pyramid;
 mod ray_march;
 mod refine;
 
 pub use adam::{Adam, StepLr};
+pub use config::{DepthSearch, EarlyStop, Level, OutlierRejection, RefineConfig, Sparse};
 pub use error::RefineError;
 pub use intensity::{FittedContrast, ResponseCurve};
 pub use ncc::{PatchSize, Similarity, SimilarityWorkspace, global_ncc, global_ncc_masked, local_ncc};
+pub use pyramid::RefinePyramid;
 pub use ray_march::{MarchVolume, RayMarcher, perturb, pose_gradient};
-pub use refine::{
-    DepthSearch, EarlyStop, Level, OutlierRejection, RefineConfig, RefinePyramid, RefineRun, Refinement, Refiner,
-    Sparse,
-};
+pub use refine::{RefineRun, Refinement, Refiner};

@@ -89,7 +89,7 @@ fn values_outside_the_mask_change_nothing() {
     // Binning 2 then 1: the mask and the X-ray are binned too.
     let levels = vec![Level::new(2, [1, 1, 1], 2.0, 12).unwrap(), Level::new(1, [1, 1, 1], 2.0, 8).unwrap()];
     for sparse in [None, Some(Sparse { fraction: 0.5, seed: 4 })] {
-        let refiner = Refiner::new(&mu, config(levels.clone()).with_sparse(sparse).unwrap()).unwrap();
+        let refiner = Refiner::new(&mu, config(levels.clone()).with_sparse(sparse)).unwrap();
         let base = refiner.refine_masked(&s.collimated, Some(&s.fov), &s.start).unwrap();
         for outside in [f32::NAN, f32::INFINITY, -3.0e30, 0.0] {
             let other = outside_set(&s.clean, &s.fov, |i| if i % 3 == 0 { outside } else { (i % 17) as f32 * 1e3 });
@@ -111,7 +111,7 @@ fn an_all_ones_mask_is_no_mask() {
     let ones = Image::new(32, 32, vec![1.0; 32 * 32]).unwrap();
     let levels = vec![Level::new(2, [1, 1, 1], 2.0, 12).unwrap(), Level::new(1, [1, 1, 1], 2.0, 8).unwrap()];
     for sparse in [None, Some(Sparse { fraction: 0.5, seed: 4 })] {
-        let refiner = Refiner::new(&mu, config(levels.clone()).with_sparse(sparse).unwrap()).unwrap();
+        let refiner = Refiner::new(&mu, config(levels.clone()).with_sparse(sparse)).unwrap();
         let plain = refiner.refine(&s.clean, &s.start).unwrap();
         let masked = refiner.refine_masked(&s.clean, Some(&ones), &s.start).unwrap();
         let (rot, mm) = masked.pose.distance(&plain.pose);
@@ -181,7 +181,7 @@ fn a_kwire_over_the_xray_registers_as_well_as_without_it() {
     let clean = Siddon::default().render(&mu, &truth).unwrap_or_else(|e| panic!("{e}"));
     let wired = with_wires(&clean, 3.0);
     let plain = config(vec![Level::new(2, [1, 1, 1], 2.0, 40).unwrap(), Level::new(1, [1, 1, 1], 1.5, 40).unwrap()]);
-    let robust = plain.clone().with_outlier_rejection(Some(OutlierRejection::default())).unwrap();
+    let robust = plain.clone().with_outlier_rejection(Some(OutlierRejection::default()));
     let (plain, robust) = (Refiner::new(&mu, plain).unwrap(), Refiner::new(&mu, robust).unwrap());
     let err =
         |r: &Refiner, x: &Image, start: &Camera| r.refine(x, start).unwrap().pose.distance(truth.world_to_camera()).1;
@@ -229,7 +229,7 @@ fn the_body_beyond_the_scan_does_not_pull_the_pose() {
     let xray = Siddon::default().render(&body, &truth).unwrap_or_else(|e| panic!("{e}"));
     let levels = || vec![Level::new(2, [1, 1, 1], 2.0, 40).unwrap(), Level::new(1, [1, 1, 1], 1.5, 40).unwrap()];
     let plain = Refiner::new(&ct, config(levels())).unwrap();
-    let covered = Refiner::new(&ct, config(levels()).with_scan_coverage(Some(1.0)).unwrap()).unwrap();
+    let covered = Refiner::new(&ct, config(levels()).with_scan_coverage(Some(1.0))).unwrap();
     // The scan's own view: what coverage must not cost.
     let scan_only = Siddon::default().render(&ct, &truth).unwrap_or_else(|e| panic!("{e}"));
     let err = |r: &Refiner, x: &Image, s: &Camera| r.refine(x, s).unwrap().pose.distance(truth.world_to_camera()).1;

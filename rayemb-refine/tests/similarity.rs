@@ -109,9 +109,8 @@ fn the_check_similarity_drops_around_the_true_pose_more_than_around_a_wrong_one(
     let converged = Refiner::new(&mu, config(Similarity::default()))
         .and_then(|r| r.refine(&xray, &near))
         .unwrap_or_else(|e| panic!("{e}"));
-    let one_step = RefineConfig::default()
-        .with_levels(vec![Level::new(1, [1, 1, 1], 1.5, 1).unwrap_or_else(|e| panic!("{e}"))])
-        .unwrap_or_else(|e| panic!("{e}"));
+    let one_step =
+        RefineConfig::default().with_levels(vec![Level::new(1, [1, 1, 1], 1.5, 1).unwrap_or_else(|e| panic!("{e}"))]);
     let stuck = Refiner::new(&mu, one_step).and_then(|r| r.refine(&xray, &far)).unwrap_or_else(|e| panic!("{e}"));
     assert!(converged.pose.distance(p0).1 < 1.0, "{:?}", converged.pose.distance(p0));
     assert!(stuck.pose.distance(p0).1 > 20.0);

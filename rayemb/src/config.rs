@@ -9,7 +9,9 @@ use crate::pnp::PnpConfig;
 use crate::refine::RefineConfig;
 use crate::subspace::TtaConfig;
 
-/// Settings of [`Registration`](crate::Registration). The defaults are the paper's: the 18 x 18 template grid, 3000
+/// Settings of [`Registration`](crate::Registration): what a preparation of the CT fixes
+/// ([`prepare`](Self::prepare), a [`PrepareConfig`]) and what each X-ray's registration may
+/// change (the rest). The defaults are the paper's: the 18 x 18 template grid, 3000
 /// points in the bone mask, the top 600 by similarity over 10 test-time-augmentation rounds of 4
 /// templates, MAGSAC++ with a 10 px threshold, 10000 iterations and confidence 0.9999 (with the
 /// bone kept between the source and the detector, [`bone_depth`](Self::bone_depth)); then the
@@ -20,12 +22,13 @@ use crate::subspace::TtaConfig;
 /// ```
 /// use rayemb::registration::RegistrationConfig;
 /// let c = RegistrationConfig::default();
-/// assert_eq!((c.points, c.tta.top_k, c.tta.rounds, c.pnp.threshold_px), (3000, 600, 10, 10.0));
+/// assert_eq!((c.prepare.points, c.tta.top_k, c.tta.rounds, c.pnp.threshold_px), (3000, 600, 10, 10.0));
 /// assert_eq!(c.refine, Some(rayemb::refine::RefineConfig::precise()));
 /// assert!(c.second_hypothesis && c.bone_depth == Some([0.0, 1.0]));
 /// let fast = c.with_points(1000).with_seed(7).without_refinement();
-/// assert!(fast.refine.is_none() && fast.points == 1000 && fast.seed == 7);
-/// // Stored as JSON; missing fields read as the defaults.
+/// assert!(fast.refine.is_none() && fast.prepare.points == 1000 && fast.prepare.seed == 7);
+/// // Stored as JSON, the preparation's fields beside the others; missing fields read as the
+/// // defaults.
 /// let json = serde_json::to_string(&fast).unwrap();
 /// assert_eq!(serde_json::from_str::<RegistrationConfig>(&json).unwrap(), fast);
 /// assert_eq!(serde_json::from_str::<RegistrationConfig>(r#"{"points": 500}"#).unwrap().tta.top_k, 600);
@@ -34,29 +37,16 @@ use crate::subspace::TtaConfig;
 #[serde(default)]
 #[non_exhaustive]
 pub struct RegistrationConfig {
-    /// The template views (rendered once per CT).
-    pub templates: TemplateGrid,
-    /// Block-averaging of the CT before the templates are rendered; `None`: as the weights'
-    /// training record says ([`Weights::template_downsample_for`]: its CT's factors, or a
-    /// patient-wide encoder's spacing), else the full CT. Templates should look like the
-    /// encoder's training views.
-    pub template_downsample: Option<[usize; 3]>,
-    /// Points sampled in the bone mask (once per CT, seeded by [`seed`](Self::seed)).
-    pub points: usize,
+    /// What a preparation of the CT fixes: templates, bone points, the refinement's density,
+    /// the working resolution. A prepared CT serves only configs with the same `prepare`.
+    #[serde(flatten)]
+    pub prepare: PrepareConfig,
     /// Landmark search and test-time augmentation, with its own seed (the template subsets').
     pub tta: TtaConfig,
     /// The robust PnP solver, with its own seed (the minimal samples').
     pub pnp: PnpConfig,
     /// Refinement of the PnP pose; `None` stops at PnP.
     pub refine: Option<RefineConfig>,
-    /// The bone multiplier of the DiffDRR-style density that refinement's DRRs integrate
-    /// ([`HuConversion::with_bone_multiplier`](crate::drr::HuConversion::with_bone_multiplier)): one value for every X-ray, since a real X-ray's
-    /// bone contrast is unknown. 2 is the middle of the range DiffDRR's users draw from.
-    pub bone_multiplier: f32,
-    /// The long side (px) of the working image every X-ray is resampled to (area weights,
-    /// aspect ratio kept; a smaller X-ray is used as it is). The refinement's levels bin the
-    /// working image, so they are the same in pixels whatever the C-arm's resolution.
-    pub working_size: usize,
     /// `[near, far]`, as fractions of the detector's source-to-detector distance: where along
     /// the beam the solved pose may put the centroid of the bone points that have landmarks.
     /// The default `[0, 1]` is the geometry of every X-ray: the patient lies between the source
@@ -84,9 +74,6 @@ pub struct RegistrationConfig {
     /// 10 mm and 2 degrees) both run it: the better of two nearly equal optima is worth it.
     /// docs/speed.md has what it saves and costs. Default `true`.
     pub prune_hypotheses: bool,
-    /// Seed of the bone points' draw. [`with_seed`](Self::with_seed) sets it and the seeds of
-    /// [`tta`](Self::tta) and [`pnp`](Self::pnp); each is used as it stands, none overwrites another.
-    pub seed: u64,
     /// The confidence check: a refined result whose check similarity at the refinement's finest
     /// level ([`Refinement::check_similarity`](crate::refine::Refinement::check_similarity):
     /// global and patch NCC, 0.5 each, inside the field of view, whatever the refinement's
@@ -109,18 +96,13 @@ pub struct RegistrationConfig {
 impl Default for RegistrationConfig {
     fn default() -> Self {
         Self {
-            templates: TemplateGrid::default(),
-            template_downsample: None,
-            points: 3000,
+            prepare: PrepareConfig::default(),
             tta: TtaConfig::default(),
             pnp: PnpConfig::default(),
             refine: Some(RefineConfig::precise()),
-            bone_multiplier: 2.0,
-            working_size: 256,
             bone_depth: Some([0.0, 1.0]),
             second_hypothesis: true,
             prune_hypotheses: true,
-            seed: 0,
             low_similarity: Some(LOW_SIMILARITY),
             flat_similarity: Some(FLAT_SIMILARITY),
         }
@@ -134,9 +116,9 @@ const LOW_SIMILARITY: f64 = 0.8;
 const FLAT_SIMILARITY: f64 = 0.03;
 
 impl RegistrationConfig {
-    /// Checks the settings that can be checked without a CT: at least 4 points, a positive
-    /// finite bone multiplier, a working size of at least 16 px, the PnP solver's settings and
-    /// the similarity search's. [`Registration::new`](crate::Registration::new) and
+    /// Checks the settings that can be checked without a CT: the preparation's
+    /// ([`PrepareConfig::validate`]), the PnP solver's, the similarity search's and the
+    /// refinement's ([`RefineConfig::validate`]). [`Registration::new`](crate::Registration::new) and
     /// [`Registration::from_prepared`](crate::Registration::from_prepared) call it; the setters do not.
     ///
     /// ```
@@ -152,30 +134,13 @@ impl RegistrationConfig {
     /// assert!(c.validate().is_err());
     /// ```
     pub fn validate(&self) -> Result<(), RayembError> {
-        if self.points < 4 {
-            return Err(RayembError::Config {
-                what: "points",
-                reason: format!("registration needs at least 4 points, the config asks for {}", self.points),
-            });
-        }
-        if !self.bone_multiplier.is_finite() || self.bone_multiplier <= 0.0 {
-            return Err(RayembError::Config {
-                what: "bone_multiplier",
-                reason: format!("must be positive and finite, got {}", self.bone_multiplier),
-            });
-        }
+        self.prepare.validate()?;
         for (what, threshold) in [("low_similarity", self.low_similarity), ("flat_similarity", self.flat_similarity)] {
             if let Some(t) = threshold
                 && !t.is_finite()
             {
                 return Err(RayembError::Config { what, reason: format!("must be finite, got {t}") });
             }
-        }
-        if self.working_size < 16 {
-            return Err(RayembError::Config {
-                what: "working_size",
-                reason: format!("must be at least 16 px, got {}", self.working_size),
-            });
         }
         if let Some([near, far]) = self.bone_depth
             && !(near.is_finite() && far.is_finite() && near < far)
@@ -187,6 +152,9 @@ impl RegistrationConfig {
         }
         self.pnp.validate()?;
         self.tta.search.validate()?;
+        if let Some(refine) = &self.refine {
+            refine.validate()?;
+        }
         Ok(())
     }
 
@@ -245,39 +213,29 @@ impl RegistrationConfig {
         self
     }
 
-    /// Sets [`templates`](Self::templates) (default `TemplateGrid::default()`).
+    /// Sets [`prepare`](Self::prepare) (default `PrepareConfig::default()`).
+    pub fn with_prepare(mut self, prepare: PrepareConfig) -> Self {
+        self.prepare = prepare;
+        self
+    }
+
+    /// Sets the preparation's [`templates`](PrepareConfig::templates) (default
+    /// `TemplateGrid::default()`).
     pub fn with_templates(mut self, templates: TemplateGrid) -> Self {
-        self.templates = templates;
+        self.prepare.templates = templates;
         self
     }
 
-    /// The block-averaging factors the templates of a CT with voxel `spacing` (mm) are rendered
-    /// at: [`template_downsample`](Self::template_downsample) when set, else what `weights`
-    /// record ([`Weights::template_downsample_for`]), else none (`[1, 1, 1]`).
-    ///
-    /// ```
-    /// # use rayemb::embed::{Device, Encoder, EncoderConfig, Preprocess, Weights};
-    /// # let enc = Encoder::new(EncoderConfig::default().with_input_size(16).with_widths([4, 4, 4, 4], 4), 1, &Device::Cpu)?;
-    /// let weights = Weights { encoder: enc, preprocess: Preprocess::default(), training: serde_json::Value::Null };
-    /// let config = rayemb::RegistrationConfig::default();
-    /// assert_eq!(config.template_downsample_for(&weights, [1.0, 1.0, 1.0]), [1, 1, 1]);
-    /// let config = config.with_template_downsample(Some([2, 2, 1]));
-    /// assert_eq!(config.template_downsample_for(&weights, [1.0, 1.0, 1.0]), [2, 2, 1]);
-    /// # Ok::<(), Box<dyn std::error::Error>>(())
-    /// ```
-    pub fn template_downsample_for(&self, weights: &Weights, spacing: [f64; 3]) -> [usize; 3] {
-        self.template_downsample.or_else(|| weights.template_downsample_for(spacing)).unwrap_or([1, 1, 1])
-    }
-
-    /// Sets [`template_downsample`](Self::template_downsample) (default `None`).
+    /// Sets the preparation's [`template_downsample`](PrepareConfig::template_downsample)
+    /// (default `None`).
     pub fn with_template_downsample(mut self, factors: Option<[usize; 3]>) -> Self {
-        self.template_downsample = factors;
+        self.prepare.template_downsample = factors;
         self
     }
 
-    /// Sets [`points`](Self::points) (default `3000`).
+    /// Sets the preparation's [`points`](PrepareConfig::points) (default `3000`).
     pub fn with_points(mut self, points: usize) -> Self {
-        self.points = points;
+        self.prepare.points = points;
         self
     }
 
@@ -308,29 +266,128 @@ impl RegistrationConfig {
         self.with_refine(None)
     }
 
-    /// Sets [`bone_multiplier`](Self::bone_multiplier) (default `2.0`).
+    /// Sets the preparation's [`bone_multiplier`](PrepareConfig::bone_multiplier) (default `2.0`).
     pub fn with_bone_multiplier(mut self, multiplier: f32) -> Self {
-        self.bone_multiplier = multiplier;
+        self.prepare.bone_multiplier = multiplier;
         self
     }
 
-    /// Sets [`working_size`](Self::working_size) (default `256`).
+    /// Sets the preparation's [`working_size`](PrepareConfig::working_size) (default `256`).
     pub fn with_working_size(mut self, working_size: usize) -> Self {
-        self.working_size = working_size;
+        self.prepare.working_size = working_size;
         self
     }
 
-    /// Seeds every random choice with `seed`: the points ([`seed`](Self::seed)), the template
-    /// subsets ([`tta`](Self::tta)'s) and the minimal samples ([`pnp`](Self::pnp)'s); default 0.
+    /// Seeds every random choice with `seed`: the points ([`PrepareConfig::seed`]), the
+    /// template subsets ([`tta`](Self::tta)'s) and the minimal samples ([`pnp`](Self::pnp)'s);
+    /// default 0.
     ///
     /// ```
     /// let c = rayemb::RegistrationConfig::default().with_seed(7);
-    /// assert_eq!((c.seed, c.tta.seed, c.pnp.seed), (7, 7, 7));
+    /// assert_eq!((c.prepare.seed, c.tta.seed, c.pnp.seed), (7, 7, 7));
     /// ```
     pub fn with_seed(mut self, seed: u64) -> Self {
-        self.seed = seed;
+        self.prepare.seed = seed;
         self.tta.seed = seed;
         self.pnp = self.pnp.with_seed(seed);
         self
+    }
+}
+
+/// What a preparation of a CT fixes ([`PreparedCt`](crate::prepared::PreparedCt)): the
+/// templates, the bone points, the refinement's density and the working resolution. A prepared
+/// CT serves a [`RegistrationConfig`] whose [`prepare`](RegistrationConfig::prepare) equals the
+/// one it was made with; the search, the solver and the refinement may differ.
+///
+/// ```
+/// use rayemb::{PrepareConfig, RegistrationConfig};
+/// let p = PrepareConfig::default();
+/// assert_eq!((p.templates.len(), p.points, p.working_size, p.bone_multiplier), (324, 3000, 256, 2.0));
+/// let mut fewer = p.clone();
+/// fewer.points = 500;
+/// assert_eq!(RegistrationConfig::default().with_points(500).prepare, fewer);
+/// ```
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default)]
+#[non_exhaustive]
+pub struct PrepareConfig {
+    /// The template views (rendered once per CT).
+    pub templates: TemplateGrid,
+    /// Block-averaging of the CT before the templates are rendered; `None`: as the weights'
+    /// training record says ([`Weights::template_downsample_for`]: its CT's factors, or a
+    /// patient-wide encoder's spacing), else the full CT. Templates should look like the
+    /// encoder's training views.
+    pub template_downsample: Option<[usize; 3]>,
+    /// Points sampled in the bone mask (once per CT, seeded by [`seed`](Self::seed)).
+    pub points: usize,
+    /// Seed of the bone points' draw. [`RegistrationConfig::with_seed`] sets it and the seeds
+    /// of the search and the solver; each is used as it stands, none overwrites another.
+    pub seed: u64,
+    /// The bone multiplier of the DiffDRR-style density that refinement's DRRs integrate
+    /// ([`HuConversion::with_bone_multiplier`](crate::drr::HuConversion::with_bone_multiplier)):
+    /// one value for every X-ray, since a real X-ray's bone contrast is unknown. 2 is the
+    /// middle of the range DiffDRR's users draw from.
+    pub bone_multiplier: f32,
+    /// The long side (px) of the working image every X-ray is resampled to (area weights,
+    /// aspect ratio kept; a smaller X-ray is used as it is). The refinement's levels bin the
+    /// working image, so they are the same in pixels whatever the C-arm's resolution.
+    pub working_size: usize,
+}
+
+impl Default for PrepareConfig {
+    fn default() -> Self {
+        Self {
+            templates: TemplateGrid::default(),
+            template_downsample: None,
+            points: 3000,
+            seed: 0,
+            bone_multiplier: 2.0,
+            working_size: 256,
+        }
+    }
+}
+
+impl PrepareConfig {
+    /// Checks at least 4 points, a positive finite bone multiplier and a working size of at
+    /// least 16 px; [`RegistrationConfig::validate`] calls it.
+    pub fn validate(&self) -> Result<(), RayembError> {
+        if self.points < 4 {
+            return Err(RayembError::Config {
+                what: "points",
+                reason: format!("registration needs at least 4 points, the config asks for {}", self.points),
+            });
+        }
+        if !self.bone_multiplier.is_finite() || self.bone_multiplier <= 0.0 {
+            return Err(RayembError::Config {
+                what: "bone_multiplier",
+                reason: format!("must be positive and finite, got {}", self.bone_multiplier),
+            });
+        }
+        if self.working_size < 16 {
+            return Err(RayembError::Config {
+                what: "working_size",
+                reason: format!("must be at least 16 px, got {}", self.working_size),
+            });
+        }
+        Ok(())
+    }
+
+    /// The block-averaging factors the templates of a CT with voxel `spacing` (mm) are rendered
+    /// at: [`template_downsample`](Self::template_downsample) when set, else what `weights`
+    /// record ([`Weights::template_downsample_for`]), else none (`[1, 1, 1]`).
+    ///
+    /// ```
+    /// # use rayemb::embed::{Device, Encoder, EncoderConfig, Preprocess, Weights};
+    /// # let enc = Encoder::new(EncoderConfig::default().with_input_size(16).with_widths([4, 4, 4, 4], 4), 1, &Device::Cpu)?;
+    /// let weights = Weights { encoder: enc, preprocess: Preprocess::default(), training: serde_json::Value::Null };
+    /// let config = rayemb::PrepareConfig::default();
+    /// assert_eq!(config.template_downsample_for(&weights, [1.0, 1.0, 1.0]), [1, 1, 1]);
+    /// let mut config = config;
+    /// config.template_downsample = Some([2, 2, 1]);
+    /// assert_eq!(config.template_downsample_for(&weights, [1.0, 1.0, 1.0]), [2, 2, 1]);
+    /// # Ok::<(), Box<dyn std::error::Error>>(())
+    /// ```
+    pub fn template_downsample_for(&self, weights: &Weights, spacing: [f64; 3]) -> [usize; 3] {
+        self.template_downsample.or_else(|| weights.template_downsample_for(spacing)).unwrap_or([1, 1, 1])
     }
 }

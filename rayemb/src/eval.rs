@@ -171,9 +171,9 @@ impl RegisteredView {
             .enumerate()
             .filter_map(|(i, l)| case.camera.project(&registration.points()[l.point]).map(|uv| ((i, l.pixel), uv)))
             .unzip();
-        let pnp =
-            ViewMetrics::new(landmarks, &case.camera, &result.pnp.pose)?.with_landmark_errors(&found_px, &true_px)?;
-        let registered = ViewMetrics::new(landmarks, &case.camera, &result.pose)?;
+        let pnp = ViewMetrics::new(landmarks, &case.camera, &result.estimate.pnp.pose)?
+            .with_landmark_errors(&found_px, &true_px)?;
+        let registered = ViewMetrics::new(landmarks, &case.camera, &result.estimate.pose)?;
         Ok(Self { result, pnp, registered, seen, found_px, true_px })
     }
 }

@@ -17,9 +17,13 @@
 //! and [`landmarks`] joins them into the paper's landmark detection (templates, subspaces, TTA),
 //! [`registration`] into the whole pipeline: landmarks, PnP, refinement ([`Registration`]), and
 //! [`xray`] holds the X-ray as a C-arm delivers it (any size, intensity model, field of view).
-//! The feature `eval` adds the research harness that measures it: `benchmark` (benchmark
-//! folders), `eval` (per-view metrics, the paper's tables) and `fixed_landmark` (the paper's
-//! Fixed Landmark baseline).
+//!
+//! Features, all off by default (registration needs none of them):
+//! - `eval`: the research harness that measures it: `benchmark` (benchmark folders), `eval`
+//!   (per-view metrics, the paper's tables) and `fixed_landmark` (the paper's Fixed Landmark
+//!   baseline); turns on `train`;
+//! - `train`: self-supervised training of encoders (`embed::Trainer` and what it uses);
+//! - `dicom-write`: `image::Image::save_dicom`, a writer of Digital X-Ray files for tests.
 //!
 //! The frames and units every module uses are written once, in [`geom`]'s crate docs.
 //!
@@ -61,5 +65,7 @@ pub use rayemb_physics as physics;
 pub use rayemb_pnp as pnp;
 pub use rayemb_refine as refine;
 pub use rayemb_subspace as subspace;
-pub use registration::{Hypothesis, PoseEstimate, Registration, RegistrationConfig, RegistrationResult, Warning};
+pub use registration::{
+    Hypothesis, PoseEstimate, PrepareConfig, Registration, RegistrationConfig, RegistrationResult, Warning,
+};
 pub use xray::Xray;

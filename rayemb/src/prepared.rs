@@ -44,7 +44,7 @@ use safetensors::{Dtype, SafeTensors};
 use serde::{Deserialize, Serialize};
 use sha2::Digest;
 
-use crate::config::RegistrationConfig;
+use crate::config::{PrepareConfig, RegistrationConfig};
 use crate::drr::{HuConversion, Mask, Volume};
 use crate::embed::Weights;
 use crate::error::RayembError;
@@ -68,8 +68,9 @@ pub struct PreparedInfo {
     pub mask_sha256: String,
     /// [`Weights::fingerprint`] of the encoder that embedded the templates.
     pub weights_sha256: String,
-    /// The settings it was prepared with; of these, the templates, template downsampling,
-    /// points, seed, bone multiplier and working size are fixed by the file.
+    /// The settings it was prepared with: their [`prepare`](RegistrationConfig::prepare) part is
+    /// fixed by the file, the rest is a record (the command starts `register --prepared` from
+    /// it).
     pub config: RegistrationConfig,
     /// The detector it was prepared for.
     pub detector: Detector,
@@ -177,8 +178,8 @@ impl PreparedCt {
     ) -> Result<Self, RayembError> {
         config.validate()?;
         ct.check_same_grid(bone).map_err(|e| RayembError::MaskGrid(Box::new(e)))?;
-        let points = sample_points(bone, config.points, config.seed)?;
-        let factors = config.template_downsample_for(weights, ct.spacing());
+        let points = sample_points(bone, config.prepare.points, config.prepare.seed)?;
+        let factors = config.prepare.template_downsample_for(weights, ct.spacing());
         let fraction = bone.map(|b| if b { 1.0f32 } else { 0.0 });
         let (coarse, bone_coarse) = if factors == [1, 1, 1] {
             (ct.clone(), fraction)
@@ -186,9 +187,10 @@ impl PreparedCt {
             (ct.downsample(factors)?, fraction.downsample(factors)?)
         };
         let attenuation = HuConversion::physical().apply(&coarse)?;
-        let (wh, ww) = working_dims(detector.height(), detector.width(), config.working_size);
+        let (wh, ww) = working_dims(detector.height(), detector.width(), config.prepare.working_size);
         let working = detector.rescaled(wh, ww)?;
-        let templates = Templates::render_with_progress(weights, &attenuation, &config.templates, &working, progress)?;
+        let templates =
+            Templates::render_with_progress(weights, &attenuation, &config.prepare.templates, &working, progress)?;
         let volumes = |done| Progress { stage: PrepareStage::RefinementVolumes, done, total: 1 };
         if progress(volumes(0)).is_break() {
             return Err(RayembError::Cancelled);
@@ -197,7 +199,7 @@ impl PreparedCt {
         // their size and takes a second to average down at every load.
         let refinement = match &config.refine {
             Some(rc) => {
-                let conversion = HuConversion::diffdrr().with_bone_multiplier(config.bone_multiplier);
+                let conversion = HuConversion::diffdrr().with_bone_multiplier(config.prepare.bone_multiplier);
                 let pyramid = RefinePyramid::new(&conversion.apply(ct)?, rc.volume_factors())?;
                 let bone_factors = rc.bone_factors();
                 if bone_factors.is_empty() {
@@ -240,7 +242,7 @@ impl PreparedCt {
         let path = path.as_ref();
         let le32 = |v: &[f32]| -> Vec<u8> { v.iter().flat_map(|x| x.to_le_bytes()).collect() };
         let points: Vec<u8> = self.points.iter().flat_map(|p| [p.x, p.y, p.z]).flat_map(f64::to_le_bytes).collect();
-        let k = self.info.config.templates.len();
+        let k = self.info.config.prepare.templates.len();
         let per = self.templates.len() / k.max(1);
         let mut tensors: Vec<(String, Dtype, Vec<usize>, Vec<u8>)> = vec![
             ("templates".into(), Dtype::F32, vec![k, per], le32(&self.templates)),
@@ -313,14 +315,14 @@ impl PreparedCt {
             b.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect()
         };
         let templates_shape = st.tensor("templates").map_err(|_| bad("no tensor templates".into()))?.shape().to_vec();
-        if templates_shape.len() != 2 || templates_shape[0] != info.config.templates.len() {
+        if templates_shape.len() != 2 || templates_shape[0] != info.config.prepare.templates.len() {
             return Err(bad(format!(
                 "tensor templates is {templates_shape:?}, expected {} templates",
-                info.config.templates.len()
+                info.config.prepare.templates.len()
             )));
         }
         let templates = f32s(tensor("templates", Dtype::F32, &templates_shape)?);
-        let n = info.config.points;
+        let n = info.config.prepare.points;
         let points: Vec<Point3<f64>> = tensor("points", Dtype::F64, &[n, 3])?
             .chunks_exact(24)
             .map(|c| {
@@ -350,9 +352,9 @@ impl PreparedCt {
     }
 
     /// Checks that the file can serve `weights`, X-rays of `detector` and `config`: the same
-    /// weights fingerprint, the same working detector, and the same preparation settings
-    /// (templates, template downsampling, points, seed, bone multiplier, working size; the
-    /// search, the solver and refinement may differ).
+    /// weights fingerprint, the same working detector, the same
+    /// [`PrepareConfig`](crate::PrepareConfig), and refinement volumes for `config`'s levels (the
+    /// search, the solver and refinement may otherwise differ).
     pub fn check(
         &self,
         weights: &Weights,
@@ -367,7 +369,7 @@ impl PreparedCt {
                 given,
             });
         }
-        let (wh, ww) = working_dims(detector.height(), detector.width(), config.working_size);
+        let (wh, ww) = working_dims(detector.height(), detector.width(), config.prepare.working_size);
         let working = detector.rescaled(wh, ww)?;
         if !same_detector(&working, &self.info.working_detector) {
             return Err(RayembError::PreparedMismatch {
@@ -376,15 +378,6 @@ impl PreparedCt {
                 given: format!("{working:?}"),
             });
         }
-        let mut preparation = config.clone();
-        preparation.tta = self.info.config.tta.clone();
-        preparation.pnp = self.info.config.pnp;
-        preparation.bone_depth = self.info.config.bone_depth;
-        preparation.second_hypothesis = self.info.config.second_hypothesis;
-        preparation.prune_hypotheses = self.info.config.prune_hypotheses;
-        preparation.low_similarity = self.info.config.low_similarity;
-        preparation.flat_similarity = self.info.config.flat_similarity;
-        preparation.refine = self.info.config.refine.clone();
         if let Some(rc) = &config.refine {
             let missing: Vec<[usize; 3]> =
                 rc.volume_factors().into_iter().filter(|f| !self.refinement.provides(*f)).collect();
@@ -407,12 +400,12 @@ impl PreparedCt {
                 });
             }
         }
-        if preparation != self.info.config {
-            let json = |c: &RegistrationConfig| serde_json::to_string(c).unwrap_or_default();
+        if config.prepare != self.info.config.prepare {
+            let json = |c: &PrepareConfig| serde_json::to_string(c).unwrap_or_default();
             return Err(RayembError::PreparedMismatch {
-                what: "config (templates, template_downsample, points, seed, bone_multiplier, working_size)",
-                prepared: json(&self.info.config),
-                given: json(&preparation),
+                what: "config's preparation (templates, template_downsample, points, seed, bone_multiplier, working_size)",
+                prepared: json(&self.info.config.prepare),
+                given: json(&config.prepare),
             });
         }
         Ok(())
@@ -556,9 +549,11 @@ mod tests {
         let xray = Siddon::default().render(&density, &Camera::new(det, truth)).unwrap();
         let (a, b) = (direct.register(&xray), loaded.register(&xray));
         match (a, b) {
-            (Ok(a), Ok(b)) => assert_eq!((a.pose, a.pnp.pose), (b.pose, b.pnp.pose)),
+            (Ok(a), Ok(b)) => {
+                assert_eq!((a.estimate.pose, a.estimate.pnp.pose), (b.estimate.pose, b.estimate.pnp.pose))
+            }
             (Err(a), Err(b)) => assert_eq!(a.to_string(), b.to_string()),
-            (a, b) => panic!("direct {:?} vs prepared {:?}", a.map(|r| r.pose), b.map(|r| r.pose)),
+            (a, b) => panic!("direct {:?} vs prepared {:?}", a.map(|r| r.estimate.pose), b.map(|r| r.estimate.pose)),
         }
         // The same C-arm at 4x the pixels has the same working detector: the file serves it; a
         // refinement-free or differently searched config too.
@@ -584,8 +579,7 @@ mod tests {
                 .starts_with("config")
         );
         let full = crate::refine::RefineConfig::default()
-            .with_levels(vec![crate::refine::Level::new(1, [1, 1, 1], 1.0, 10).unwrap()])
-            .unwrap();
+            .with_levels(vec![crate::refine::Level::new(1, [1, 1, 1], 1.0, 10).unwrap()]);
         assert!(
             mismatch(Registration::from_prepared(weights(1), back.clone(), &det, config().with_refine(Some(full))))
                 .starts_with("refinement volumes")

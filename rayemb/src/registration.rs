@@ -22,7 +22,7 @@ use crate::refine::{RefineRun, Refinement, Refiner, global_ncc};
 use crate::subspace::{TemplateBank, TtaConfig};
 use crate::xray::{WorkingXray, Xray};
 
-pub use crate::config::RegistrationConfig;
+pub use crate::config::{PrepareConfig, RegistrationConfig};
 
 /// Wall time of each stage of one [`Registration::register`] call, in milliseconds.
 ///
@@ -44,6 +44,14 @@ pub struct Timings {
     pub check_ms: f64,
 }
 
+impl RegistrationResult {
+    /// The C-arm pose found, [`estimate.pose`](PoseEstimate::pose): CT world (the NIfTI
+    /// affine's frame, mm) to camera.
+    pub fn pose(&self) -> Pose {
+        self.estimate.pose
+    }
+}
+
 impl Timings {
     /// All stages together.
     ///
@@ -53,44 +61,27 @@ impl Timings {
     }
 }
 
-/// What [`Registration::register`] found.
+/// What [`Registration::register`] found: the [`PoseEstimate`] from its landmarks, the
+/// landmarks, warnings and the time of each stage.
 ///
 /// ```
 /// # use rayemb::registration::RegistrationResult;
 /// fn report(r: &RegistrationResult) -> String {
-///     format!("{} landmarks, {} PnP inliers, {:.0} ms", r.landmarks.len(), r.pnp.num_inliers, r.timings.total_ms())
+///     let inliers = r.estimate.pnp.num_inliers;
+///     format!("{} landmarks, {inliers} PnP inliers, {:.0} ms", r.landmarks.len(), r.timings.total_ms())
 /// }
 /// ```
 #[derive(Debug, Clone)]
 pub struct RegistrationResult {
-    /// The C-arm pose: CT world (the NIfTI affine's frame, mm) to camera; the refined pose, or
-    /// the PnP pose without refinement.
-    pub pose: Pose,
+    /// The pose and how it was found from the landmarks: the PnP solves, the start kept, its
+    /// refinement and the agreement check. `estimate.pnp`'s weights are in landmark order.
+    pub estimate: PoseEstimate,
     /// The landmarks the pose was solved from, best first (the top `tta.top_k` of the points
     /// the X-ray's view holds, fewer when it holds fewer, none outside its field of view), in
     /// the pixel frame of the X-ray as given; `landmarks[i]` is correspondence `i` of
-    /// [`pnp`](Self::pnp)'s weights, and its `point` indexes [`Registration::points`].
+    /// [`estimate.pnp`](PoseEstimate::pnp)'s weights, and its `point` indexes
+    /// [`Registration::points`].
     pub landmarks: Vec<Landmark>,
-    /// The PnP solve on all the landmarks (PnP alone; the refinement's start unless
-    /// [`hypothesis`](Self::hypothesis) is [`Hypothesis::Second`]).
-    pub pnp: PnpResult,
-    /// The second PnP solve, on the landmarks outside [`pnp`](Self::pnp)'s consensus
-    /// ([`RegistrationConfig::second_hypothesis`]; its weights in landmark order, 0 for
-    /// the first solve's inliers); `None` when not asked for or when no consensus was found.
-    pub second_pnp: Option<PnpResult>,
-    /// Which PnP solve the pose comes from: [`pnp`](Self::pnp), or
-    /// [`second_pnp`](Self::second_pnp) when the refinement scores its refined pose higher
-    /// (after the coarser levels when the starts differ there,
-    /// [`RegistrationConfig::prune_hypotheses`]; by [`agreement`](Self::agreement) without
-    /// refinement).
-    pub hypothesis: Hypothesis,
-    /// The refinement, when configured.
-    pub refinement: Option<Refinement>,
-    /// How well the X-ray agrees with a DRR of the CT at the found pose: their NCC inside the
-    /// field of view, at a quarter of the working resolution, in `[-1, 1]`. A correct pose
-    /// of a correctly converted X-ray correlates clearly positively; a negative value means the
-    /// X-ray is likely not line integrals (see [`warnings`](Self::warnings)).
-    pub agreement: f64,
     /// What looks wrong with this registration, in words a user can act on.
     pub warnings: Vec<Warning>,
     /// Time per stage.
@@ -171,12 +162,19 @@ pub struct PoseEstimate {
     /// ([`RegistrationConfig::second_hypothesis`]; its weights in correspondence order, 0 for
     /// those it was not given); `None` when off or when the leftovers have no consensus.
     pub second_pnp: Option<PnpResult>,
-    /// Which solve [`pose`](Self::pose) starts from.
+    /// Which solve [`pose`](Self::pose) starts from: [`pnp`](Self::pnp), or
+    /// [`second_pnp`](Self::second_pnp) when the refinement scores its refined pose higher
+    /// (after the coarser levels when the starts differ there,
+    /// [`RegistrationConfig::prune_hypotheses`]; by [`agreement`](Self::agreement) without
+    /// refinement).
     pub hypothesis: Hypothesis,
     /// The refinement of the start kept, when the config has refinement.
     pub refinement: Option<Refinement>,
-    /// The NCC of the X-ray and a DRR at [`pose`](Self::pose), inside the field of view, at a
-    /// quarter of the working resolution, as [`RegistrationResult::agreement`].
+    /// How well the X-ray agrees with a DRR of the CT at [`pose`](Self::pose): their NCC
+    /// inside the field of view, at a quarter of the working resolution, in `[-1, 1]`. A
+    /// correct pose of a correctly converted X-ray correlates clearly positively; a negative
+    /// value means the X-ray is likely not line integrals
+    /// ([`Warning::NegativeAgreement`]).
     pub agreement: f64,
     /// Milliseconds in PnP (both solves), refinement (every start) and the agreement check.
     pub pnp_ms: f64,
@@ -189,9 +187,9 @@ pub struct PoseEstimate {
 /// Which PnP solve a registration's pose starts from ([`RegistrationConfig::second_hypothesis`]).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub enum Hypothesis {
-    /// The solve on all the landmarks ([`RegistrationResult::pnp`]).
+    /// The solve on all the landmarks ([`PoseEstimate::pnp`]).
     First,
-    /// The solve on the first one's outliers ([`RegistrationResult::second_pnp`]), kept when
+    /// The solve on the first one's outliers ([`PoseEstimate::second_pnp`]), kept when
     /// its refined pose explains the X-ray better.
     Second,
 }
@@ -291,7 +289,7 @@ const CHECK_SCALE: usize = 4;
 /// let xray = Siddon::default().render(&density, &Camera::new(detector, truth))?;
 /// let result = reg.register(&xray)?;
 /// assert!(result.landmarks.len() > 300 && result.landmarks.len() <= 400); // the points the view shows
-/// let err = mtre(reg.points(), &truth, &result.pose)?;
+/// let err = mtre(reg.points(), &truth, &result.pose())?;
 /// assert!(err < 2.0, "mTRE {err} mm");
 ///
 /// // A landmark of the first TTA round lies at the peak of its point's similarity map.
@@ -318,7 +316,7 @@ const CHECK_SCALE: usize = 4;
 /// let reg = Registration::new(weights, &ct, &bone, &detector, RegistrationConfig::default())?;
 /// # let xray = Image::new(256, 256, vec![0.0; 256 * 256])?;
 /// let result = reg.register(&xray)?;                                       // line integrals, row 0 at the top
-/// println!("CT world -> camera: {:?}", result.pose);
+/// println!("CT world -> camera: {:?}", result.pose());
 /// # Ok::<(), Box<dyn std::error::Error>>(())
 /// ```
 #[derive(Debug)]
@@ -400,7 +398,7 @@ impl Registration {
         let templates = Templates::from_raw(
             &weights,
             prepared.attenuation.center(),
-            &config.templates,
+            &config.prepare.templates,
             &working,
             prepared.templates,
         )?;
@@ -457,8 +455,8 @@ impl Registration {
         let points: Vec<Point3<f64>> = landmarks.iter().map(|l| self.points[l.point]).collect();
         let pixels: Vec<_> = landmarks.iter().map(|l| l.pixel).collect();
         let scores: Vec<f64> = landmarks.iter().map(|l| f64::from(l.similarity)).collect();
-        let PoseEstimate { pnp, second_pnp, hypothesis, refinement, pose, agreement, pnp_ms, refine_ms, check_ms } =
-            self.pose_from_correspondences(&working, &points, &pixels, &scores)?;
+        let estimate = self.pose_from_correspondences(&working, &points, &pixels, &scores)?;
+        let (agreement, pnp, refinement) = (estimate.agreement, &estimate.pnp, &estimate.refinement);
 
         let mut warnings = Vec::new();
         if agreement < AGREEMENT_WARNING {
@@ -468,12 +466,12 @@ impl Registration {
         if (pnp.num_inliers as f64) < INLIER_WARNING * landmarks.len() as f64 {
             warnings.push(Warning::FewInliers { inliers: pnp.num_inliers, landmarks: landmarks.len() });
         }
-        if let (Some(threshold), Some(r)) = (self.config.low_similarity, &refinement)
+        if let (Some(threshold), Some(r)) = (self.config.low_similarity, refinement)
             && r.check_similarity < threshold
         {
             warnings.push(Warning::LowSimilarity { similarity: r.check_similarity, threshold });
         }
-        if let (Some(threshold), Some(r)) = (self.config.flat_similarity, &refinement)
+        if let (Some(threshold), Some(r)) = (self.config.flat_similarity, refinement)
             && r.check_drop < threshold
         {
             warnings.push(Warning::FlatSimilarity { drop: r.check_drop, threshold });
@@ -483,14 +481,10 @@ impl Registration {
         for l in &mut landmarks {
             l.pixel = Point2::new(l.pixel.x * sx, l.pixel.y * sy);
         }
+        let (pnp_ms, refine_ms, check_ms) = (estimate.pnp_ms, estimate.refine_ms, estimate.check_ms);
         Ok(RegistrationResult {
-            pose,
+            estimate,
             landmarks,
-            pnp,
-            second_pnp,
-            hypothesis,
-            refinement,
-            agreement,
             warnings,
             timings: Timings { input_ms, landmarks_ms, pnp_ms, refine_ms, check_ms },
         })
@@ -606,11 +600,11 @@ impl Registration {
         };
         let mut hypothesis = Hypothesis::First;
         let pruned = match (&self.refiner, &second_pnp) {
-            (Some(r), Some(second)) if self.config.prune_hypotheses && r.config().levels().len() > 1 => {
+            (Some(r), Some(second)) if self.config.prune_hypotheses && r.config().levels.len() > 1 => {
                 // Both starts through every level but the finest; then the better alone, unless
                 // both ended at one optimum.
                 let t = Instant::now();
-                let coarse = r.config().levels().len() - 1;
+                let coarse = r.config().levels.len() - 1;
                 let start = |pnp: &PnpResult| {
                     let mut run =
                         r.start(&working.image, working.fov.as_ref(), &Camera::new(working.detector, pnp.pose))?;
@@ -679,7 +673,7 @@ impl Registration {
     ///
     /// See [`Registration`] for an example.
     pub fn working_xray(&self, xray: &Xray) -> Result<WorkingXray, RayembError> {
-        WorkingXray::new(xray, &self.detector, self.config.working_size)
+        WorkingXray::new(xray, &self.detector, self.config.prepare.working_size)
     }
 
     /// The NCC of the working X-ray and a DRR of the templates' attenuation at `pose`, inside the

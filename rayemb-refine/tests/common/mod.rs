@@ -35,8 +35,5 @@ pub fn start(truth: &Camera, mu: &Volume<f32>, xi: &Vector6<f64>) -> Camera {
 
 /// The default refinement with these levels and the tests' learning rates.
 pub fn config(levels: Vec<Level>) -> RefineConfig {
-    RefineConfig::default()
-        .with_levels(levels)
-        .and_then(|c| c.with_learning_rates(7e-3, 1.0))
-        .unwrap_or_else(|e| panic!("{e}"))
+    RefineConfig::default().with_levels(levels).with_learning_rates(7e-3, 1.0)
 }

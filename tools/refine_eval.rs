@@ -66,7 +66,7 @@ fn main() -> Result<(), rayemb_dev::DevError> {
         None => RefineConfig::default(),
     };
     if let Some(f) = args.sparse {
-        config = config.with_sparse(Some(Sparse { fraction: f, seed: args.seed }))?;
+        config = config.with_sparse(Some(Sparse { fraction: f, seed: args.seed }));
     }
     if args.print_config {
         println!("{}", serde_json::to_string_pretty(&config)?);

@@ -106,6 +106,7 @@ fn ct_scene(
     // The same choice as `Registration::new`.
     let f = rayemb::RegistrationConfig::default()
         .with_template_downsample(explicit)
+        .prepare
         .template_downsample_for(weights, hu.spacing());
     let coarse = if f == [1, 1, 1] { hu } else { hu.downsample(f)? };
     Ok((HuConversion::physical().apply(&coarse)?, bone))

@@ -64,7 +64,7 @@ fn main() -> Result<(), rayemb_dev::DevError> {
         // One iteration: the refinement's score at the pose it starts from.
         Ok(levels
             .iter()
-            .map(|l| Refiner::new(&density, RefineConfig::precise().with_levels(vec![*l])?))
+            .map(|l| Refiner::new(&density, RefineConfig::precise().with_levels(vec![*l])))
             .collect::<Result<_, _>>()?)
     };
     let default_refiners = refiners_for(2.0)?;

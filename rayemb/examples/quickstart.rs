@@ -4,19 +4,19 @@
 //! PNGs.
 //!
 //! ```text
-//! cargo run --release --example quickstart            # writes out/quickstart/*.png
-//! cargo run --release --example quickstart -- --ct data/cxr.nii.gz --mask data/mask.nii.gz \
+//! cargo run --release -p rayemb --example quickstart            # writes out/quickstart/*.png
+//! cargo run --release -p rayemb --example quickstart -- --ct data/cxr.nii.gz --mask data/mask.nii.gz \
 //!     --weights weights/cxr.safetensors --out out/ct
 //! ```
 //! Prints one JSON line per stage (`prepare`, `register`) and a summary last:
 //! `{"volume", "mtre_pnp_mm", "mtre_mm", "rot_err_deg", "trans_err_mm", "register_ms", ...}`, mTRE
 //! over 100 bone points (mm).
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use clap::Parser;
-use rayemb::drr::{HuConversion, Phantom, Renderer, Siddon, Volume};
+use rayemb::drr::{BoneSource, HuConversion, Phantom, Renderer, Siddon, Volume};
 use rayemb::embed::Weights;
 use rayemb::geom::{CArmPose, Camera, Detector, Pose, mtre};
 use rayemb::image::{Image, PngOptions, Window};
@@ -33,13 +33,10 @@ struct Args {
     /// --bone-hu).
     #[arg(long)]
     ct: Option<PathBuf>,
-    /// The CT's bone mask: a TotalSegmentator label map or a binary 0/1 mask (all 0 and 1:
-    /// binary), or `hu:T`.
+    /// The CT's bone: a TotalSegmentator label map or a binary 0/1 mask (all 0 and 1: binary),
+    /// or `hu:T` for the voxels at or above T HU.
     #[arg(long)]
-    mask: Option<String>,
-    /// Bone = voxels at or above this HU, instead of --mask.
-    #[arg(long)]
-    bone_hu: Option<f32>,
+    mask: Option<BoneSource>,
     /// Encoder weights (default: the shipped phantom weights, or with --ct the example CT's).
     #[arg(long)]
     weights: Option<PathBuf>,
@@ -55,19 +52,19 @@ struct Args {
     view: Vec<f64>,
 }
 
-fn main() -> Result<(), rayemb_dev::DevError> {
+fn main() -> Result<(), Box<dyn std::error::Error>> {
     let args = Args::parse();
-    let root = rayemb_dev::repo_root();
-    let (name, hu, bone, default_weights) = match &args.ct {
-        Some(ct) => {
-            let hu = Volume::from_nifti(ct)?;
-            let bone = rayemb_dev::bone_source(args.mask.as_deref(), args.bone_hu)?.mask_for(&hu)?;
+    // The repository's root, where the shipped weights are.
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    let (name, hu, bone, default_weights) = match (&args.ct, &args.mask) {
+        (Some(ct), Some(mask)) => {
+            let hu = Volume::open(ct)?;
+            let bone = mask.mask_for(&hu)?;
             (ct.display().to_string(), hu, bone, root.join("weights/cxr.safetensors"))
         }
-        None if args.mask.is_some() || args.bone_hu.is_some() => {
-            return Err("--mask and --bone-hu need --ct".into());
-        }
-        None => {
+        (Some(_), None) => return Err("--ct needs --mask (a mask file, or hu:250)".into()),
+        (None, Some(_)) => return Err("--mask needs --ct".into()),
+        (None, None) => {
             let p = Phantom::builder().seed(args.seed).build()?;
             (
                 format!("phantom seed {}", args.seed),
@@ -104,26 +101,26 @@ fn main() -> Result<(), rayemb_dev::DevError> {
     println!(
         "{}",
         serde_json::json!({"stage": "register", "landmarks": result.landmarks.len(),
-                                      "pnp_inliers": result.pnp.num_inliers, "landmarks_ms": result.timings.landmarks_ms,
+                                      "pnp_inliers": result.estimate.pnp.num_inliers, "landmarks_ms": result.timings.landmarks_ms,
                                       "pnp_ms": result.timings.pnp_ms, "refine_ms": result.timings.refine_ms})
     );
 
     std::fs::create_dir_all(&args.out)?;
     let png = PngOptions::default().with_window(Window::Percentile { lo: 1.0, hi: 99.5 }).with_invert(true);
-    let drr_at = |pose: Pose| -> Result<Image, rayemb_dev::DevError> {
-        Ok(Siddon::default().render(&density, &Camera::new(detector, pose))?)
+    let drr_at = |pose: Pose| -> Result<Image, rayemb::drr::DrrError> {
+        Siddon::default().render(&density, &Camera::new(detector, pose))
     };
     xray.save_png(args.out.join("xray.png"), &png)?;
-    drr_at(result.pnp.pose)?.save_png(args.out.join("drr_pnp.png"), &png)?;
-    drr_at(result.pose)?.save_png(args.out.join("drr_registered.png"), &png)?;
+    drr_at(result.estimate.pnp.pose)?.save_png(args.out.join("drr_pnp.png"), &png)?;
+    drr_at(result.estimate.pose)?.save_png(args.out.join("drr_registered.png"), &png)?;
 
     let check = sample_points(&bone, 100, 1_000_003)?;
-    let (rot, trans) = result.pose.distance(&truth);
+    let (rot, trans) = result.estimate.pose.distance(&truth);
     println!(
         "{}",
         serde_json::json!({
             "volume": name, "weights": weights_path.display().to_string(),
-            "mtre_pnp_mm": mtre(&check, &truth, &result.pnp.pose)?, "mtre_mm": mtre(&check, &truth, &result.pose)?,
+            "mtre_pnp_mm": mtre(&check, &truth, &result.estimate.pnp.pose)?, "mtre_mm": mtre(&check, &truth, &result.estimate.pose)?,
             "rot_err_deg": rot.to_degrees(), "trans_err_mm": trans,
             "register_ms": result.timings.total_ms(), "prepare_ms": prepare_ms,
             "out": args.out.display().to_string(),

@@ -137,8 +137,8 @@ fn main() -> Result<(), rayemb_dev::DevError> {
             let ms = t.elapsed().as_secs_f64() * 1e3;
             times[k].push(ms);
             let measured = result.and_then(|r| {
-                let at_end = ViewMetrics::new(&landmarks, &case.camera, &r.pose)?;
-                let at_pnp = ViewMetrics::new(&landmarks, &case.camera, &r.pnp.pose)?;
+                let at_end = ViewMetrics::new(&landmarks, &case.camera, &r.estimate.pose)?;
+                let at_pnp = ViewMetrics::new(&landmarks, &case.camera, &r.estimate.pnp.pose)?;
                 Ok((r, at_end, at_pnp))
             });
             match measured {
@@ -147,9 +147,9 @@ fn main() -> Result<(), rayemb_dev::DevError> {
                         "{}",
                         serde_json::json!({
                             "case": case.name, "input": input, "mtre_mm": at_end.mtre_mm,
-                            "mtre_pnp_mm": at_pnp.mtre_mm, "pnp_inliers": r.pnp.num_inliers,
+                            "mtre_pnp_mm": at_pnp.mtre_mm, "pnp_inliers": r.estimate.pnp.num_inliers,
                             "ms": ms, "read_ms": read_ms, "input_ms": r.timings.input_ms,
-                            "agreement": r.agreement,
+                            "agreement": r.estimate.agreement,
                             "warnings": r.warnings.iter().map(|w| w.to_string()).collect::<Vec<_>>(),
                         })
                     );

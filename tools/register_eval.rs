@@ -119,14 +119,14 @@ fn main() -> Result<(), rayemb_dev::DevError> {
     if args.reject_outliers
         && let Some(r) = config.refine.clone()
     {
-        let robust = r.with_outlier_rejection(Some(rayemb::refine::OutlierRejection::default()))?;
+        let robust = r.with_outlier_rejection(Some(rayemb::refine::OutlierRejection::default()));
         config = config.with_refine(Some(robust));
     }
     if (args.mask_beyond_scan || args.keep_beyond_scan)
         && let Some(r) = config.refine.clone()
     {
         let coverage = if args.keep_beyond_scan { None } else { Some(1.0) };
-        config = config.with_refine(Some(r.with_scan_coverage(coverage)?));
+        config = config.with_refine(Some(r.with_scan_coverage(coverage)));
     }
     if args.print_config {
         println!("{}", serde_json::to_string_pretty(&config)?);
@@ -168,18 +168,18 @@ fn main() -> Result<(), rayemb_dev::DevError> {
                 "case": case.name, "mtre_pnp_mm": at_pnp.mtre_mm, "mtre_mm": at_end.mtre_mm,
                 "mpd_pnp_mm": at_pnp.mpd_mm, "mpd_mm": at_end.mpd_mm,
                 "rot_err_deg": at_end.rotation_err_rad.to_degrees(), "trans_err_mm": at_end.translation_err_mm,
-                "pnp_inliers": r.pnp.num_inliers, "pnp_rmse_px": r.pnp.rmse_px,
+                "pnp_inliers": r.estimate.pnp.num_inliers, "pnp_rmse_px": r.estimate.pnp.rmse_px,
                 "landmark_median_px": median(&at_pnp.landmark_errors_px).ok(),
                 // Where PnP's error lies: along the viewing axis or across it (camera frame).
                 "pnp_depth_err_mm": at_pnp.depth_err_mm, "pnp_lateral_err_mm": at_pnp.lateral_err_mm,
-                "landmark_scale": scale, "agreement": r.agreement,
-                "refine_similarity": r.refinement.as_ref().map(|f| f.similarity),
-                "check_similarity": r.refinement.as_ref().map(|f| f.check_similarity),
-                "check_drop": r.refinement.as_ref().map(|f| f.check_drop),
+                "landmark_scale": scale, "agreement": r.estimate.agreement,
+                "refine_similarity": r.estimate.refinement.as_ref().map(|f| f.similarity),
+                "check_similarity": r.estimate.refinement.as_ref().map(|f| f.check_similarity),
+                "check_drop": r.estimate.refinement.as_ref().map(|f| f.check_drop),
                 "warnings": r.warnings.iter().map(|w| format!("{w:?}").split([' ', '{']).next().unwrap_or_default().to_string()).collect::<Vec<_>>(),
-                "fitted_gamma": r.refinement.as_ref().and_then(|f| f.contrast).map(|c| c.gamma),
-                "fitted_bone_factor": r.refinement.as_ref().and_then(|f| f.contrast).and_then(|c| c.bone_factor),
-                "depth_shift_mm": r.refinement.as_ref().and_then(|f| f.depth_shift_mm),
+                "fitted_gamma": r.estimate.refinement.as_ref().and_then(|f| f.contrast).map(|c| c.gamma),
+                "fitted_bone_factor": r.estimate.refinement.as_ref().and_then(|f| f.contrast).and_then(|c| c.bone_factor),
+                "depth_shift_mm": r.estimate.refinement.as_ref().and_then(|f| f.depth_shift_mm),
                 "ms": ms, "landmarks_ms": r.timings.landmarks_ms, "pnp_ms": r.timings.pnp_ms,
                 "refine_ms": r.timings.refine_ms, "partial_view": case.meta.render.partial_view,
             })
