@@ -9,7 +9,8 @@
 //! subspace InfoNCE fused into one op, [`subspace_info_nce`]), because candle's own conv backward
 //! and its per-node bookkeeping dominated a CPU training step.
 //!
-//! [`Trainer`] is the paper's self-supervised training (Secs. 3 and 4.3): query DRRs at random
+//! [`Trainer`] (feature `train`, like everything training uses) is the paper's self-supervised
+//! training (Secs. 3 and 4.3): query DRRs at random
 //! poses with random bone contrast, gamma, blur and noise ([`Augmentation`]), templates from the
 //! 324-pose grid, 40 visible bone points per query, 4 templates per point (points outside a
 //! template's field of view masked, not clamped), Gram-Schmidt subspaces built differentiably

@@ -58,7 +58,7 @@ pub struct RegistrationConfig {
     /// Whether to solve PnP a second time on the landmarks the first pose leaves out, refine
     /// that pose too, and keep whichever the refinement scores higher at its finest level
     /// (without refinement, whichever has the higher
-    /// [`agreement`](crate::RegistrationResult::agreement)). A consensus of a few hundred landmarks
+    /// [`agreement`](crate::PoseEstimate::agreement)). A consensus of a few hundred landmarks
     /// can still be a wrong pose, tens of degrees off, from which no refinement recovers; the
     /// right pose's landmarks are then among the outliers. It costs a second refinement, of the
     /// coarser levels only when the two starts part there ([`prune_hypotheses`](Self::prune_hypotheses)). The
@@ -79,7 +79,7 @@ pub struct RegistrationConfig {
     /// global and patch NCC, 0.5 each, inside the field of view, whatever the refinement's
     /// objective) is below this carries a [`Warning::LowSimilarity`](crate::Warning::LowSimilarity). That similarity tells a
     /// gross failure from a good pose where the whole-image
-    /// [`agreement`](crate::RegistrationResult::agreement) does not (the body's outline dominates
+    /// [`agreement`](crate::PoseEstimate::agreement) does not (the body's outline dominates
     /// it), but scatter's fog lowers it at good poses too; docs/physics.md says how the
     /// default 0.8 separates the benchmarks' views. `None`: no check.
     pub low_similarity: Option<f64>,

@@ -206,7 +206,7 @@ pub struct ApBaseline {
 
 impl ApBaseline {
     /// The baseline for `ct` (HU, CT world affine), its DRRs integrating DiffDRR's density with
-    /// `bone_multiplier` (as [`RegistrationConfig::bone_multiplier`](crate::RegistrationConfig::bone_multiplier)).
+    /// `bone_multiplier` (as [`PrepareConfig::bone_multiplier`](crate::PrepareConfig::bone_multiplier)).
     pub fn new(ct: &Volume<f32>, bone_multiplier: f32) -> Result<Self, RayembError> {
         let density = HuConversion::diffdrr().with_bone_multiplier(bone_multiplier).apply(ct)?;
         Ok(Self { refiner: Refiner::new(&density, RefineConfig::diffdrr_only())?, center: ct.center() })

@@ -353,7 +353,7 @@ impl PreparedCt {
 
     /// Checks that the file can serve `weights`, X-rays of `detector` and `config`: the same
     /// weights fingerprint, the same working detector, the same
-    /// [`PrepareConfig`](crate::PrepareConfig), and refinement volumes for `config`'s levels (the
+    /// [`PrepareConfig`], and refinement volumes for `config`'s levels (the
     /// search, the solver and refinement may otherwise differ).
     pub fn check(
         &self,

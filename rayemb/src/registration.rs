@@ -40,7 +40,7 @@ pub struct Timings {
     pub pnp_ms: f64,
     /// Refinement (0 without it).
     pub refine_ms: f64,
-    /// The agreement check of the found pose ([`RegistrationResult::agreement`]).
+    /// The agreement check of the found pose ([`PoseEstimate::agreement`]).
     pub check_ms: f64,
 }
 
@@ -342,9 +342,9 @@ pub struct Registration {
 
 impl Registration {
     /// Prepares registration of X-rays taken with `detector` (the C-arm's: any size; X-rays are
-    /// resampled to [`RegistrationConfig::working_size`]) to `ct` (HU, CT-world affine):
+    /// resampled to [`PrepareConfig::working_size`]) to `ct` (HU, CT-world affine):
     /// renders and embeds the template grid with `weights` (the CT block-averaged as
-    /// [`RegistrationConfig::template_downsample`] says, physical attenuation), samples the
+    /// [`PrepareConfig::template_downsample`] says, physical attenuation), samples the
     /// bone points in `bone` (a mask on any grid; points in CT world) and reads their template
     /// embeddings, and prepares refinement's volumes (DiffDRR's density). Once per CT: with the
     /// default settings 43-80 s for the example CT on 2 cores, most of it the templates.
