@@ -54,6 +54,7 @@ pub mod landmarks;
 pub mod prepared;
 pub mod progress;
 pub mod registration;
+mod result;
 pub mod xray;
 
 pub use error::RayembError;
