@@ -2,7 +2,7 @@
 //! and setters. [`crate::prepared`] stores them with a prepared CT; [`crate::registration`]
 //! runs them.
 
-use crate::embed::Weights;
+use crate::embed::{ShiftEnsemble, Weights};
 use crate::error::RayembError;
 use crate::geom::{Detector, TemplateGrid};
 use crate::pnp::PnpConfig;
@@ -332,6 +332,11 @@ pub struct PrepareConfig {
     /// aspect ratio kept; a smaller X-ray is used as it is). The refinement's levels bin the
     /// working image, so they are the same in pixels whatever the C-arm's resolution.
     pub working_size: usize,
+    /// The shift ensemble the templates are embedded with; `None`: the weights'
+    /// ([`Preprocess::shift_ensemble`](crate::embed::Preprocess::shift_ensemble), the one the
+    /// X-rays are embedded with). Embedding is most of a preparation's time, one encoder pass
+    /// per template and shift.
+    pub template_ensemble: Option<ShiftEnsemble>,
 }
 
 impl Default for PrepareConfig {
@@ -343,6 +348,7 @@ impl Default for PrepareConfig {
             seed: 0,
             bone_multiplier: 2.0,
             working_size: 256,
+            template_ensemble: None,
         }
     }
 }
@@ -389,5 +395,11 @@ impl PrepareConfig {
     /// ```
     pub fn template_downsample_for(&self, weights: &Weights, spacing: [f64; 3]) -> [usize; 3] {
         self.template_downsample.or_else(|| weights.template_downsample_for(spacing)).unwrap_or([1, 1, 1])
+    }
+
+    /// The shift ensemble the templates are embedded with:
+    /// [`template_ensemble`](Self::template_ensemble), else the weights'.
+    pub fn template_ensemble_for(&self, weights: &Weights) -> ShiftEnsemble {
+        self.template_ensemble.unwrap_or(weights.preprocess.shift_ensemble)
     }
 }

@@ -12,7 +12,7 @@ use nalgebra::{Point2, Point3};
 use rayon::prelude::*;
 
 use crate::drr::{Mask, Renderer, Siddon, Volume};
-use crate::embed::{Encoder, Weights};
+use crate::embed::{Encoder, ShiftEnsemble, Weights};
 use crate::error::RayembError;
 use crate::geom::{Camera, Detector, TemplateGrid};
 use crate::image::Image;
@@ -59,6 +59,7 @@ impl Layout {
         center: Point3<f64>,
         grid: &TemplateGrid,
         detector: &Detector,
+        ensemble: ShiftEnsemble,
     ) -> Result<Self, RayembError> {
         let config = weights.encoder.config();
         let size = weights.preprocess.image_size(config.input_size);
@@ -68,7 +69,6 @@ impl Layout {
             return Err(RayembError::Config { what: "templates", reason: "the template grid has no views".into() });
         }
         let (stride, dim) = (config.output_stride(), config.embedding_dim);
-        let ensemble = weights.preprocess.shift_ensemble;
         let shifts = if ensemble.folds(stride) { vec![(0, 0)] } else { ensemble.shifts() };
         Ok(Self { cameras, size, cells: size / stride, dim, stride, shifts })
     }
@@ -115,21 +115,24 @@ impl Templates {
         grid: &TemplateGrid,
         detector: &Detector,
     ) -> Result<Self, RayembError> {
-        Self::render_with_progress(weights, attenuation, grid, detector, &progress::ignore)
+        let ensemble = weights.preprocess.shift_ensemble;
+        Self::render_with_progress(weights, attenuation, grid, detector, ensemble, &progress::ignore)
     }
 
-    /// [`render`](Self::render), telling `progress` of each template rendered and each group
-    /// embedded; a [`ControlFlow::Break`](std::ops::ControlFlow::Break) from it ends the work with
+    /// [`render`](Self::render) with the shift `ensemble` given (not necessarily the weights'),
+    /// telling `progress` of each template rendered and each group embedded; a
+    /// [`ControlFlow::Break`](std::ops::ControlFlow::Break) from it ends the work with
     /// [`RayembError::Cancelled`].
     pub fn render_with_progress(
         weights: &Weights,
         attenuation: &Volume<f32>,
         grid: &TemplateGrid,
         detector: &Detector,
+        ensemble: ShiftEnsemble,
         progress: &ProgressFn<'_>,
     ) -> Result<Self, RayembError> {
         let Layout { cameras, size, cells, dim: d, stride, shifts } =
-            Layout::new(weights, attenuation.center(), grid, detector)?;
+            Layout::new(weights, attenuation.center(), grid, detector, ensemble)?;
         let det = *cameras[0].detector();
         let total = cameras.len();
         let (rendered, cancelled) = (AtomicUsize::new(0), AtomicBool::new(false));
@@ -150,7 +153,6 @@ impl Templates {
             })
             .collect::<Result<Vec<Vec<f32>>, RayembError>>()?;
         let refs: Vec<&[f32]> = images.iter().map(Vec::as_slice).collect();
-        let ensemble = weights.preprocess.shift_ensemble;
         let per_template = cells * cells * d * ensemble.passes();
         // Shifts by whole cells fold into one grid per template (a few templates at a time):
         // the default ensemble's templates then take the memory of the encoder alone's.
@@ -172,16 +174,18 @@ impl Templates {
     }
 
     /// The templates whose embeddings [`raw`](Self::raw) returned, for the same `weights`,
-    /// `grid` and `detector`, with the attenuation volume centred at `center` (a prepared CT's
-    /// file): the cameras are recomputed, the embeddings checked for their count.
+    /// `grid`, `detector` and `ensemble`, with the attenuation volume centred at `center` (a
+    /// prepared CT's file): the cameras are recomputed, the embeddings checked for their count.
     pub(crate) fn from_raw(
         weights: &Weights,
         center: Point3<f64>,
         grid: &TemplateGrid,
         detector: &Detector,
+        ensemble: ShiftEnsemble,
         raw: Vec<f32>,
     ) -> Result<Self, RayembError> {
-        let Layout { cameras, size, cells, dim, stride, shifts } = Layout::new(weights, center, grid, detector)?;
+        let Layout { cameras, size, cells, dim, stride, shifts } =
+            Layout::new(weights, center, grid, detector, ensemble)?;
         let expected = cameras.len() * shifts.len() * cells * cells * dim;
         if raw.len() != expected {
             return Err(RayembError::Mismatch { what: "template embedding values", expected, got: raw.len() });

@@ -189,8 +189,9 @@ impl PreparedCt {
         let attenuation = HuConversion::physical().apply(&coarse)?;
         let (wh, ww) = working_dims(detector.height(), detector.width(), config.prepare.working_size);
         let working = detector.rescaled(wh, ww)?;
-        let templates =
-            Templates::render_with_progress(weights, &attenuation, &config.prepare.templates, &working, progress)?;
+        let ensemble = config.prepare.template_ensemble_for(weights);
+        let grid = &config.prepare.templates;
+        let templates = Templates::render_with_progress(weights, &attenuation, grid, &working, ensemble, progress)?;
         let volumes = |done| Progress { stage: PrepareStage::RefinementVolumes, done, total: 1 };
         if progress(volumes(0)).is_break() {
             return Err(RayembError::Cancelled);
@@ -520,6 +521,23 @@ mod tests {
             .with_templates(TemplateGrid::default().with_steps(3, 3))
             .with_points(60)
             .with_working_size(64)
+    }
+
+    /// Templates embedded with another shift ensemble than the weights' differ, are what the
+    /// file holds, and bind the file: a config asking for the weights' ensemble is refused.
+    #[test]
+    fn the_template_ensemble_is_part_of_the_preparation() {
+        let p = Phantom::builder().dims([40, 40, 40]).build().unwrap();
+        let det = Detector::square(64, 300.0, 1020.0).unwrap();
+        let mut single = config();
+        single.prepare.template_ensemble = Some(crate::embed::ShiftEnsemble::none());
+        let with = PreparedCt::new(&weights(1), p.hu(), &p.bone_mask(), &det, &config()).unwrap();
+        let without = PreparedCt::new(&weights(1), p.hu(), &p.bone_mask(), &det, &single).unwrap();
+        assert_eq!(with.templates.len(), without.templates.len()); // 4 px shifts fold into one grid
+        assert_ne!(with.templates, without.templates);
+        assert!(Registration::from_prepared(weights(1), without.clone(), &det, single).is_ok());
+        let err = Registration::from_prepared(weights(1), without, &det, config()).unwrap_err();
+        assert!(err.to_string().contains("template_ensemble"), "{err}");
     }
 
     #[test]

@@ -216,6 +216,7 @@ impl Registration {
             prepared.attenuation.center(),
             &config.prepare.templates,
             &working,
+            config.prepare.template_ensemble_for(&weights),
             prepared.templates,
         )?;
         let bank = templates.bank(&prepared.points)?;
