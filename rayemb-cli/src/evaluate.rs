@@ -11,6 +11,7 @@ use rayemb::embed::Weights;
 use rayemb::eval::{ApBaseline, MethodSummary, RegisteredView, Table, ViewMetrics};
 use rayemb::fixed_landmark::FixedLandmarks;
 use rayemb::geom::percentile;
+use rayemb::registration::Timings;
 use rayemb::{Registration, RegistrationConfig, Xray};
 
 use crate::{CliError, SetupArgs, config_for, input, load_weights};
@@ -100,6 +101,7 @@ pub(crate) fn evaluate(args: EvaluateArgs) -> Result<(), CliError> {
     }
     let (mut pnp, mut refined, mut ap) = (Vec::new(), Vec::new(), Vec::new());
     let (mut pnp_ms, mut refined_ms, mut ap_ms) = (Vec::new(), Vec::new(), Vec::new());
+    let mut stage_times: Vec<Timings> = Vec::new();
     let (mut fixed_pnp, mut fixed_refined, mut fixed_pnp_ms, mut fixed_ms) =
         (Vec::new(), Vec::new(), Vec::new(), Vec::new());
     if let Some(dir) = &args.figures {
@@ -121,6 +123,7 @@ pub(crate) fn evaluate(args: EvaluateArgs) -> Result<(), CliError> {
         match view {
             Ok(v) => {
                 let tm = v.result.timings;
+                stage_times.push(tm);
                 pnp_ms.push(tm.input_ms + tm.landmarks_ms + tm.pnp_ms);
                 refined_ms.push(total);
                 line["rayemb"] = view_json(&v.pnp);
@@ -266,8 +269,30 @@ pub(crate) fn evaluate(args: EvaluateArgs) -> Result<(), CliError> {
     let mut out = table.to_json();
     out["ms_per_image"] = mean(&refined_ms).into();
     out["prepare_ms"] = prepare_ms.into();
+    out["stages"] = stage_summary(&stage_times);
     println!("{out}");
     Ok(())
+}
+
+/// Each stage of the registered views: its median milliseconds, and its share of the time of all
+/// stages of all views (shares sum to 1), so that runs on machines of different speeds compare.
+fn stage_summary(times: &[Timings]) -> serde_json::Value {
+    type Stage = (&'static str, fn(&Timings) -> f64);
+    let stages: [Stage; 5] = [
+        ("input", |t| t.input_ms),
+        ("landmarks", |t| t.landmarks_ms),
+        ("pnp", |t| t.pnp_ms),
+        ("refine", |t| t.refine_ms),
+        ("check", |t| t.check_ms),
+    ];
+    let total: f64 = times.iter().map(Timings::total_ms).sum();
+    let mut out = serde_json::json!({});
+    for (name, ms_of) in stages {
+        let ms: Vec<f64> = times.iter().map(ms_of).collect();
+        let share = (total > 0.0).then(|| ms.iter().sum::<f64>() / total);
+        out[name] = serde_json::json!({"median_ms": percentile(&ms, 50.0).ok(), "share": share});
+    }
+    out
 }
 
 /// `--fixed-weights`, or the embedded network when its landmarks are the benchmark's (by name

@@ -352,6 +352,14 @@ fn a_benchmark_is_evaluated_by_every_method_with_the_papers_tables() {
             assert!(summary["methods"][method][key].is_number(), "{method}.{key} in {summary}");
         }
     }
+    // Each stage's share of the registrations' time, for comparing machines.
+    let shares: Vec<f64> = ["input", "landmarks", "pnp", "refine", "check"]
+        .iter()
+        .map(|s| summary["stages"][s]["share"].as_f64().unwrap_or(-1.0))
+        .collect();
+    assert!(shares.iter().all(|s| (0.0..=1.0).contains(s)), "{summary}");
+    assert!((shares.iter().sum::<f64>() - 1.0).abs() < 1e-9, "{summary}");
+    assert!(summary["stages"]["refine"]["median_ms"].as_f64().is_some_and(|ms| ms > 0.0), "{summary}");
     for method in ["fixed_landmark", "fixed_landmark_refined"] {
         let gfr = summary["methods"][method]["gfr10"].as_f64().unwrap_or(-1.0);
         assert!((0.0..=1.0).contains(&gfr), "{method} in {summary}");
