@@ -4,14 +4,20 @@
 //! on 2 cores, once per CT) happens before the timing; `register_eval` reports it
 //! (`prepare_ms`).
 //!
+//! `prepare/*` times a whole preparation (`PreparedCt::new`: templates rendered and embedded,
+//! points, refinement volumes) of the phantom on a 4 x 4 template grid, with the templates
+//! embedded with the weights' shift ensemble and without one
+//! (`PrepareConfig::template_ensemble`), so that their ratio shows what the ensemble costs.
+//!
 //! ```text
 //! cargo bench --bench registration
 //! ```
 
 use criterion::{Criterion, criterion_group, criterion_main};
 use rayemb::drr::{HuConversion, Phantom, Renderer, Siddon};
-use rayemb::embed::Weights;
-use rayemb::geom::{CArmPose, Camera, Detector};
+use rayemb::embed::{ShiftEnsemble, Weights};
+use rayemb::geom::{CArmPose, Camera, Detector, TemplateGrid};
+use rayemb::prepared::PreparedCt;
 use rayemb::{Registration, RegistrationConfig};
 
 fn or_die<T, E: std::fmt::Display>(r: Result<T, E>, what: &str) -> T {
@@ -39,5 +45,26 @@ fn registration(c: &mut Criterion) {
     group.finish();
 }
 
-criterion_group!(benches, registration);
+fn prepare(c: &mut Criterion) {
+    let path = rayemb_dev::repo_root().join("weights/phantoms.safetensors");
+    let weights = or_die(Weights::load(&path), "weights");
+    let phantom = or_die(Phantom::builder().build(), "phantom");
+    let det = or_die(Detector::square(256, 300.0, 1020.0), "detector");
+    let bone = phantom.bone_mask();
+    let grid = TemplateGrid::default().with_steps(4, 4);
+    let mut group = c.benchmark_group("prepare");
+    group.sample_size(10);
+    for (name, ensemble) in
+        [("template_ensemble_default", None), ("template_ensemble_none", Some(ShiftEnsemble::none()))]
+    {
+        let mut config = RegistrationConfig::default().with_templates(grid);
+        config.prepare.template_ensemble = ensemble;
+        group.bench_function(name, |b| {
+            b.iter(|| or_die(PreparedCt::new(&weights, phantom.hu(), &bone, &det, &config), "prepare"))
+        });
+    }
+    group.finish();
+}
+
+criterion_group!(benches, registration, prepare);
 criterion_main!(benches);
