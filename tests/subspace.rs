@@ -11,7 +11,8 @@ use rayemb::subspace::{
 fn defaults_are_the_papers_settings() {
     let tta = TtaConfig::default();
     assert_eq!((tta.templates_per_round, tta.top_k, tta.rounds), (4, 600, 10));
-    assert_eq!(tta.mode, SearchMode::Exhaustive);
+    // Ours, not the paper's: the coarse-to-fine search finds the exhaustive one's landmarks.
+    assert!(matches!(tta.mode, SearchMode::CoarseToFine(_)));
     let w = SyntheticConfig::default();
     assert_eq!((w.points, w.dim, w.height, w.width), (3000, 32, 224, 224));
 }

@@ -104,7 +104,10 @@ pub enum SearchMode {
 }
 
 /// Settings of test-time augmentation; the default is the paper's: `T = 4` templates per
-/// subspace, the top 600 points, 10 rounds, exhaustive search.
+/// subspace, the top 600 points, 10 rounds; but each round searches coarse to fine
+/// ([`SearchMode::CoarseToFine`]), not every pixel: on the registration benchmarks it gave the
+/// exhaustive search's poses on nearly every view, in less time (docs/speed.md in the
+/// repository).
 ///
 /// ```
 /// use rayemb_subspace::TtaConfig;
@@ -141,7 +144,7 @@ impl Default for TtaConfig {
             rounds: 10,
             seed: 0,
             selection: TemplateSelection::Random,
-            mode: SearchMode::Exhaustive,
+            mode: SearchMode::CoarseToFine(CoarseToFineConfig::default()),
             search: SearchConfig::default(),
             ranking: Ranking::Similarity,
         }
@@ -179,7 +182,7 @@ impl TtaConfig {
         self
     }
 
-    /// Sets [`TtaConfig::mode`] (default `SearchMode::Exhaustive`).
+    /// Sets [`TtaConfig::mode`] (default `SearchMode::CoarseToFine(CoarseToFineConfig::default())`).
     pub fn with_mode(mut self, mode: SearchMode) -> Self {
         self.mode = mode;
         self

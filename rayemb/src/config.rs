@@ -13,7 +13,11 @@ use crate::subspace::TtaConfig;
 /// ([`prepare`](Self::prepare), a [`PrepareConfig`]) and what each X-ray's registration may
 /// change (the rest). The defaults are the paper's: the 18 x 18 template grid, 3000
 /// points in the bone mask, the top 600 by similarity over 10 test-time-augmentation rounds of 4
-/// templates, MAGSAC++ with a 10 px threshold, 10000 iterations and confidence 0.9999 (with the
+/// templates (each round's search coarse to fine,
+/// [`SearchMode::CoarseToFine`](crate::subspace::SearchMode::CoarseToFine): a search on a
+/// map of half the resolution, then each point's best candidates at full resolution, which
+/// finds the exhaustive search's landmarks in a fraction of its time; docs/speed.md has the
+/// benchmarks it was measured on), MAGSAC++ with a 10 px threshold, 10000 iterations and confidence 0.9999 (with the
 /// bone kept between the source and the detector, [`bone_depth`](Self::bone_depth)); then the
 /// paper's multi-scale NCC refinement on a schedule of ours, [`RefineConfig::precise`] (32, 64
 /// and 128 px levels of the 256 px working image every X-ray is resampled to), with a quarter
