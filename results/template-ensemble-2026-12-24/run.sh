@@ -7,13 +7,4 @@
 # Usage: results/template-ensemble-2026-12-24/run.sh   (~15 min on 2 cores)
 set -euo pipefail
 here="$(cd "$(dirname "$0")" && pwd)"
-source "$here/../../scripts/eval-env.sh"
-w=(--weights weights/patient-wide.safetensors)
-phys=(--auto-fov --reject-outliers)
-cfg=(--config "$here/no-template-ensemble.json")
-$e "$shared/eval-dev" "${dev[@]}" "${w[@]}" "${cfg[@]}" > "$here/diffdrr-dev.jsonl"
-$e "$shared/eval-vhf" "${vhf[@]}" "${w[@]}" "${cfg[@]}" > "$here/diffdrr-vhf.jsonl"
-$e "$shared/eval-abdomen-pelvis" "${abd[@]}" "${w[@]}" "${cfg[@]}" > "$here/diffdrr-abd.jsonl"
-$e data/physics/eval-dev "${dev[@]}" "${phys[@]}" "${w[@]}" "${cfg[@]}" > "$here/phys-dev.jsonl"
-$e data/physics/eval-vhf "${vhf[@]}" "${phys[@]}" "${w[@]}" "${cfg[@]}" > "$here/phys-vhf.jsonl"
-$e data/physics/eval-abdomen-pelvis "${abd[@]}" "${phys[@]}" "${w[@]}" "${cfg[@]}" > "$here/phys-abd.jsonl"
+"$here/../../scripts/eval-six-sets" "$here" --config "$here/no-template-ensemble.json"
