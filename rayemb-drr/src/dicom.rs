@@ -18,7 +18,6 @@ use dicom_dictionary_std::uids;
 use dicom_object::FileMetaTable;
 use dicom_pixeldata::PixelDecoder;
 use nalgebra::{Matrix4, Vector3};
-use rayemb_image::ImageError;
 use rayemb_image::dicom::{DicomFile, attr, check_transfer_syntax, error_chain};
 use rayon::prelude::*;
 
@@ -222,11 +221,8 @@ fn arrange(dir: &Path, mut slices: Vec<SliceHeader>) -> Result<(Vec<SliceHeader>
     slices.sort_by(|a, b| along(a).total_cmp(&along(b)));
     let n = slices.len();
     let step = if n == 1 {
-        let t = reference.thickness.ok_or_else(|| ImageError::MissingElement {
-            path: reference.path.clone(),
-            name: attr::SLICE_THICKNESS.keyword,
-            tag: (attr::SLICE_THICKNESS.tag.group(), attr::SLICE_THICKNESS.tag.element()),
-        })?;
+        // A single slice has no other third spacing.
+        let t = reference.thickness.ok_or_else(|| attr::SLICE_THICKNESS.missing_in(&reference.path))?;
         normal * t
     } else {
         let gaps: Vec<f64> = slices.windows(2).map(|w| along(&w[1]) - along(&w[0])).collect();

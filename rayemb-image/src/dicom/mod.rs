@@ -49,6 +49,17 @@ pub struct Attr {
     pub keyword: &'static str,
 }
 
+impl Attr {
+    /// The error for a required attribute that `path` lacks (absent or empty).
+    pub fn missing_in(self, path: &Path) -> ImageError {
+        ImageError::MissingElement {
+            path: path.to_path_buf(),
+            name: self.keyword,
+            tag: (self.tag.group(), self.tag.element()),
+        }
+    }
+}
+
 /// The attributes rayemb's readers and writer use.
 pub mod attr {
     use super::Attr;
@@ -221,11 +232,7 @@ impl DicomFile {
 
     /// The error for a required attribute that is absent or empty.
     pub fn missing(&self, attr: Attr) -> ImageError {
-        ImageError::MissingElement {
-            path: self.path.clone(),
-            name: attr.keyword,
-            tag: (attr.tag.group(), attr.tag.element()),
-        }
+        attr.missing_in(&self.path)
     }
 
     /// The error for an attribute whose value cannot be used; the value is quoted from the file.
