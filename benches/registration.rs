@@ -4,6 +4,10 @@
 //! on 2 cores, once per CT) happens before the timing; `register_eval` reports it
 //! (`prepare_ms`).
 //!
+//! `registration/register_views_pair` registers two views 90 degrees apart together
+//! (`Registration::register_views`) beside `registration/register` of one of them, so that their
+//! ratio is what a second view costs.
+//!
 //! `prepare/*` times a whole preparation (`PreparedCt::new`: templates rendered and embedded,
 //! points, refinement volumes) of the phantom on a 4 x 4 template grid, with the templates
 //! embedded with the weights' shift ensemble and without one
@@ -18,7 +22,7 @@ use rayemb::drr::{HuConversion, Phantom, Renderer, Siddon};
 use rayemb::embed::{ShiftEnsemble, Weights};
 use rayemb::geom::{CArmPose, Camera, Detector, TemplateGrid};
 use rayemb::prepared::PreparedCt;
-use rayemb::{Registration, RegistrationConfig};
+use rayemb::{Registration, RegistrationConfig, View, Xray};
 
 fn or_die<T, E: std::fmt::Display>(r: Result<T, E>, what: &str) -> T {
     r.unwrap_or_else(|e| panic!("{what}: {e}"))
@@ -41,6 +45,21 @@ fn registration(c: &mut Criterion) {
         let reg =
             or_die(Registration::new(weights.clone(), phantom.hu(), &phantom.bone_mask(), &det, config), "prepare");
         group.bench_function(name, |b| b.iter(|| or_die(reg.register(&xray), "register")));
+        if name == "register" {
+            // The CT's centre at the isocentre; two shots of one C-arm, at RAO and LAO 45 degrees.
+            let ct_to_rig = rayemb::geom::Pose::new(Default::default(), -density.center().coords);
+            let views: Vec<View> = [(-0.78, 0.05), (0.78, -0.03)]
+                .map(|(lao, cra)| {
+                    let camera_from_rig = View::c_arm_camera(lao, cra, 880.0);
+                    let camera = Camera::new(det, ct_to_rig.then(&camera_from_rig));
+                    let x = or_die(Siddon::default().render(&density, &camera), "x-ray");
+                    View::new(Xray::new(x), det, camera_from_rig)
+                })
+                .into();
+            group.bench_function("register_views_pair", |b| {
+                b.iter(|| or_die(reg.register_views(&views), "register_views"))
+            });
+        }
     }
     group.finish();
 }

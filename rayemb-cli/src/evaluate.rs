@@ -49,6 +49,14 @@ pub(crate) struct EvaluateArgs {
     /// Also write the two tables (Markdown) to this file; they always go to stderr.
     #[arg(long)]
     tables: Option<PathBuf>,
+    /// Register pairs of views instead: each view alone, then the pair together
+    /// (`Registration::register_views`, the second view's camera placed by the benchmark's
+    /// truth relative to the first); pairs are disjoint, their viewing axes --pair-angles apart.
+    #[arg(long, conflicts_with_all = ["figures", "tables", "fixed_weights"])]
+    pairs: bool,
+    /// The pairs' angle between viewing axes, `MIN,MAX` (degrees).
+    #[arg(long, value_parser = crate::list::<f64, 2>, default_value = "60,110")]
+    pair_angles: [f64; 2],
     /// Write the paper's figures as PNGs into this directory (made if missing):
     /// `mtre_boxplot.png` (Fig. 5), `heatmaps.png` and `similarity_vs_error.png` (Fig. 6) and
     /// `overlays/CASE.png`, the registered DRR's bone outline over each X-ray.
@@ -80,7 +88,7 @@ pub(crate) fn evaluate(args: EvaluateArgs) -> Result<(), CliError> {
     };
     let bone = source.mask_for(&ct).map_err(input("bone mask"))?;
     let weights = load_weights(args.setup.weights.as_deref())?;
-    let fixed = fixed_landmarks(&args, &set)?;
+    let fixed = if args.pairs { None } else { fixed_landmarks(&args, &set)? };
     let config = config_for(&args.setup, RegistrationConfig::default())?;
     let working_size = config.prepare.working_size;
     let bar = crate::spinner("preparing the CT (templates, bone points, refinement volumes)");
@@ -88,6 +96,9 @@ pub(crate) fn evaluate(args: EvaluateArgs) -> Result<(), CliError> {
     let registration = Registration::new(weights, &ct, &bone, first.camera.detector(), config);
     bar.finish_and_clear();
     let registration = registration.map_err(input("preparing the CT"))?;
+    if args.pairs {
+        return crate::evaluate_pairs::evaluate_pairs(&set, n, &registration, &landmarks, args.pair_angles, ms(t));
+    }
     let baseline = if args.no_baseline {
         None
     } else {

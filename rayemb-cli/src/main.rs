@@ -18,7 +18,9 @@
 //! a geometry, a mask on another grid), 4 the registration found no pose (or training failed).
 
 mod evaluate;
+mod evaluate_pairs;
 mod figures;
+mod multi_view;
 mod overlay;
 mod plot;
 mod render;
@@ -132,11 +134,15 @@ struct RegisterArgs {
     /// default config.
     #[arg(long, alias = "cache")]
     prepared: Option<PathBuf>,
-    /// The X-ray: PNG or TIFF (8/16 bit grey), .npy (2-D) or DICOM.
-    #[arg(long)]
-    xray: PathBuf,
+    /// The X-ray: PNG or TIFF (8/16 bit grey), .npy (2-D) or DICOM. Given two or more times,
+    /// the views are registered together to one pose (each view's camera from --calibration,
+    /// or from its C-arm angles).
+    #[arg(long, required = true)]
+    xray: Vec<PathBuf>,
     #[command(flatten)]
     geometry: GeometryArgs,
+    #[command(flatten)]
+    views: multi_view::ViewArgs,
     /// What the X-ray's values are: `line-integral` (brighter where more attenuating),
     /// `raw` (detector intensities, converted with -ln(I / I0), I0 estimated), `raw:I0`, or
     /// `inverted` (display image, bone dark); `auto`: from the DICOM's
@@ -484,17 +490,19 @@ fn show_preparation(bar: &indicatif::ProgressBar) -> impl Fn(Progress) -> Contro
     }
 }
 
-fn register(args: RegisterArgs) -> Result<(), CliError> {
-    let start = Instant::now();
-    let file = XrayFile::read(&args.xray).map_err(input(format!("X-ray {}", args.xray.display())))?;
-    // Checked before the CT is prepared, which takes the time.
-    file.image.check_finite().map_err(input(format!("X-ray {}", args.xray.display())))?;
-    let (h, w) = (file.image.height(), file.image.width());
-    let detector = detector_for(h, w, &file.meta, &args.geometry)?;
-    let intensity = intensity_for(&args.intensity, &file.meta)?;
-    let fov = fov_for(&args, h, w)?;
+/// A registration ready for X-rays of `detector`, from `--prepared` or from the CT prepared now.
+struct Prepared {
+    registration: Registration,
+    /// The CT's centre (CT world, mm).
+    ct_center: nalgebra::Point3<f64>,
+    prepare_ms: f64,
+    /// From `start` until the inputs were read.
+    read_ms: f64,
+}
+
+fn prepared_registration(args: &RegisterArgs, detector: &Detector, start: Instant) -> Result<Prepared, CliError> {
     let weights = load_weights(args.setup.weights.as_deref())?;
-    let (registration, ct_center, prepare_ms, read_ms) = match &args.prepared {
+    match &args.prepared {
         Some(path) => {
             let prepared = PreparedCt::load(path).map_err(input("--prepared"))?;
             if args.ct.ct.is_some() {
@@ -509,12 +517,12 @@ fn register(args: RegisterArgs) -> Result<(), CliError> {
             if args.no_refine {
                 config = config.without_refinement();
             }
-            let center = nalgebra::Point3::from(prepared.info().ct_center_mm);
+            let ct_center = nalgebra::Point3::from(prepared.info().ct_center_mm);
             let read_ms = ms(start);
             let t = Instant::now();
             let registration =
-                Registration::from_prepared(weights, prepared, &detector, config).map_err(input("--prepared"))?;
-            (registration, center, ms(t), read_ms)
+                Registration::from_prepared(weights, prepared, detector, config).map_err(input("--prepared"))?;
+            Ok(Prepared { registration, ct_center, prepare_ms: ms(t), read_ms })
         }
         None => {
             let (ct, bone) = load_ct(&args.ct)?;
@@ -526,11 +534,28 @@ fn register(args: RegisterArgs) -> Result<(), CliError> {
             let t = Instant::now();
             let bar = spinner("preparing the CT (templates, bone points, refinement volumes)");
             let prepared =
-                Registration::new_with_progress(weights, &ct, &bone, &detector, config, &show_preparation(&bar));
+                Registration::new_with_progress(weights, &ct, &bone, detector, config, &show_preparation(&bar));
             bar.finish_and_clear();
-            (prepared.map_err(input("preparing the CT"))?, ct.center(), ms(t), read_ms)
+            let registration = prepared.map_err(input("preparing the CT"))?;
+            Ok(Prepared { registration, ct_center: ct.center(), prepare_ms: ms(t), read_ms })
         }
-    };
+    }
+}
+
+fn register(args: RegisterArgs) -> Result<(), CliError> {
+    if args.xray.len() > 1 || args.views.calibration.is_some() {
+        return multi_view::register_views(&args);
+    }
+    let start = Instant::now();
+    let path = &args.xray[0];
+    let file = XrayFile::read(path).map_err(input(format!("X-ray {}", path.display())))?;
+    // Checked before the CT is prepared, which takes the time.
+    file.image.check_finite().map_err(input(format!("X-ray {}", path.display())))?;
+    let (h, w) = (file.image.height(), file.image.width());
+    let detector = detector_for(h, w, &file.meta, &args.geometry)?;
+    let intensity = intensity_for(&args.intensity, &file.meta)?;
+    let fov = fov_for(&args, h, w)?;
+    let Prepared { registration, ct_center, prepare_ms, read_ms } = prepared_registration(&args, &detector, start)?;
 
     let given_fov = !fov.is_full();
     let mut xray = Xray::new(file.image.clone()).with_intensity(intensity).with_fov(fov);
@@ -581,12 +606,7 @@ fn register(args: RegisterArgs) -> Result<(), CliError> {
             "pixel_spacing_mm": detector.pixel_spacing(),
             "principal_point_px": detector.principal_point(),
         },
-        "timings_ms": {
-            "read": read_ms,
-            "prepare": prepare_ms,
-            "register": result.timings,
-            "total": ms(start),
-        },
+        "timings_ms": timings_json(read_ms, prepare_ms, &result.timings, start),
     });
     println!("{json}");
     Ok(())
@@ -625,6 +645,16 @@ fn prepare(args: PrepareArgs) -> Result<(), CliError> {
         })
     );
     Ok(())
+}
+
+/// The `timings_ms` of `register`'s JSON: reading, preparing, each registration stage, and in all.
+fn timings_json(
+    read_ms: f64,
+    prepare_ms: f64,
+    register: &rayemb::registration::Timings,
+    start: Instant,
+) -> serde_json::Value {
+    serde_json::json!({"read": read_ms, "prepare": prepare_ms, "register": register, "total": ms(start)})
 }
 
 fn ms(t: Instant) -> f64 {

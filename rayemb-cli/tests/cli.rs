@@ -574,3 +574,106 @@ fn finetune_starts_from_the_default_encoder_and_records_the_recipe() {
     let bad = rayemb(&["finetune", "--out", &s.path("x.safetensors")]);
     assert!(matches!(bad.status.code(), Some(2 | 3)), "{:?}", bad.status);
 }
+
+/// Two DICOM shots of the phantom 90 degrees apart, their C-arm angles and isocentre distance in
+/// the tags; the CT's centre 9 mm off the isocentre. Returns the CT world -> C-arm frame truth.
+fn write_view_pair(s: &Scene) -> Pose {
+    use rayemb::geom::nalgebra::Vector3;
+    let phantom = Phantom::builder().build().unwrap();
+    let density = HuConversion::diffdrr().with_bone_multiplier(2.0).apply(phantom.hu()).unwrap();
+    let det = Detector::square(256, 300.0, 1020.0).unwrap();
+    let ct_to_rig = Pose::new(Default::default(), Vector3::new(5.0, -4.0, 6.0) - density.center().coords);
+    for (name, lao, cra) in [("a.dcm", -44.0f64, 3.0f64), ("b.dcm", 45.0, -1.0)] {
+        let camera_from_rig = rayemb::View::c_arm_camera(lao.to_radians(), cra.to_radians(), 860.0);
+        let lines = Siddon::default().render(&density, &Camera::new(det, ct_to_rig.then(&camera_from_rig))).unwrap();
+        let options = DicomXrayOptions::default()
+            .with_pixel_spacing_mm([300.0 / 256.0, 300.0 / 256.0])
+            .with_source_to_detector_mm(1020.0)
+            .with_source_to_patient_mm(860.0)
+            .with_positioner_angles_deg(lao, cra)
+            .with_intensity_relationship(IntensityRelationship::Log, -1)
+            // Line integrals kept through 16-bit storage.
+            .with_rescale(f64::from(lines.max()) / 60000.0, 0.0);
+        lines.save_dicom(s.path(name), &options).unwrap();
+    }
+    ct_to_rig
+}
+
+#[test]
+fn two_views_register_together_from_their_dicom_angles_or_a_calibration() {
+    let s = Scene::new();
+    let truth = write_view_pair(&s);
+    let (ct, bone, w, config) = (s.path("ct.nii"), s.path("bone.nii"), weights(), coarse_config(&s));
+    let (a, b) = (s.path("a.dcm"), s.path("b.dcm"));
+    let base =
+        ["register", "--ct", &ct, "--mask", &bone, "--weights", &w, "--config", &config, "--xray", &a, "--xray", &b];
+    let out = rayemb(&base);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{stderr}");
+    let json: serde_json::Value = serde_json::from_slice(&out.stdout).expect("one JSON object on stdout");
+    let found = pose_of(&json, "ct_to_rig");
+    let err = mtre(&s.check, &truth, &found).unwrap();
+    eprintln!("two views from the tags: mTRE {err:.3} mm, {json}");
+    assert!(err < 0.5, "mTRE {err:.3} mm");
+    let views = json["views"].as_array().unwrap();
+    assert_eq!(views.len(), 2);
+    // Each view's pose is the rig pose through its camera, as single-view registration prints it.
+    for v in views {
+        let camera_from_rig = pose_of(v, "camera_from_rig");
+        let expected = found.then(&camera_from_rig);
+        assert!(pose_of(v, "world_to_camera").distance(&expected).1 < 1e-6);
+        assert_eq!(v["warnings"].as_array().map(Vec::len), Some(0), "{}", v["warnings"]);
+    }
+
+    // The same cameras as a calibration file (rig frame: the C-arm's), angles not read.
+    let cameras: Vec<serde_json::Value> = views
+        .iter()
+        .map(|v| {
+            let k = Detector::square(256, 300.0, 1020.0).unwrap().intrinsics();
+            let k: Vec<Vec<f64>> = (0..3).map(|r| (0..3).map(|c| k[(r, c)]).collect()).collect();
+            serde_json::json!({"K": k, "camera_from_rig": v["camera_from_rig"], "height": 256, "width": 256})
+        })
+        .collect();
+    let calibration = s.path("cams.json");
+    std::fs::write(&calibration, serde_json::json!({"views": cameras}).to_string()).unwrap();
+    let mut args = base.to_vec();
+    args.extend(["--calibration", &calibration]);
+    let out = rayemb(&args);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let calibrated: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let err_calibrated = mtre(&s.check, &truth, &pose_of(&calibrated, "ct_to_rig")).unwrap();
+    assert!(err_calibrated < 0.5, "mTRE {err_calibrated:.3} mm with --calibration");
+
+    // What cannot place the views is an input error.
+    let mut args = base.to_vec();
+    args.extend(["--view-angles", "10,0"]);
+    fails_with_input_error(&args, "--view-angles given 1 times for 2");
+    std::fs::write(&calibration, serde_json::json!({"views": [cameras[0]]}).to_string()).unwrap();
+    let mut args = base.to_vec();
+    args.extend(["--calibration", &calibration]);
+    fails_with_input_error(&args, "1 views for 2 --xray files");
+    // A PNG has no angles.
+    Image::new(256, 256, vec![1.0; 256 * 256]).unwrap().save_png(s.path("plain.png"), &Default::default()).unwrap();
+    let plain = s.path("plain.png");
+    let args = [
+        "register",
+        "--ct",
+        &ct,
+        "--mask",
+        &bone,
+        "--weights",
+        &w,
+        "--xray",
+        &a,
+        "--xray",
+        &plain,
+        "--sdd",
+        "1020",
+        "--pixel-spacing",
+        "1.17",
+    ];
+    fails_with_input_error(&args, "no C-arm angles");
+    let mut args = base.to_vec();
+    args.extend(["--overlay", "x.png"]);
+    fails_with_input_error(&args, "--overlay takes a single --xray");
+}

@@ -81,6 +81,12 @@ pub struct XrayMeta {
     /// Distance Source to Patient (0018,1111), in mm: source to the isocentre or the patient's
     /// entrance surface, as the modality defines it.
     pub source_to_patient_mm: Option<f64>,
+    /// `[primary, secondary]` in degrees: Positioner Primary Angle (0018,1510), from RAO
+    /// (negative) to LAO (positive), and Positioner Secondary Angle (0018,1511), from caudal
+    /// (negative) to cranial (positive), the C-arm's angles about the patient. A file with a
+    /// primary angle and no secondary one has secondary 0.
+    #[serde(default)]
+    pub positioner_angles_deg: Option<[f64; 2]>,
     /// Photometric Interpretation (0028,0004): which way the grey scale runs.
     pub photometric: Option<Photometric>,
     /// Pixel Intensity Relationship (0028,1040): raw (`LIN`), logarithmic (`LOG`) or display

@@ -219,6 +219,7 @@ fn full_options() -> DicomXrayOptions {
         .with_pixel_spacing_mm([0.2, 0.3])
         .with_source_to_detector_mm(1020.0)
         .with_source_to_patient_mm(765.5)
+        .with_positioner_angles_deg(-31.5, 12.25)
         .with_intensity_relationship(IntensityRelationship::Lin, -1)
         .with_rescale(2.0, -100.0)
 }
@@ -237,6 +238,7 @@ fn dicom_written_here_reads_back_with_all_meta() {
         m.pixel_spacing_mm = Some([0.2, 0.3]);
         m.source_to_detector_mm = Some(1020.0);
         m.source_to_patient_mm = Some(765.5);
+        m.positioner_angles_deg = Some([-31.5, 12.25]);
         m.photometric = Some(Photometric::Monochrome1);
         m.intensity_relationship = Some(IntensityRelationship::Lin);
         m.intensity_sign = Some(-1);

@@ -21,6 +21,9 @@ pub enum PnpError {
         /// How many are needed (4 for EPnP, or the configured sample size).
         required: usize,
     },
+    /// A rig solve ([`PnpSolver::solve_rig`](crate::PnpSolver::solve_rig)) was given no views.
+    #[error("a rig solve needs at least one view, none were given")]
+    NoViews,
     /// Two inputs that must have the same length do not.
     #[error("{left_name} has {left_len} elements but {right_name} has {right_len}")]
     MismatchedLengths {
@@ -36,7 +39,7 @@ pub enum PnpError {
     /// A NaN or infinite value in the input.
     #[error("{what} {index} is not finite (got {value})")]
     NonFinite {
-        /// Which input ("3D point", "2D point", "score", "weight").
+        /// Which input ("3D point", "2D point", "score", "weight", "camera_from_rig").
         what: &'static str,
         /// Index of the offending element in its input.
         index: usize,

@@ -24,6 +24,9 @@
 //! - [`PnpSolver`] / [`solve_pnp`]: the robust loop, configured by [`PnpConfig`] (defaults: the
 //!   paper's 10 px, 10000 iterations, confidence 0.9999), returning a [`PnpResult`] (pose, inlier
 //!   weights, RMSE, iterations). Seeded: the same inputs and seed give the same answer.
+//! - [`rig`]: [`PnpSolver::solve_rig`], the same robust loop for a calibrated rig of cameras
+//!   ([`RigView`]s, e.g. a biplane C-arm), one object -> rig pose fitted to every view at once
+//!   ([`RigPnpResult`]); a second view fixes the depth one camera sees poorly.
 //! - Bad input is a typed [`PnpError`]: fewer than 4 correspondences, NaN or infinite values,
 //!   coincident or collinear 3D points, mirrored input that only a camera looking backwards
 //!   would see, no consensus.
@@ -76,6 +79,7 @@ mod lm;
 mod magsac;
 mod p3p;
 mod problem;
+pub mod rig;
 mod sampler;
 mod solver;
 
@@ -87,6 +91,7 @@ pub use lm::{LmOutcome, refine_pose};
 pub use magsac::{MagsacLoss, SIGMA_QUANTILE};
 /// Re-exported from `rayemb-geom`, which validates intrinsics for every crate.
 pub use rayemb_geom::Intrinsics;
+pub use rig::{RigPnpResult, RigView, RigViewFit};
 pub use solver::{PnpResult, PnpSolver, solve_pnp};
 
 /// The pose type: object (CT world) frame to camera.

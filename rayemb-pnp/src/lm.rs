@@ -61,8 +61,8 @@ where
     sum
 }
 
-/// The Gauss-Newton system `J^T W J`, `J^T W r` at `pose`.
-fn normal_equations<I>(problem: &Problem, pose: &Pose, points: I) -> (Matrix6<f64>, Vector6<f64>)
+/// The Gauss-Newton system `J^T W J`, `J^T W r` at `pose`, for the left update `exp(δ) pose`.
+pub(crate) fn normal_equations<I>(problem: &Problem, pose: &Pose, points: I) -> (Matrix6<f64>, Vector6<f64>)
 where
     I: Iterator<Item = (usize, f64)>,
 {
@@ -114,8 +114,24 @@ pub(crate) fn refine_kernel<I>(problem: &Problem, initial: Pose, points: I, max_
 where
     I: Iterator<Item = (usize, f64)> + Clone,
 {
+    levenberg_marquardt(
+        initial,
+        max_iterations,
+        |pose| cost(problem, pose, points.clone()),
+        |pose| normal_equations(problem, pose, points.clone()),
+    )
+}
+
+/// Levenberg-Marquardt with the left update `exp(δ) pose` on any weighted least-squares cost whose
+/// Gauss-Newton system `normal` gives (`J^T W J`, `J^T W r`, with `cost = r^T W r`): one loop for
+/// a single camera and for a rig of them.
+pub(crate) fn levenberg_marquardt<C, N>(initial: Pose, max_iterations: usize, cost: C, normal: N) -> LmOutcome
+where
+    C: Fn(&Pose) -> f64,
+    N: Fn(&Pose) -> (Matrix6<f64>, Vector6<f64>),
+{
     let mut pose = initial;
-    let mut current = cost(problem, &pose, points.clone());
+    let mut current = cost(&pose);
     let mut lambda = 1e-3;
     let mut iterations = 0;
     let mut converged = false;
@@ -124,7 +140,7 @@ where
             converged = true;
             break;
         }
-        let (h, g) = normal_equations(problem, &pose, points.clone());
+        let (h, g) = normal(&pose);
         loop {
             let mut a = h;
             for d in 0..6 {
@@ -140,7 +156,7 @@ where
             };
             let step = -chol.solve(&g);
             let candidate = pose.then(&RigidTransform::exp(&step));
-            let c = cost(problem, &candidate, points.clone());
+            let c = cost(&candidate);
             if c < current {
                 let decrease = current - c;
                 pose = candidate;

@@ -161,19 +161,58 @@ impl Problem {
             let a3 = if mode == Mode::Planar { 0.0 } else { local.z / spread[2] };
             out.alphas.push([1.0 - a1 - a2 - a3, a1, a2, a3]);
         }
-        let (mut lo, mut hi) = ([f64::INFINITY; 2], [f64::NEG_INFINITY; 2]);
-        for q in correspondences.pixels() {
-            lo = [lo[0].min(q.x), lo[1].min(q.y)];
-            hi = [hi[0].max(q.x), hi[1].max(q.y)];
-        }
-        out.pixel_area = (hi[0] - lo[0]) * (hi[1] - lo[1]);
+        out.pixel_area = pixel_area(correspondences);
         Ok(out)
+    }
+
+    /// Lays out correspondences that need not fix a pose on their own (a rig view with too few,
+    /// coincident or collinear points): they are scored and enter the joint fits, but EPnP cannot
+    /// sample them, so there are no barycentric coordinates and the control frame is the centroid
+    /// alone (the origin when there are no points), with zero spread.
+    pub(crate) fn scoring_only(correspondences: &Correspondences, intrinsics: &Intrinsics) -> Self {
+        let n = correspondences.len();
+        let mut centroid = Vector3::zeros();
+        for p in correspondences.points() {
+            centroid += p.coords;
+        }
+        if n > 0 {
+            centroid /= n as f64;
+        }
+        let c = [centroid.x, centroid.y, centroid.z];
+        let intr = *intrinsics;
+        let (points, pixels) = (correspondences.points(), correspondences.pixels());
+        Self {
+            intrinsics: intr,
+            x: points.iter().map(|p| p.x).collect(),
+            y: points.iter().map(|p| p.y).collect(),
+            z: points.iter().map(|p| p.z).collect(),
+            u: pixels.iter().map(|q| q.x).collect(),
+            v: pixels.iter().map(|q| q.y).collect(),
+            xn: pixels.iter().map(|q| (q.x - intr.cx) / intr.fx).collect(),
+            yn: pixels.iter().map(|q| (q.y - intr.cy) / intr.fy).collect(),
+            alphas: Vec::new(),
+            frame: ControlFrame { mode: Mode::NonPlanar, cw: [c; 4], spread: [0.0; 3] },
+            pixel_area: pixel_area(correspondences),
+        }
     }
 
     /// Number of correspondences.
     pub(crate) fn len(&self) -> usize {
         self.x.len()
     }
+}
+
+/// Area of the pixels' bounding box (px^2); 0 for fewer than two.
+fn pixel_area(correspondences: &Correspondences) -> f64 {
+    if correspondences.len() < 2 {
+        return 0.0;
+    }
+    let (mut lo, mut hi) = ([f64::INFINITY; 2], [f64::NEG_INFINITY; 2]);
+    for q in correspondences.pixels() {
+        lo = [lo[0].min(q.x), lo[1].min(q.y)];
+        hi = [hi[0].max(q.x), hi[1].max(q.y)];
+    }
+    (hi[0] - lo[0]) * (hi[1] - lo[1])
 }
 
 /// How far apart two poses are: `(|R_a - R_b|_F / sqrt 2, |t_a - t_b|)`, the first about the

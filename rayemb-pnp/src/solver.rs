@@ -21,14 +21,14 @@ use rayemb_geom::Intrinsics;
 
 /// Levenberg-Marquardt steps inside one σ-consensus++ iteration: the weights change at every
 /// iteration, so a few steps suffice.
-const LO_LM_STEPS: usize = 5;
+pub(crate) const LO_LM_STEPS: usize = 5;
 /// σ-consensus++ stops when an iteration lowers the loss by less than this (in outlier units).
-const LO_MIN_GAIN: f64 = 1e-4;
+pub(crate) const LO_MIN_GAIN: f64 = 1e-4;
 /// Fewest correspondences with a positive weight for a non-minimal refit.
-const MIN_REFIT_POINTS: usize = 6;
+pub(crate) const MIN_REFIT_POINTS: usize = 6;
 /// The final fit's smallest noise scale, as a fraction of the threshold: exact data must not shrink
 /// the inlier cut to nothing.
-const SIGMA_FLOOR_RATIO: f64 = 1e-3;
+pub(crate) const SIGMA_FLOOR_RATIO: f64 = 1e-3;
 /// The sequential test's decision threshold on the likelihood ratio (Wald's `A`).
 const SPRT_DECISION: f64 = 1000.0;
 /// A minimal sample whose tetrahedron is flatter than this (relative to the point cloud's
@@ -115,10 +115,10 @@ pub struct PnpSolver {
 
 /// A pose with its MAGSAC++ loss and inlier count.
 #[derive(Debug, Clone, Copy)]
-struct Scored {
-    pose: Pose,
-    loss: f64,
-    inliers: usize,
+pub(crate) struct Scored {
+    pub(crate) pose: Pose,
+    pub(crate) loss: f64,
+    pub(crate) inliers: usize,
 }
 
 impl PnpSolver {
@@ -327,7 +327,7 @@ pub fn solve_pnp(
 }
 
 /// Whether the four sampled points are (numerically) coplanar while the cloud is not.
-fn flat_sample(problem: &Problem, sample: &[usize]) -> bool {
+pub(crate) fn flat_sample(problem: &Problem, sample: &[usize]) -> bool {
     if problem.frame.mode == Mode::Planar {
         return false;
     }
@@ -445,7 +445,7 @@ fn score(
 
 /// Fills `weights` with the MAGSAC++ weights at `pose`; returns the inlier count and their
 /// reprojection RMSE (px).
-fn fill_weights(problem: &Problem, magsac: &MagsacLoss, pose: &Pose, weights: &mut [f64]) -> (usize, f64) {
+pub(crate) fn fill_weights(problem: &Problem, magsac: &MagsacLoss, pose: &Pose, weights: &mut [f64]) -> (usize, f64) {
     let intr = &problem.intrinsics;
     let tau2 = magsac.threshold() * magsac.threshold();
     let (mut count, mut sum) = (0, 0.0);
@@ -465,7 +465,7 @@ fn fill_weights(problem: &Problem, magsac: &MagsacLoss, pose: &Pose, weights: &m
 }
 
 /// The weighted correspondences, as the kernels take them.
-fn weighted(weights: &[f64]) -> impl Iterator<Item = (usize, f64)> + Clone + '_ {
+pub(crate) fn weighted(weights: &[f64]) -> impl Iterator<Item = (usize, f64)> + Clone + '_ {
     weights.iter().copied().enumerate().filter(|(_, w)| *w > 0.0)
 }
 
@@ -509,7 +509,7 @@ fn local_optimisation(
 }
 
 /// Squared reprojection errors (px^2) at `pose`, infinite behind the camera.
-fn squared_residuals(problem: &Problem, pose: &Pose, out: &mut [f64]) {
+pub(crate) fn squared_residuals(problem: &Problem, pose: &Pose, out: &mut [f64]) {
     let intr = &problem.intrinsics;
     for (i, r) in out.iter_mut().enumerate() {
         let p = pose.apply(&nalgebra::Point3::new(problem.x[i], problem.y[i], problem.z[i]));
@@ -523,17 +523,23 @@ fn squared_residuals(problem: &Problem, pose: &Pose, out: &mut [f64]) {
 /// The noise model of the maximum-likelihood fit: inlier residuals 2D Gaussian with `sigma` per
 /// axis, truncated at the threshold `tau`; outliers uniform over the observations' bounding box.
 #[derive(Debug, Clone, Copy)]
-struct NoiseModel {
+pub(crate) struct NoiseModel {
     /// Inlier noise per axis (px), squared.
-    sigma2: f64,
+    pub(crate) sigma2: f64,
     /// Inlier fraction.
-    inlier_ratio: f64,
+    pub(crate) inlier_ratio: f64,
 }
 
 impl NoiseModel {
     /// E-step: each correspondence's posterior probability of being an inlier, zero beyond `tau`;
     /// returns how many are positive and their RMSE (px).
-    fn posteriors(&self, residuals: &[f64], tau2: f64, pixel_area: f64, weights: &mut [f64]) -> (usize, f64) {
+    pub(crate) fn posteriors(
+        &self,
+        residuals: &[f64],
+        tau2: f64,
+        pixel_area: f64,
+        weights: &mut [f64],
+    ) -> (usize, f64) {
         let kept = -(-tau2 / (2.0 * self.sigma2)).exp_m1(); // Gaussian mass inside tau
         let inlier_norm = self.inlier_ratio / (2.0 * std::f64::consts::PI * self.sigma2 * kept);
         let outlier_density = (1.0 - self.inlier_ratio) / pixel_area;
@@ -562,12 +568,18 @@ impl NoiseModel {
             }
         }
         if sw > 0.0 {
-            let xt = tau2 / (2.0 * self.sigma2);
-            let truncated_mean = if xt > 40.0 { 1.0 } else { 1.0 + xt * (-xt).exp() / (-xt).exp_m1() };
-            self.sigma2 = (swr / (2.0 * sw * truncated_mean.max(0.05))).max(floor2);
+            self.sigma2 = self.sigma2_estimate(sw, swr, tau2, floor2);
             let n = weights.len() as f64;
             self.inlier_ratio = (sw / n).clamp(1.0 / n, 1.0 - 1.0 / n);
         }
+    }
+
+    /// The M-step's `sigma^2` from the posteriors' sum `sw` and their weighted sum of squared
+    /// residuals `swr` (px^2), however many cameras they were gathered over.
+    pub(crate) fn sigma2_estimate(&self, sw: f64, swr: f64, tau2: f64, floor2: f64) -> f64 {
+        let xt = tau2 / (2.0 * self.sigma2);
+        let truncated_mean = if xt > 40.0 { 1.0 } else { 1.0 + xt * (-xt).exp() / (-xt).exp_m1() };
+        (swr / (2.0 * sw * truncated_mean.max(0.05))).max(floor2)
     }
 }
 

@@ -282,6 +282,63 @@ impl Default for RefineConfig {
     }
 }
 
+/// A joint refinement's last phase ([`Refiner::refine_views`]): after the schedule, more
+/// iterations at the last level from its best pose, the learning rate starting at `start` of
+/// the configured one and halved every `halve_every` iterations. Several views fix the depth
+/// one view leaves open, so what remains is each view's lateral precision, which the
+/// schedule's millimetre-sized steps limit (0.2-0.3 mm on the phantom); the falling steps settle
+/// into the optimum.
+///
+/// ```
+/// let s = rayemb_refine::Settle::default();
+/// assert_eq!((s.iterations, s.start, s.halve_every), (25, 0.05, 5));
+/// ```
+///
+/// [`Refiner::refine_views`]: crate::Refiner::refine_views
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct Settle {
+    /// Iterations after the schedule.
+    pub iterations: usize,
+    /// The learning rate's first factor (of [`RefineConfig::lr_rotation`] and
+    /// [`RefineConfig::lr_translation`]).
+    pub start: f64,
+    /// Iterations between halvings (>= 1).
+    pub halve_every: usize,
+}
+
+impl Default for Settle {
+    fn default() -> Self {
+        Self { iterations: 25, start: 0.05, halve_every: 5 }
+    }
+}
+
+impl Settle {
+    /// Refuses a factor outside `(0, 1]` and `halve_every` 0.
+    ///
+    /// ```
+    /// use rayemb_refine::Settle;
+    /// assert!(Settle { halve_every: 0, ..Settle::default() }.validate().is_err());
+    /// assert!(Settle { start: 2.0, ..Settle::default() }.validate().is_err());
+    /// ```
+    pub fn validate(&self) -> Result<(), RefineError> {
+        if !(self.start > 0.0 && self.start <= 1.0) {
+            return Err(RefineError::InvalidParameter {
+                what: "settle start",
+                reason: format!("{} (a factor in (0, 1] of the learning rates)", self.start),
+            });
+        }
+        if self.halve_every == 0 {
+            return Err(RefineError::InvalidParameter { what: "settle halve_every", reason: "0 (at least 1)".into() });
+        }
+        Ok(())
+    }
+
+    /// The learning-rate factor at settle iteration `i`.
+    pub(crate) fn factor(&self, i: usize) -> f64 {
+        self.start * 0.5f64.powi((i / self.halve_every) as i32)
+    }
+}
+
 /// A last search along the viewing direction: after the last level, the similarity at its best
 /// pose moved along the ray from the source through the CT's centre by every multiple of
 /// `step_mm` within `half_range_mm`, the vertex of the parabola through the best sample and

@@ -3,6 +3,8 @@
 //! workspace that renders and scores a pose at every iteration without allocating
 //! ([`LevelWorkspace`]).
 
+use std::borrow::Cow;
+
 use nalgebra::{Point3, Vector6};
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
@@ -11,6 +13,7 @@ use rayemb_image::Image;
 
 use crate::config::Sparse;
 use crate::error::RefineError;
+use crate::intensity::FittedContrast;
 use crate::ncc::{Similarity, SimilarityWorkspace, global_ncc, global_ncc_drawn};
 use crate::ray_march::{MarchVolume, RayMarcher, pose_gradient};
 
@@ -33,6 +36,19 @@ pub(crate) struct LevelImage {
     pub(crate) image: Image,
     pub(crate) mask: Option<Image>,
     pub(crate) detector: Detector,
+}
+
+/// A level's inputs after its set-up ([`Refiner::level_inputs`]): the X-ray (its contrast
+/// matched or as binned), the volume (with the fitted bone factor or as prepared), the mask
+/// (with the rejected pixels, or as binned) and the level's marcher.
+///
+/// [`Refiner::level_inputs`]: crate::Refiner
+pub(crate) struct LevelInputs<'a> {
+    pub(crate) image: Cow<'a, Image>,
+    pub(crate) volume: Cow<'a, MarchVolume>,
+    pub(crate) mask: Option<Cow<'a, Image>>,
+    pub(crate) contrast: Option<FittedContrast>,
+    pub(crate) marcher: RayMarcher,
 }
 
 /// `xray` averaged over `b x b` blocks ([`Image::binned`]: trailing rows and columns that do not

@@ -17,7 +17,9 @@
 //! - contrast matching ([`ResponseCurve`], [`Level::with_intensity_matching`],
 //!   [`Level::with_bone_matching`]): a level first fits the X-ray's response curve and bone
 //!   contrast to the DRR at the pose it starts from, and an optional last search along the
-//!   viewing direction ([`DepthSearch`]).
+//!   viewing direction ([`DepthSearch`]);
+//! - joint refinement of several calibrated views ([`Refiner::refine_views`]): one CT-to-rig
+//!   pose, the views' similarities averaged, each view's gradient through its own camera.
 //!
 //! Frames follow `rayemb_geom`'s crate docs: poses map CT world to camera (mm, rad); images are
 //! row-major `f32` with row 0 at the top. Perturbations ([`perturb`]) are in the camera frame,
@@ -52,15 +54,17 @@ mod error;
 mod intensity;
 mod level;
 mod level_setup;
+mod multi_view;
 mod ncc;
 mod pyramid;
 mod ray_march;
 mod refine;
 
 pub use adam::{Adam, StepLr};
-pub use config::{DepthSearch, EarlyStop, Level, OutlierRejection, RefineConfig, Sparse};
+pub use config::{DepthSearch, EarlyStop, Level, OutlierRejection, RefineConfig, Settle, Sparse};
 pub use error::RefineError;
 pub use intensity::{FittedContrast, ResponseCurve};
+pub use multi_view::{JointRefinement, RefineView, ViewRefinement};
 pub use ncc::{PatchSize, Similarity, SimilarityWorkspace, global_ncc, global_ncc_masked, local_ncc};
 pub use pyramid::RefinePyramid;
 pub use ray_march::{MarchVolume, RayMarcher, perturb, pose_gradient};

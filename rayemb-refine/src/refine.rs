@@ -3,11 +3,13 @@
 //! the [`Refiner`] (one CT's volumes prepared for a config's levels), a run of it level by level
 //! ([`RefineRun`]) and what it finds ([`Refinement`]).
 
+use std::borrow::Cow;
+
 use nalgebra::{Point3, Vector6};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rayemb_drr::Volume;
-use rayemb_geom::{Camera, Pose, RigidTransform};
+use rayemb_geom::{Camera, Detector, Pose, RigidTransform};
 use rayemb_image::Image;
 
 use crate::adam::Adam;
@@ -15,7 +17,7 @@ use crate::config::RefineConfig;
 use crate::depth::search_depth;
 use crate::error::{RefineError, check_finite, check_weights};
 use crate::intensity::FittedContrast;
-use crate::level::{LevelImage, LevelWorkspace, bin, check_inside_weight};
+use crate::level::{LevelImage, LevelInputs, LevelWorkspace, bin, check_inside_weight};
 use crate::level_setup::{match_contrast, reject_outliers, within_scan};
 use crate::ncc::{Similarity, std_of};
 use crate::pyramid::{RefinePyramid, derive};
@@ -70,7 +72,7 @@ pub struct Refinement {
 }
 
 /// The moves of [`Refinement::check_drop`] (`(v, w)` about the pivot, camera frame: mm, rad).
-const CHECK_MOVES: [Vector6<f64>; 6] = {
+pub(crate) const CHECK_MOVES: [Vector6<f64>; 6] = {
     const ROLL: f64 = 3.0 * std::f64::consts::PI / 180.0;
     [
         Vector6::new(5.0, 0.0, 0.0, 0.0, 0.0, 0.0),
@@ -245,6 +247,11 @@ impl Refiner {
         &self.config
     }
 
+    /// The CT's centre (CT world, mm): the pivot of the perturbations at the starting pose.
+    pub(crate) fn center(&self) -> Point3<f64> {
+        self.center
+    }
+
     /// Refines `initial`'s pose (CT world -> camera) so that DRRs match `xray`, an image of
     /// `initial`'s detector size (row 0 at the top; any intensity scale: line integrals or
     /// log-converted X-rays, brighter where more attenuating).
@@ -388,7 +395,36 @@ impl Refiner {
     /// # Ok::<(), Box<dyn std::error::Error>>(())
     /// ```
     pub fn start(&self, xray: &Image, fov: Option<&Image>, initial: &Camera) -> Result<RefineRun<'_>, RefineError> {
-        let det = *initial.detector();
+        let images = self.level_images(xray, fov, initial.detector())?;
+        let p0 = *initial.world_to_camera();
+        let pivot = p0.apply(&self.center);
+        Ok(RefineRun {
+            refiner: self,
+            images,
+            p0,
+            pivot,
+            adam: Adam::new(self.config.amsgrad),
+            history: Vec::with_capacity(self.config.total_iterations()),
+            iteration: 0,
+            best: (f64::NEG_INFINITY, Vector6::zeros()),
+            rng: self.config.sparse.map(|s| ChaCha8Rng::seed_from_u64(s.seed)),
+            contrast: None,
+            searched: None,
+            check: f64::NEG_INFINITY,
+            check_drop: 0.0,
+            done: 0,
+        })
+    }
+
+    /// Checks `xray` (of `det`'s size) and its field-of-view mask as [`refine_masked`](Self::refine_masked)
+    /// documents, and bins both for every level: a mask too small for some level fails before
+    /// any work.
+    pub(crate) fn level_images(
+        &self,
+        xray: &Image,
+        fov: Option<&Image>,
+        det: &Detector,
+    ) -> Result<Vec<LevelImage>, RefineError> {
         if xray.height() != det.height() || xray.width() != det.width() {
             return Err(RefineError::SizeMismatch {
                 what: "X-ray (pixels, detector height x width)",
@@ -427,36 +463,60 @@ impl Refiner {
             }
         }
         // Every level's images first: a mask too small for some level fails before any work.
-        let images = self
-            .config
+        self.config
             .levels
             .iter()
             .map(|l| {
-                let li = bin(xray, fov, &det, l.image_binning)?;
+                let li = bin(xray, fov, det, l.image_binning)?;
                 if let Some(m) = &li.mask {
                     check_inside_weight(m, l.image_binning)?;
                 }
                 Ok(li)
             })
-            .collect::<Result<Vec<_>, RefineError>>()?;
-        let p0 = *initial.world_to_camera();
-        let pivot = p0.apply(&self.center);
-        Ok(RefineRun {
-            refiner: self,
-            images,
-            p0,
-            pivot,
-            adam: Adam::new(self.config.amsgrad),
-            history: Vec::with_capacity(self.config.total_iterations()),
-            iteration: 0,
-            best: (f64::NEG_INFINITY, Vector6::zeros()),
-            rng: self.config.sparse.map(|s| ChaCha8Rng::seed_from_u64(s.seed)),
+            .collect::<Result<Vec<_>, RefineError>>()
+    }
+
+    /// Level `li`'s X-ray, volume and mask as its similarity sees them, set up at `camera` (the
+    /// pose the level starts from) about `pivot` (camera frame): the contrast matched, the
+    /// outliers and the pixels beyond the scan left out, as the level's settings ask.
+    pub(crate) fn level_inputs<'a>(
+        &'a self,
+        li: usize,
+        level_image: &'a LevelImage,
+        camera: &Camera,
+        pivot: &Point3<f64>,
+    ) -> Result<LevelInputs<'a>, RefineError> {
+        let config = &self.config;
+        let level = &config.levels[li];
+        let marcher = RayMarcher::default().with_step_mm(level.step_mm)?;
+        let volume = &self.volumes[self.level_volume[li]];
+        let LevelImage { image, mask, .. } = level_image;
+        let mut inputs = LevelInputs {
+            image: Cow::Borrowed(image),
+            volume: Cow::Borrowed(volume),
+            mask: mask.as_ref().map(Cow::Borrowed),
             contrast: None,
-            searched: None,
-            check: f64::NEG_INFINITY,
-            check_drop: 0.0,
-            done: 0,
-        })
+            marcher,
+        };
+        if level.match_intensity {
+            let bone = if level.match_bone { self.bones[self.level_volume[li]].as_ref() } else { None };
+            let fit = match_contrast(&marcher, volume, bone, camera, pivot, image, mask.as_ref())?;
+            inputs.contrast = Some(fit.contrast);
+            inputs.image = Cow::Owned(fit.image);
+            if let (Some(b), Some(k)) = (bone, fit.contrast.bone_factor) {
+                inputs.volume = Cow::Owned(volume.mixed(b, (k - 1.0) as f32)?);
+            }
+        }
+        if let Some(o) = config.outlier_rejection {
+            let rejected =
+                reject_outliers(&marcher, &inputs.volume, camera, pivot, &inputs.image, inputs.mask.as_deref(), o)?;
+            inputs.mask = Some(Cow::Owned(rejected));
+        }
+        if let Some(f) = config.scan_coverage {
+            let covered = within_scan(inputs.volume.scan_coverage(camera, f)?, inputs.mask.as_deref());
+            inputs.mask = Some(Cow::Owned(covered));
+        }
+        Ok(inputs)
     }
 }
 
@@ -531,53 +591,21 @@ impl RefineRun<'_> {
         let (refiner, p0, pivot): (&Refiner, Pose, Point3<f64>) = (refiner, *p0, *pivot);
         let config = &refiner.config;
         let level = &config.levels[li];
-        let LevelImage { image, mask, detector } = &images[li];
+        let detector = images[li].detector;
         let lr = {
             let (r, t) = (config.lr_rotation, config.lr_translation);
             Vector6::new(t, t, t, r, r, r)
         };
-        let (mask, detector) = (mask.as_ref(), *detector);
-        let marcher = RayMarcher::default().with_step_mm(level.step_mm)?;
-        let volume = &refiner.volumes[refiner.level_volume[li]];
         // Scores of different levels are not comparable: each level restarts the search
         // for its best pose from the previous level's best.
         let mut xi = best.1;
         *best = (f64::NEG_INFINITY, xi);
-        let (matched, mixed);
-        let (image, volume) = if level.match_intensity {
-            let camera = Camera::new(detector, perturb(&p0, &pivot, &xi));
-            let bone = if level.match_bone { refiner.bones[refiner.level_volume[li]].as_ref() } else { None };
-            let fit = match_contrast(&marcher, volume, bone, &camera, &pivot, image, mask)?;
-            *contrast = Some(fit.contrast);
-            matched = fit.image;
-            match (bone, fit.contrast.bone_factor) {
-                (Some(b), Some(k)) => {
-                    mixed = volume.mixed(b, (k - 1.0) as f32)?;
-                    (&matched, &mixed)
-                }
-                _ => (&matched, volume),
-            }
-        } else {
-            (image, volume)
-        };
-        let rejected;
-        let mask = match config.outlier_rejection {
-            None => mask,
-            Some(o) => {
-                let camera = Camera::new(detector, perturb(&p0, &pivot, &xi));
-                rejected = reject_outliers(&marcher, volume, &camera, &pivot, image, mask, o)?;
-                Some(&rejected)
-            }
-        };
-        let covered;
-        let mask = match config.scan_coverage {
-            None => mask,
-            Some(f) => {
-                let camera = Camera::new(detector, perturb(&p0, &pivot, &xi));
-                covered = within_scan(volume.scan_coverage(&camera, f)?, mask);
-                Some(&covered)
-            }
-        };
+        let start = Camera::new(detector, perturb(&p0, &pivot, &xi));
+        let inputs = refiner.level_inputs(li, &images[li], &start, &pivot)?;
+        if inputs.contrast.is_some() {
+            *contrast = inputs.contrast;
+        }
+        let (image, volume, mask, marcher) = (&*inputs.image, &*inputs.volume, inputs.mask.as_deref(), inputs.marcher);
         // After the matching and the rejection: the workspace follows the level's mask.
         let mut ws = LevelWorkspace::new(image, mask, config.sparse);
         let mut since_best = 0usize;
@@ -658,7 +686,7 @@ fn no_bone_part(factors: [usize; 3]) -> RefineError {
 
 /// The left Jacobian of SE(3)'s exponential at `xi`: `exp(xi + d) = exp(J d) exp(xi)` to first
 /// order, by central differences of exp and log (exact to ~1e-9, and only 12 exps per call).
-fn left_jacobian(xi: &Vector6<f64>) -> nalgebra::Matrix6<f64> {
+pub(crate) fn left_jacobian(xi: &Vector6<f64>) -> nalgebra::Matrix6<f64> {
     let inv = RigidTransform::exp(xi).inverse();
     let h = 1e-6;
     let mut j = nalgebra::Matrix6::zeros();

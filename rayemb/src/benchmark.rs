@@ -207,6 +207,42 @@ impl Benchmark {
     }
 }
 
+/// The angle (radians) between two cameras' viewing axes (CT world -> camera poses).
+///
+/// ```
+/// use rayemb::benchmark::viewing_angle;
+/// use rayemb::geom::{CArmPose, nalgebra::Point3};
+/// let a = CArmPose::new(-0.6, 0.0, 0.0, 850.0, Point3::origin()).world_to_camera();
+/// let b = CArmPose::new(0.8, 0.0, 0.0, 850.0, Point3::origin()).world_to_camera();
+/// assert!((viewing_angle(&a, &b) - 1.4).abs() < 1e-9);
+/// ```
+pub fn viewing_angle(a: &crate::geom::Pose, b: &crate::geom::Pose) -> f64 {
+    // The viewing axis (camera z) in CT world is the rotation's third row.
+    let (ra, rb) = (a.rotation().matrix(), b.rotation().matrix());
+    let cos = (0..3).map(|k| ra[(2, k)] * rb[(2, k)]).sum::<f64>();
+    cos.clamp(-1.0, 1.0).acos()
+}
+
+/// Every pair of views `(i, j)`, `i < j`, whose viewing axes are `min_rad` to `max_rad` apart,
+/// in order: the view pairs of a multi-view evaluation.
+///
+/// ```
+/// use rayemb::benchmark::view_pairs;
+/// use rayemb::geom::{CArmPose, nalgebra::Point3};
+/// let views: Vec<_> = [-0.7, -0.6, 0.0, 0.7, 0.9]
+///     .map(|lao| CArmPose::new(lao, 0.0, 0.0, 850.0, Point3::origin()).world_to_camera())
+///     .into();
+/// let pairs = view_pairs(&views, 60f64.to_radians(), 110f64.to_radians());
+/// // 80, 92, 74 and 86 degrees apart; view 2 is within 60 degrees of every other.
+/// assert_eq!(pairs, vec![(0, 3), (0, 4), (1, 3), (1, 4)]);
+/// ```
+pub fn view_pairs(poses: &[crate::geom::Pose], min_rad: f64, max_rad: f64) -> Vec<(usize, usize)> {
+    (0..poses.len())
+        .flat_map(|i| (i + 1..poses.len()).map(move |j| (i, j)))
+        .filter(|&(i, j)| (min_rad..=max_rad).contains(&viewing_angle(&poses[i], &poses[j])))
+        .collect()
+}
+
 /// Reads a landmark list (`{"landmarks": [{"name", "world_mm", ...}, ...]}`, a benchmark's
 /// `landmarks.json`, also what [`crate::embed::FixedLandmarkTrainer`] is given); an error on a
 /// missing, malformed or empty list.

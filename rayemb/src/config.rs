@@ -6,7 +6,7 @@ use crate::embed::{ShiftEnsemble, Weights};
 use crate::error::RayembError;
 use crate::geom::{Detector, TemplateGrid};
 use crate::pnp::PnpConfig;
-use crate::refine::RefineConfig;
+use crate::refine::{RefineConfig, Settle};
 use crate::subspace::TtaConfig;
 
 /// Settings of [`Registration`](crate::Registration): what a preparation of the CT fixes
@@ -95,6 +95,10 @@ pub struct RegistrationConfig {
     /// flat one, so this check holds on X-rays where [`low_similarity`](Self::low_similarity)
     /// cannot; docs/physics.md has the views it was chosen on. Default 0.03; `None`: no check.
     pub flat_similarity: Option<f64>,
+    /// The joint refinement's last phase in [`Registration::register_views`](crate::Registration::register_views)
+    /// ([`Settle`]: falling steps at the last level, where a view pair's error is its views'
+    /// lateral precision). `None`: the schedule alone.
+    pub views_settle: Option<Settle>,
 }
 
 impl Default for RegistrationConfig {
@@ -109,6 +113,7 @@ impl Default for RegistrationConfig {
             prune_hypotheses: true,
             low_similarity: Some(LOW_SIMILARITY),
             flat_similarity: Some(FLAT_SIMILARITY),
+            views_settle: Some(Settle::default()),
         }
     }
 }
@@ -158,6 +163,9 @@ impl RegistrationConfig {
         self.tta.search.validate()?;
         if let Some(refine) = &self.refine {
             refine.validate()?;
+        }
+        if let Some(settle) = &self.views_settle {
+            settle.validate()?;
         }
         Ok(())
     }

@@ -17,6 +17,9 @@ pub enum RayembError {
         /// Why.
         reason: String,
     },
+    /// A multi-view registration given no views.
+    #[error("a multi-view registration needs at least one view; none was given")]
+    NoViews,
     /// An X-ray whose size is not its detector's.
     #[error("the X-ray is {} x {} px, its detector {} x {}", got[0], got[1], expected[0], expected[1])]
     XraySize {

@@ -67,6 +67,7 @@ pub use rayemb_pnp as pnp;
 pub use rayemb_refine as refine;
 pub use rayemb_subspace as subspace;
 pub use registration::{
-    Hypothesis, PoseEstimate, PrepareConfig, Registration, RegistrationConfig, RegistrationResult, Warning,
+    Hypothesis, MultiViewResult, PoseEstimate, PrepareConfig, Registration, RegistrationConfig, RegistrationResult,
+    View, ViewResult, Warning,
 };
 pub use xray::Xray;

@@ -22,8 +22,11 @@ use crate::refine::{RefineRun, Refinement, Refiner, global_ncc};
 use crate::subspace::{TemplateBank, TtaConfig};
 use crate::xray::{WorkingXray, Xray};
 
+mod multi_view;
+
 pub use crate::config::{PrepareConfig, RegistrationConfig};
 pub use crate::result::{Hypothesis, PoseEstimate, RegistrationResult, Timings, Warning};
+pub use multi_view::{MultiViewResult, View, ViewResult};
 
 /// A PnP start carried through refinement.
 struct Finished {

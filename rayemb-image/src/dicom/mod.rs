@@ -89,6 +89,8 @@ pub mod attr {
         PIXEL_SPACING = PIXEL_SPACING, "PixelSpacing";
         SOURCE_TO_DETECTOR = DISTANCE_SOURCE_TO_DETECTOR, "DistanceSourceToDetector";
         SOURCE_TO_PATIENT = DISTANCE_SOURCE_TO_PATIENT, "DistanceSourceToPatient";
+        POSITIONER_PRIMARY_ANGLE = POSITIONER_PRIMARY_ANGLE, "PositionerPrimaryAngle";
+        POSITIONER_SECONDARY_ANGLE = POSITIONER_SECONDARY_ANGLE, "PositionerSecondaryAngle";
         INTENSITY_RELATIONSHIP = PIXEL_INTENSITY_RELATIONSHIP, "PixelIntensityRelationship";
         INTENSITY_SIGN = PIXEL_INTENSITY_RELATIONSHIP_SIGN, "PixelIntensityRelationshipSign";
         RESCALE_SLOPE = RESCALE_SLOPE, "RescaleSlope";
@@ -294,6 +296,16 @@ impl DicomFile {
             Ok(v) if v.is_finite() => Ok(Some(v)),
             Ok(_) => Err(self.invalid(attr, "not finite")),
             Err(err) => Err(self.invalid(attr, error_chain(&err))),
+        }
+    }
+
+    /// An angle in degrees within `[-180, 180]`, `None` when absent.
+    pub fn angle_deg(&self, attr: Attr) -> Result<Option<f64>, ImageError> {
+        match self.finite(attr)? {
+            Some(v) if !(-180.0..=180.0).contains(&v) => {
+                Err(self.invalid(attr, "an angle must lie in [-180, 180] degrees"))
+            }
+            v => Ok(v),
         }
     }
 

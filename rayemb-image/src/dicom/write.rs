@@ -40,6 +40,10 @@ pub struct DicomXrayOptions {
     pub source_to_detector_mm: Option<f64>,
     /// Distance Source to Patient in mm. Default `None`.
     pub source_to_patient_mm: Option<f64>,
+    /// Positioner Primary and Secondary Angle `[primary, secondary]` in degrees (LAO and
+    /// cranial positive), in `[-180, 180]`. Default `None`.
+    #[serde(default)]
+    pub positioner_angles_deg: Option<[f64; 2]>,
     /// Pixel Intensity Relationship and its sign (`+1` or `-1`). Default `None`.
     pub intensity_relationship: Option<(IntensityRelationship, i8)>,
     /// Rescale `(slope, intercept)`: pixel values `v` are stored as `round((v - intercept) /
@@ -56,6 +60,7 @@ impl Default for DicomXrayOptions {
             pixel_spacing_mm: None,
             source_to_detector_mm: None,
             source_to_patient_mm: None,
+            positioner_angles_deg: None,
             intensity_relationship: None,
             rescale: None,
         }
@@ -93,6 +98,12 @@ impl DicomXrayOptions {
         self
     }
 
+    /// Sets [`positioner_angles_deg`](Self::positioner_angles_deg) (default `None`).
+    pub fn with_positioner_angles_deg(mut self, primary: f64, secondary: f64) -> Self {
+        self.positioner_angles_deg = Some([primary, secondary]);
+        self
+    }
+
     /// Sets [`intensity_relationship`](Self::intensity_relationship) (default `None`).
     pub fn with_intensity_relationship(mut self, relationship: IntensityRelationship, sign: i8) -> Self {
         self.intensity_relationship = Some((relationship, sign));
@@ -121,6 +132,9 @@ impl DicomXrayOptions {
             if let Some(d) = d.filter(|&d| !positive(d)) {
                 return bad(what, format!("{d} mm (must be positive)"));
             }
+        }
+        if let Some(a) = self.positioner_angles_deg.filter(|a| !a.iter().all(|v| (-180.0..=180.0).contains(v))) {
+            return bad("DICOM positioner angles", format!("{a:?} degrees (must lie in [-180, 180])"));
         }
         if let Some((_, sign)) = self.intensity_relationship.filter(|&(_, s)| s != 1 && s != -1) {
             return bad("DICOM intensity relationship sign", format!("{sign} (must be +1 or -1)"));
@@ -233,6 +247,10 @@ impl Image {
         }
         if let Some(d) = options.source_to_patient_mm {
             obj.put(ds(SOURCE_TO_PATIENT, &[d]));
+        }
+        if let Some([primary, secondary]) = options.positioner_angles_deg {
+            obj.put(ds(POSITIONER_PRIMARY_ANGLE, &[primary]));
+            obj.put(ds(POSITIONER_SECONDARY_ANGLE, &[secondary]));
         }
         if let Some((relationship, sign)) = options.intensity_relationship {
             obj.put(text(INTENSITY_RELATIONSHIP, VR::CS, relationship.as_dicom()));

@@ -135,6 +135,12 @@ pub(crate) fn read_dicom(bytes: &[u8], path: &Path) -> Result<XrayFile, ImageErr
         pixel_spacing_mm,
         source_to_detector_mm: a.length_mm(SOURCE_TO_DETECTOR)?,
         source_to_patient_mm: a.length_mm(SOURCE_TO_PATIENT)?,
+        positioner_angles_deg: match (a.angle_deg(POSITIONER_PRIMARY_ANGLE)?, a.angle_deg(POSITIONER_SECONDARY_ANGLE)?)
+        {
+            (Some(primary), Some(secondary)) => Some([primary, secondary]),
+            (Some(primary), None) => Some([primary, 0.0]),
+            _ => None,
+        },
         photometric: Some(photometric),
         intensity_relationship,
         intensity_sign,
