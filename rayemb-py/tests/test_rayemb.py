@@ -189,3 +189,16 @@ def test_the_same_pose_as_the_command():
         again = rayemb.Registration.load_prepared(prepared, detector=det, weights=WEIGHTS)
         ours = again.register(np.load(image), intensity="line-integral").world_to_camera
     assert np.array_equal(ours, from_cli), f"{ours} != {from_cli}"
+
+
+def test_a_dicom_series_reads_as_its_nifti_conversion():
+    """The Visible Human slices of ../shared/data/dicom-vhf (CI has them) against vhf.nii.gz,
+    whose slices 60-79 they are."""
+    shared = Path(os.environ.get("SHARED", REPO.parent / "shared")) / "data"
+    if not (shared / "dicom-vhf").is_dir():
+        pytest.skip(f"needs {shared / 'dicom-vhf'} (CI has it)")
+    series = rayemb.Volume.from_dicom(shared / "dicom-vhf")
+    full = rayemb.Volume.from_nifti(shared / "vhf.nii.gz")
+    a, b = series.to_array(), full.to_array()
+    assert a.shape[:2] == b.shape[:2] and a.shape[2] == 20
+    assert np.array_equal(a, b[:, :, 60:80])
