@@ -47,10 +47,7 @@ pub(crate) fn render<'py>(
 /// `DRR(..., orientation="AP", reverse_x_axis=True)` renders as this pose, with DiffDRR's world
 /// centred at `volume_center` (CT world, mm; DiffDRR centres it on the volume: `ct.center`).
 #[pyfunction]
-pub(crate) fn to_diffdrr(
-    world_to_camera: PyReadonlyArray2<'_, f64>,
-    volume_center: Vec3,
-) -> PyResult<(Vec3, Vec3)> {
+pub(crate) fn to_diffdrr(world_to_camera: PyReadonlyArray2<'_, f64>, volume_center: Vec3) -> PyResult<(Vec3, Vec3)> {
     let pose = pose_from(&world_to_camera)?;
     let center = Point3::new(volume_center.0, volume_center.1, volume_center.2);
     // The isocentre is the foot of the perpendicular from the centre onto the central ray:
@@ -86,6 +83,35 @@ pub(crate) fn from_diffdrr<'py>(
     )
     .map_err(error)?;
     Ok(array4(py, &view.world_to_camera().to_matrix4()))
+}
+
+/// DiffDRR's camera axes against rayemb's: x and y reversed (a half turn about the beam).
+fn diffdrr_flip() -> rayemb::geom::nalgebra::Matrix4<f64> {
+    rayemb::geom::nalgebra::Matrix4::from_diagonal(&rayemb::geom::nalgebra::Vector4::new(-1.0, -1.0, 1.0, 1.0))
+}
+
+/// DiffDRR 0.6.1's pose matrix (its `RigidTransform`, camera -> world, 4 x 4, mm) of
+/// `world_to_camera`, in the same world: DiffDRR's camera has x and y reversed against rayemb's
+/// (a half turn about the beam; `reverse_x_axis=True` reads its detector out mirrored back).
+#[pyfunction]
+pub(crate) fn to_diffdrr_matrix<'py>(
+    py: Python<'py>,
+    world_to_camera: PyReadonlyArray2<'_, f64>,
+) -> PyResult<Bound<'py, PyArray2<f64>>> {
+    let c2w = pose_from(&world_to_camera)?.inverse().to_matrix4();
+    Ok(array4(py, &(c2w * diffdrr_flip())))
+}
+
+/// The pose (4 x 4, world -> camera) of DiffDRR 0.6.1's pose matrix `camera_to_world` (its
+/// `RigidTransform`, 4 x 4, mm), the inverse of [`to_diffdrr_matrix`].
+#[pyfunction]
+pub(crate) fn from_diffdrr_matrix<'py>(
+    py: Python<'py>,
+    camera_to_world: PyReadonlyArray2<'_, f64>,
+) -> PyResult<Bound<'py, PyArray2<f64>>> {
+    let m = matrix4(&camera_to_world, "camera_to_world")? * diffdrr_flip();
+    let pose = Pose::from_matrix4(&m).map_err(error)?.inverse();
+    Ok(array4(py, &pose.to_matrix4()))
 }
 
 /// rayemb's built-in phantom (a seeded synthetic body with bones, HU) and its bone mask: a CT

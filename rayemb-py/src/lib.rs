@@ -33,6 +33,8 @@ fn _rayemb(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(convert::render, m)?)?;
     m.add_function(wrap_pyfunction!(convert::to_diffdrr, m)?)?;
     m.add_function(wrap_pyfunction!(convert::from_diffdrr, m)?)?;
+    m.add_function(wrap_pyfunction!(convert::to_diffdrr_matrix, m)?)?;
+    m.add_function(wrap_pyfunction!(convert::from_diffdrr_matrix, m)?)?;
     m.add_function(wrap_pyfunction!(convert::phantom, m)?)?;
     Ok(())
 }

@@ -139,6 +139,14 @@ def test_diffdrr_parameters_render_diffdrrs_own_drrs():
         rotation, translation = rayemb.to_diffdrr(pose, ct.center)
         assert np.allclose(rotation, meta["euler_zxy_rad"], atol=1e-9), case.name
         assert np.allclose(translation, meta["translation_mm"], atol=1e-6), case.name
+        # DiffDRR's pose matrix (its RigidTransform, camera -> world) of the same view, both ways.
+        c2w = np.array(meta["camera_to_world"])
+        assert np.allclose(rayemb.to_diffdrr_matrix(pose), c2w, atol=1e-4), case.name
+        from_matrix = rayemb.from_diffdrr_matrix(c2w)
+        assert np.allclose(from_matrix, pose, atol=1e-4), case.name
+        again = rayemb.render(ct, from_matrix, det)
+        c = again - again.mean()
+        assert float((c * b).sum() / np.sqrt((c * c).sum() * (b * b).sum())) >= 0.999, case.name
 
 
 def test_bad_input_is_a_rayemb_error_with_the_message(scene):

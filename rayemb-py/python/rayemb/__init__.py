@@ -18,9 +18,11 @@ from ._rayemb import (
     Volume,
     __version__,
     from_diffdrr,
+    from_diffdrr_matrix,
     phantom,
     render,
     to_diffdrr,
+    to_diffdrr_matrix,
 )
 
 __all__ = [
@@ -32,7 +34,9 @@ __all__ = [
     "Volume",
     "__version__",
     "from_diffdrr",
+    "from_diffdrr_matrix",
     "phantom",
     "render",
     "to_diffdrr",
+    "to_diffdrr_matrix",
 ]
