@@ -131,3 +131,47 @@ proptest! {
         let _ = LabelMap::from_nifti_labels_bytes(&bytes);
     }
 }
+
+/// The resident set of this process (bytes), from /proc (Linux); `None` elsewhere.
+fn resident_bytes() -> Option<u64> {
+    let statm = std::fs::read_to_string("/proc/self/statm").ok()?;
+    Some(statm.split_whitespace().nth(1)?.parse::<u64>().ok()? * 4096)
+}
+
+/// A NIfTI file whose header claims `dims` (f32) followed by `data` bytes.
+fn claiming(dims: [i16; 3], data: usize) -> Vec<u8> {
+    let mut bytes = nifti_bytes(&small_volume());
+    bytes.truncate(352);
+    for (a, d) in dims.iter().enumerate() {
+        bytes[42 + 2 * a..44 + 2 * a].copy_from_slice(&d.to_le_bytes());
+    }
+    bytes.resize(352 + data, 0);
+    bytes
+}
+
+#[test]
+fn a_file_claiming_more_voxels_than_the_limit_is_refused_before_they_are_read() {
+    // 2^45 voxels claimed by a 352-byte file; 2^30 by a gzip bomb of 1 GiB of zeros (1 MB packed).
+    let err = Volume::from_nifti_bytes(&claiming([32767, 32767, 32767], 0)).unwrap_err();
+    assert!(err.to_string().contains("more than the 536870912"), "{err}");
+    let bomb = {
+        use std::io::Write;
+        let mut gz = flate2::write::GzEncoder::new(Vec::new(), flate2::Compression::fast());
+        gz.write_all(&claiming([1024, 1024, 1024], 0)).unwrap_or_else(|e| panic!("{e}"));
+        let zeros = vec![0u8; 1 << 24];
+        for _ in 0..64 {
+            gz.write_all(&zeros).unwrap_or_else(|e| panic!("{e}"));
+        }
+        gz.finish().unwrap_or_else(|e| panic!("{e}"))
+    };
+    assert!(bomb.len() < 8 << 20, "{} bytes packed", bomb.len());
+    let before = resident_bytes();
+    let err = Volume::from_nifti_bytes(&bomb).unwrap_err();
+    assert!(err.to_string().contains("claims 1073741824 voxels"), "{err}");
+    if let (Some(a), Some(b)) = (before, resident_bytes()) {
+        assert!(b < a + (64 << 20), "reading the bomb took {} MiB", (b.saturating_sub(a)) >> 20);
+    }
+    // Just under the limit, a header with too few voxel bytes is the truncation error it was.
+    let err = Volume::from_nifti_bytes(&claiming([1024, 1024, 512], 16)).unwrap_err();
+    assert!(err.to_string().contains("truncated"), "{err}");
+}

@@ -48,7 +48,7 @@ mod volume;
 pub use attenuation::{BONE_HU, HuConversion, MU_WATER};
 pub use error::DrrError;
 pub use mask::{BoneSource, Mask, TOTALSEGMENTATOR_BONES};
-pub use nifti::nifti_bytes;
+pub use nifti::{MAX_VOXELS, nifti_bytes};
 pub use phantom::{Phantom, PhantomBuilder, PhantomLabel};
 pub use render::{RayExtent, Renderer};
 pub use siddon::Siddon;

@@ -14,7 +14,13 @@ use nifti::{Endianness, NiftiHeader, NiftiType};
 use crate::error::DrrError;
 use crate::volume::{LabelMap, Volume};
 
-/// Largest decompressed file accepted (8 GiB): a guard against decompression bombs.
+/// The largest volume read: 2^29 voxels (a 1024 x 1024 x 512 CT, 2 GiB as `f32`). Checked
+/// from the header, before the voxels are decompressed or allocated, so that a file claiming
+/// more is refused instead of exhausting memory (reading holds the voxels about four times over
+/// for a moment: the file's bytes, their values, the volume).
+pub const MAX_VOXELS: usize = 1 << 29;
+
+/// Largest decompressed file accepted when its header cannot bound it (8 GiB).
 const MAX_DECOMPRESSED: u64 = 8 << 30;
 
 /// Reads a file, gunzipping it when it starts with the gzip magic (whatever its name).
@@ -25,15 +31,39 @@ fn read_bytes(path: &Path) -> Result<Vec<u8>, DrrError> {
 
 fn gunzip_if_needed(raw: Vec<u8>) -> Result<Vec<u8>, DrrError> {
     if raw.len() >= 2 && raw[0] == 0x1f && raw[1] == 0x8b {
-        let mut out = Vec::with_capacity(raw.len() * 4);
-        flate2::read::MultiGzDecoder::new(&raw[..])
-            .take(MAX_DECOMPRESSED)
-            .read_to_end(&mut out)
-            .map_err(|e| DrrError::nifti(format!("gzip stream is corrupt or truncated: {e}")))?;
+        let corrupt = |e: std::io::Error| DrrError::nifti(format!("gzip stream is corrupt or truncated: {e}"));
+        let mut decoder = flate2::read::MultiGzDecoder::new(&raw[..]);
+        // The header first: it says how many bytes the voxels take, so that a bomb is never
+        // decompressed past them.
+        let mut out = Vec::with_capacity(352);
+        decoder.by_ref().take(352).read_to_end(&mut out).map_err(corrupt)?;
+        let limit = match NiftiHeader::from_reader(&out[..out.len().min(348)]) {
+            Ok(h) => {
+                let ndim = usize::from(h.dim[0]).clamp(1, 3);
+                let n = (1..=ndim).map(|a| u128::from(h.dim[a])).product::<u128>();
+                check_voxel_count(n)?;
+                let elem = u128::try_from(h.bitpix).unwrap_or(8).max(8) / 8;
+                let offset = if h.vox_offset.is_finite() && h.vox_offset > 0.0 { h.vox_offset as u128 } else { 352 };
+                u64::try_from(offset + n * elem).unwrap_or(MAX_DECOMPRESSED).min(MAX_DECOMPRESSED)
+            }
+            // `parse` names what is wrong with the header.
+            Err(_) => out.len() as u64,
+        };
+        decoder.take(limit.saturating_sub(out.len() as u64)).read_to_end(&mut out).map_err(corrupt)?;
         Ok(out)
     } else {
         Ok(raw)
     }
+}
+
+/// Refuses a volume of more than [`MAX_VOXELS`] voxels.
+fn check_voxel_count(n: u128) -> Result<(), DrrError> {
+    if n > MAX_VOXELS as u128 {
+        return Err(DrrError::nifti(format!(
+            "the header claims {n} voxels, more than the {MAX_VOXELS} rayemb reads (MAX_VOXELS)"
+        )));
+    }
+    Ok(())
 }
 
 /// A parsed and validated NIfTI file: header facts and the voxel bytes.
@@ -83,6 +113,7 @@ fn parse(bytes: Vec<u8>) -> Result<RawNifti, DrrError> {
         other => return Err(DrrError::nifti(format!("unsupported datatype {other:?}"))),
     };
     let n = dims[0] * dims[1] * dims[2];
+    check_voxel_count(n as u128)?;
     let vox_offset = header.vox_offset;
     if !vox_offset.is_finite() || vox_offset < 348.0 {
         return Err(DrrError::nifti(format!("vox_offset {vox_offset} is before the end of the header")));
