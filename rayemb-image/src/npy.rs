@@ -13,6 +13,25 @@ pub(crate) fn read_npy(bytes: &[u8], path: &Path) -> Result<XrayFile, ImageError
     let decode_error =
         |reason: String| ImageError::Decode { path: path.to_path_buf(), format: XrayFormat::Npy, reason };
     let unsupported_shape = |shape: Vec<u64>| ImageError::UnsupportedShape { path: path.to_path_buf(), shape };
+    // npyz allocates the header length the file states before reading it (4 GB from a 15-byte
+    // file, found by fuzzing), so the length is checked against the bytes first.
+    if let Some((len, start)) = header_length(bytes)
+        && start as u64 + len as u64 > bytes.len() as u64
+    {
+        return Err(decode_error(format!(
+            "the header claims {len} bytes from offset {start}, the file has {}",
+            bytes.len()
+        )));
+    }
+    // npyz parses the header with a backtracking grammar that takes minutes on a couple of
+    // hundred nested braces (found by fuzzing); a real header is one flat dict.
+    if let Some(depth) = header_text(bytes).map(nesting_depth)
+        && depth > MAX_HEADER_NESTING
+    {
+        return Err(decode_error(format!(
+            "the header nests {depth} brackets deep, more than the {MAX_HEADER_NESTING} of an npy header"
+        )));
+    }
     // npyz multiplies the dimensions unchecked (a panic in debug builds for a crafted header),
     // so the shape is vetted before npyz sees it.
     if let Some(shape) = header_shape(bytes) {
@@ -92,14 +111,44 @@ pub(crate) fn read_npy(bytes: &[u8], path: &Path) -> Result<XrayFile, ImageError
 
 /// The `'shape'` tuple of an npy header, when it can be read as plain integers; `None` leaves
 /// the judgement to npyz.
+/// The header's length and where it starts: version 1 has a 2-byte length at offset 8,
+/// versions 2 and 3 a 4-byte one; `None` for other versions and files too short to say.
+fn header_length(bytes: &[u8]) -> Option<(usize, usize)> {
+    match *bytes.get(6)? {
+        1 => Some((usize::from(u16::from_le_bytes(bytes.get(8..10)?.try_into().ok()?)), 10)),
+        2 | 3 => Some((usize::try_from(u32::from_le_bytes(bytes.get(8..12)?.try_into().ok()?)).ok()?, 12)),
+        _ => None,
+    }
+}
+
+/// The deepest nesting of brackets an npy header holds: the dict, a structured dtype's list of
+/// tuples, and a sub-array's shape inside them.
+const MAX_HEADER_NESTING: usize = 4;
+
+/// The header's bytes, where the file holds them.
+fn header_text(bytes: &[u8]) -> Option<&[u8]> {
+    let (len, start) = header_length(bytes)?;
+    bytes.get(start..start.checked_add(len)?)
+}
+
+/// The deepest nesting of `(`, `[` and `{` in `text`, closing brackets unmatched or not.
+fn nesting_depth(text: &[u8]) -> usize {
+    let (mut depth, mut deepest) = (0usize, 0usize);
+    for b in text {
+        match b {
+            b'(' | b'[' | b'{' => {
+                depth += 1;
+                deepest = deepest.max(depth);
+            }
+            b')' | b']' | b'}' => depth = depth.saturating_sub(1),
+            _ => {}
+        }
+    }
+    deepest
+}
+
 fn header_shape(bytes: &[u8]) -> Option<Vec<u64>> {
-    // Version 1 has a 2-byte header length at offset 8, versions 2 and 3 a 4-byte one.
-    let (len, start): (usize, usize) = match *bytes.get(6)? {
-        1 => (usize::from(u16::from_le_bytes(bytes.get(8..10)?.try_into().ok()?)), 10),
-        2 | 3 => (usize::try_from(u32::from_le_bytes(bytes.get(8..12)?.try_into().ok()?)).ok()?, 12),
-        _ => return None,
-    };
-    let text = std::str::from_utf8(bytes.get(start..start.checked_add(len)?)?).ok()?;
+    let text = std::str::from_utf8(header_text(bytes)?).ok()?;
     // The key, not a record field of the same name: it is the one followed by a colon.
     ["'shape'", "\"shape\""].iter().flat_map(|key| text.match_indices(key)).find_map(|(at, key)| {
         let rest = text[at + key.len()..].trim_start().strip_prefix(':')?.trim_start().strip_prefix('(')?;
@@ -128,6 +177,33 @@ mod tests {
         let record = npy_with_header("{'descr': [('shape', '<f4')], 'fortran_order': False, 'shape': (2, 2), }");
         assert_eq!(header_shape(&record), Some(vec![2, 2]));
         assert_eq!(header_shape(b"\x93NUMPY\x01"), None);
+    }
+
+    #[test]
+    fn a_header_length_the_file_does_not_hold_is_refused_before_it_is_allocated() {
+        // The fuzzer's 15 bytes: version 3, a header length of 0xFFF10876.
+        let bytes = b"\x93NUMPY\x03\x00\x76\x08\xf1\xff\xff\xff\x5e";
+        let err = read_npy(bytes, Path::new("x.npy")).unwrap_err();
+        assert!(err.to_string().contains("claims 4293986422 bytes from offset 12, the file has 15"), "{err}");
+        // Version 1: 2-byte length.
+        let mut short = npy_with_header("{'descr': '<f4', 'fortran_order': False, 'shape': (1, 1), }\n");
+        short.truncate(20);
+        let err = read_npy(&short, Path::new("x.npy")).unwrap_err();
+        assert!(err.to_string().contains("the file has 20"), "{err}");
+    }
+
+    #[test]
+    fn a_deeply_nested_header_is_refused_before_it_is_parsed() {
+        // The fuzzer's hang: a dict opened 150 times (npyz's grammar backtracks for minutes).
+        let header = format!("{{'descr': '<f4', 'fortran_order': False, 'shape': (64, 64),{}", "{".repeat(150));
+        let t = std::time::Instant::now();
+        let err = read_npy(&npy_with_header(&header), Path::new("x.npy")).unwrap_err();
+        assert!(err.to_string().contains("nests 151 brackets deep"), "{err}");
+        assert!(t.elapsed().as_secs_f64() < 1.0);
+        // A structured dtype with a sub-array nests four deep: read as far as its dtype.
+        let record = npy_with_header("{'descr': [('a', '<f4', (2,))], 'fortran_order': False, 'shape': (1, 1), }");
+        let err = read_npy(&record, Path::new("x.npy")).unwrap_err();
+        assert!(!err.to_string().contains("nests"), "{err}");
     }
 
     #[test]
