@@ -157,7 +157,8 @@ impl PyRegistration {
     }
 
     /// A registration from a prepared CT (`save_prepared`, `rayemb prepare`) for X-rays of
-    /// `detector` (default: the detector it was prepared for), with the weights it was made
+    /// `detector` (any whose working resolution is the one prepared; default: that working
+    /// detector itself, for X-rays already at the working size), with the weights it was made
     /// with and its settings.
     #[staticmethod]
     #[pyo3(signature = (path, detector=None, weights=None))]
