@@ -55,8 +55,8 @@ use crate::magsac::MagsacLoss;
 use crate::problem::{Problem, pose_gap};
 use crate::sampler::{Prosac, Sampler, required_iterations};
 use crate::solver::{
-    LO_LM_STEPS, LO_MIN_GAIN, MIN_REFIT_POINTS, NoiseModel, PnpSolver, SIGMA_FLOOR_RATIO, Scored, fill_weights,
-    flat_sample, squared_residuals, weighted,
+    LO_LM_STEPS, LO_MIN_GAIN, MIN_REFIT_POINTS, NoiseModel, PnpSolver, SIGMA_FLOOR_RATIO, Scored, consensus,
+    fill_weights, flat_sample, squared_residuals, weighted,
 };
 
 /// One calibrated camera of a rig: what it sees and where it is.
@@ -253,21 +253,7 @@ impl PnpSolver {
             max_iterations = required_iterations(candidate.inliers, total, m, cfg.confidence, cfg.max_iterations);
         }
 
-        let found = match (best, outside, cfg.depth_range_mm) {
-            (Some(found), _, _) if found.inliers >= m => found,
-            (_, Some(o), Some([near_mm, far_mm])) if o.inliers >= m => {
-                return Err(PnpError::OutsideDepthRange {
-                    rejected: out_of_range,
-                    outside_inliers: o.inliers,
-                    near_mm,
-                    far_mm,
-                });
-            }
-            (best, _, _) => {
-                let inliers = best.map_or(0, |b| b.inliers);
-                return Err(PnpError::NoConsensus { inliers, required: m, iterations });
-            }
-        };
+        let found = consensus(best, outside, cfg.depth_range_mm, m, out_of_range, iterations)?;
         let (polished, mut fits) = match cfg.final_fit {
             FinalFit::MaximumLikelihood => polish_likelihood(&mut rig, &magsac, found, cfg),
             FinalFit::SigmaConsensus => {

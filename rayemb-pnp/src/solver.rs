@@ -259,21 +259,7 @@ impl PnpSolver {
         if let Some(b) = behind.filter(|b| b.inliers >= m && b.loss < front_loss) {
             return Err(PnpError::BehindCamera { behind: b.inliers, in_front });
         }
-        let found = match (best, outside, cfg.depth_range_mm) {
-            (Some(found), _, _) if found.inliers >= m => found,
-            (_, Some(o), Some([near_mm, far_mm])) if o.inliers >= m => {
-                return Err(PnpError::OutsideDepthRange {
-                    rejected: out_of_range,
-                    outside_inliers: o.inliers,
-                    near_mm,
-                    far_mm,
-                });
-            }
-            (best, _, _) => {
-                let inliers = best.map_or(0, |b| b.inliers);
-                return Err(PnpError::NoConsensus { inliers, required: m, iterations });
-            }
-        };
+        let found = consensus(best, outside, cfg.depth_range_mm, m, out_of_range, iterations)?;
         let (polished, num_inliers, rmse_px) = match cfg.final_fit {
             FinalFit::MaximumLikelihood => {
                 polish_likelihood(&points, problem, &magsac, found, &mut weights, &mut residuals, cfg)
@@ -324,6 +310,29 @@ pub fn solve_pnp(
     config: &PnpConfig,
 ) -> Result<PnpResult, PnpError> {
     PnpSolver::new(*config)?.solve(correspondences, intrinsics)
+}
+
+/// The consensus pose a robust loop found: the best pose with at least `m` inliers, else the
+/// error that says why there is none (the depth range dropped the poses that had them, or none
+/// had them).
+pub(crate) fn consensus(
+    best: Option<Scored>,
+    outside: Option<Scored>,
+    depth_range_mm: Option<[f64; 2]>,
+    m: usize,
+    out_of_range: usize,
+    iterations: usize,
+) -> Result<Scored, PnpError> {
+    match (best, outside, depth_range_mm) {
+        (Some(found), _, _) if found.inliers >= m => Ok(found),
+        (_, Some(o), Some([near_mm, far_mm])) if o.inliers >= m => {
+            Err(PnpError::OutsideDepthRange { rejected: out_of_range, outside_inliers: o.inliers, near_mm, far_mm })
+        }
+        (best, _, _) => {
+            let inliers = best.map_or(0, |b| b.inliers);
+            Err(PnpError::NoConsensus { inliers, required: m, iterations })
+        }
+    }
 }
 
 /// Whether the four sampled points are (numerically) coplanar while the cloud is not.
