@@ -153,6 +153,15 @@ fn bad_inputs_are_named_with_exit_code_3() {
     let mut args = base(&xray);
     args[4] = s.path("other.nii");
     run(args, "dimensions");
+    // A --config file that is not JSON, and one whose field has the wrong type.
+    std::fs::write(s.path("bad.json"), "{points: 12").unwrap();
+    let mut args = base(&xray);
+    args.extend(["--config".to_string(), s.path("bad.json")]);
+    run(args, "--config");
+    std::fs::write(s.path("typed.json"), r#"{"points": "many"}"#).unwrap();
+    let mut args = base(&xray);
+    args.extend(["--config".to_string(), s.path("typed.json")]);
+    run(args, "invalid type");
     // An unknown intensity model.
     let mut args = base(&xray);
     args.extend(["--intensity", "log"].map(String::from));
@@ -652,6 +661,20 @@ fn two_views_register_together_from_their_dicom_angles_or_a_calibration() {
     let mut args = base.to_vec();
     args.extend(["--calibration", &calibration]);
     fails_with_input_error(&args, "1 views for 2 --xray files");
+    // Malformed files, a skewed K and a camera_from_rig that is not rigid are named.
+    let bad_calibration = |json: serde_json::Value, says: &str| {
+        std::fs::write(&calibration, json.to_string()).unwrap();
+        let mut args = base.to_vec();
+        args.extend(["--calibration", &calibration]);
+        fails_with_input_error(&args, says);
+    };
+    bad_calibration(serde_json::json!({"views": [1, 2]}), "--calibration");
+    let mut skewed = cameras.clone();
+    skewed[1]["K"][0][1] = 3.0.into();
+    bad_calibration(serde_json::json!({"views": skewed}), "--calibration view 1: K");
+    let mut stretched = cameras.clone();
+    stretched[0]["camera_from_rig"][0][0] = 2.0.into();
+    bad_calibration(serde_json::json!({"views": stretched}), "--calibration view 0: camera_from_rig");
     // A PNG has no angles.
     Image::new(256, 256, vec![1.0; 256 * 256]).unwrap().save_png(s.path("plain.png"), &Default::default()).unwrap();
     let plain = s.path("plain.png");

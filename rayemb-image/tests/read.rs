@@ -477,3 +477,62 @@ fn reads_a_real_ct_slice_in_hounsfield_units() {
         assert_eq!(f64::from(x.image.data()[i]), slope * stored + intercept, "pixel {i}");
     }
 }
+
+/// The resident set of this process (bytes), from /proc (Linux); `None` elsewhere.
+fn resident_bytes() -> Option<u64> {
+    let statm = std::fs::read_to_string("/proc/self/statm").ok()?;
+    Some(statm.split_whitespace().nth(1)?.parse::<u64>().ok()? * 4096)
+}
+
+/// `tiff` (little-endian, as the image crate writes it) with its ImageWidth and ImageLength
+/// tags set to `side`, the strips left as they are.
+fn tiff_claiming(tiff: &[u8], side: u32) -> Vec<u8> {
+    let mut out = tiff.to_vec();
+    let u16_at = |b: &[u8], at: usize| u16::from_le_bytes([b[at], b[at + 1]]);
+    let ifd = u32::from_le_bytes(out[4..8].try_into().unwrap()) as usize;
+    for e in 0..usize::from(u16_at(&out, ifd)) {
+        let at = ifd + 2 + 12 * e;
+        if matches!(u16_at(&out, at), 256 | 257) {
+            // The value as a LONG, whatever type it had.
+            out[at + 2..at + 4].copy_from_slice(&4u16.to_le_bytes());
+            out[at + 8..at + 12].copy_from_slice(&side.to_le_bytes());
+        }
+    }
+    out
+}
+
+#[test]
+fn tiff_that_is_cut_short_or_claims_a_huge_image_is_an_error_within_bounded_memory() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("a.tif");
+    let raw: Vec<u16> = (0..64 * 64).map(|v| (v * 37 % 65536) as u16).collect();
+    let img = image::ImageBuffer::<image::Luma<u16>, _>::from_raw(64, 64, raw).unwrap();
+    write_image(&path, img.into(), image::ImageFormat::Tiff);
+    let good = std::fs::read(&path).unwrap();
+    assert!(XrayFile::from_bytes(&good).is_ok());
+    // Cut at every 97th length: a typed error, never a panic.
+    for len in (8..good.len()).step_by(97) {
+        let err = XrayFile::from_bytes(&good[..len]).unwrap_err();
+        assert!(matches!(err, ImageError::Decode { format: XrayFormat::Tiff, .. }), "{len} bytes: {err}");
+    }
+    // 2^20 x 2^20 pixels (a terabyte of 16-bit samples) claimed by an 8 kB file.
+    let before = resident_bytes();
+    let err = XrayFile::from_bytes(&tiff_claiming(&good, 1 << 20)).unwrap_err();
+    assert!(matches!(err, ImageError::Decode { format: XrayFormat::Tiff, .. }), "{err}");
+    if let (Some(a), Some(b)) = (before, resident_bytes()) {
+        assert!(b < a + (256 << 20), "reading it took {} MiB", b.saturating_sub(a) >> 20);
+    }
+    // Random byte flips past the header: any result, never a panic.
+    let mut state = 0x2545_F491_4F6C_DD1Du64;
+    for _ in 0..2000 {
+        let mut bytes = good.clone();
+        for _ in 0..1 + state % 4 {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            let at = 8 + (state as usize) % (bytes.len() - 8);
+            bytes[at] = (state >> 32) as u8;
+        }
+        let _ = XrayFile::from_bytes(&bytes);
+    }
+}
