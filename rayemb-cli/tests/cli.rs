@@ -700,3 +700,49 @@ fn two_views_register_together_from_their_dicom_angles_or_a_calibration() {
     args.extend(["--overlay", "x.png"]);
     fails_with_input_error(&args, "--overlay takes a single --xray");
 }
+
+#[test]
+fn a_prepare_killed_while_it_writes_leaves_the_old_file_whole() {
+    let s = Scene::new();
+    let (ct, bone, xray, w, config) =
+        (s.path("ct.nii"), s.path("bone.nii"), s.path("xray.dcm"), weights(), coarse_config(&s));
+    let out = s.path("ct.prepared.safetensors");
+    let args = |seed: u64| -> Vec<String> {
+        let a = ["prepare", "--ct", &ct, "--mask", &bone, "--weights", &w, "--xray", &xray, "--config", &config];
+        let mut a: Vec<String> = a.iter().map(|v| v.to_string()).collect();
+        a.extend(["--seed".into(), seed.to_string(), "--out".into(), out.clone()]);
+        a
+    };
+    let t = std::time::Instant::now();
+    let first = Command::new(env!("CARGO_BIN_EXE_rayemb")).args(args(0)).output().unwrap();
+    let whole_run = t.elapsed();
+    assert!(first.status.success(), "{}", String::from_utf8_lossy(&first.stderr));
+    // Later runs killed at times spread over the end of a run, where the file is written: the
+    // file is the old one or a new one, whole, whenever the kill lands.
+    let mut replaced = 0;
+    let mut previous = std::fs::read(&out).unwrap();
+    for k in 0..9u32 {
+        let mut child = Command::new(env!("CARGO_BIN_EXE_rayemb"))
+            .args(args(u64::from(k) + 1))
+            .stdout(std::process::Stdio::null())
+            .stderr(std::process::Stdio::null())
+            .spawn()
+            .unwrap();
+        std::thread::sleep(whole_run.mul_f64(0.82 + 0.025 * f64::from(k)));
+        let _ = child.kill();
+        let _ = child.wait();
+        let prepared = rayemb::prepared::PreparedCt::load(&out);
+        assert!(prepared.is_ok(), "after a kill at step {k}: {:?}", prepared.err());
+        let now = std::fs::read(&out).unwrap();
+        replaced += usize::from(now != previous);
+        previous = now;
+    }
+    eprintln!("{replaced} of 9 killed runs had replaced the file whole; a run takes {whole_run:?}");
+    // What a killed write leaves beside the file is its temporary, under a hidden name.
+    for entry in std::fs::read_dir(s.dir.path()).unwrap() {
+        let name = entry.unwrap().file_name().to_string_lossy().into_owned();
+        if name.contains("prepared") {
+            assert!(name == "ct.prepared.safetensors" || name.starts_with(".ct.prepared.safetensors.tmp"), "{name}");
+        }
+    }
+}

@@ -183,15 +183,10 @@ impl Weights {
     /// [`save`](Self::save) with extra tensors (see `to_bytes_with`).
     pub(crate) fn save_with(&self, path: &Path, extra: &[(String, Tensor)]) -> Result<(), EmbedError> {
         let bytes = self.to_bytes_with(extra)?;
-        let tmp = path.with_extension(format!("tmp{}", std::process::id()));
-        std::fs::write(&tmp, &bytes).map_err(|e| {
-            let _ = std::fs::remove_file(&tmp);
-            EmbedError::Io { path: path.to_path_buf(), source: e }
+        rayemb_image::write_atomically(path, "weights path", |tmp| {
+            std::fs::write(tmp, &bytes).map_err(|e| rayemb_image::ImageError::Io { path: tmp.into(), source: e })
         })?;
-        std::fs::rename(&tmp, path).map_err(|e| {
-            let _ = std::fs::remove_file(&tmp);
-            EmbedError::Io { path: path.to_path_buf(), source: e }
-        })
+        Ok(())
     }
 
     /// Reads weights written by [`save`](Self::save), on the CPU (every kernel of the encoder

@@ -27,7 +27,11 @@ pub fn write_atomically(
         .ok_or_else(|| ImageError::InvalidParameter { what, reason: format!("{} has no file name", path.display()) })?;
     // Same directory, so that the rename stays on one file system and is atomic.
     let tmp = path.with_file_name(format!(".{}.tmp{}", file_name.to_string_lossy(), std::process::id()));
-    if let Err(e) = write(&tmp) {
+    // The bytes reach the disk before the rename makes them the file: otherwise a power loss
+    // could leave the new name over an empty file.
+    let written = write(&tmp)
+        .and_then(|()| std::fs::File::open(&tmp).and_then(|f| f.sync_all()).map_err(|e| ImageError::io(&tmp, e)));
+    if let Err(e) = written {
         let _ = std::fs::remove_file(&tmp);
         return Err(e);
     }
