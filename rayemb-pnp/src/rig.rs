@@ -55,8 +55,8 @@ use crate::magsac::MagsacLoss;
 use crate::problem::{Problem, pose_gap};
 use crate::sampler::{Prosac, Sampler, required_iterations};
 use crate::solver::{
-    LO_LM_STEPS, LO_MIN_GAIN, MIN_REFIT_POINTS, NoiseModel, PnpSolver, SIGMA_FLOOR_RATIO, Scored, consensus,
-    fill_weights, flat_sample, squared_residuals, weighted,
+    LO_LM_STEPS, LO_MIN_GAIN, MIN_REFIT_POINTS, NoiseModel, PnpSolver, Points, SIGMA_FLOOR_RATIO, Scored, consensus,
+    fill_weights, flat_sample, score_points, squared_residuals, weighted,
 };
 
 /// One calibrated camera of a rig: what it sees and where it is.
@@ -363,38 +363,15 @@ fn in_depth_range(rig: &[View], pose: &Pose, range: Option<[f64; 2]>) -> bool {
 }
 
 /// The MAGSAC++ loss of the rig pose summed over every view, and the inlier count; `None` as soon
-/// as the running sum reaches `bound`. The hot loop: no allocation, one pass over each view.
+/// as the running sum reaches `bound`. Each view through the single camera's hot loop.
 fn score(rig: &[View], magsac: &MagsacLoss, pose: &Pose, bound: f64) -> Option<Scored> {
-    let tau2 = magsac.threshold() * magsac.threshold();
-    let mut loss = 0.0;
-    let mut inliers = 0;
+    let (mut loss, mut inliers) = (0.0, 0);
     for view in rig {
-        let camera = view.camera_pose(pose);
-        let r = camera.rotation().matrix();
-        let t = camera.translation();
         let p = &view.problem;
-        let intr = &p.intrinsics;
-        let n = p.len();
-        let (xs, ys, zs, us, vs) = (&p.x[..n], &p.y[..n], &p.z[..n], &p.u[..n], &p.v[..n]);
-        for i in 0..n {
-            let (x, y, z) = (xs[i], ys[i], zs[i]);
-            let pz = r[(2, 0)] * x + r[(2, 1)] * y + r[(2, 2)] * z + t.z;
-            let mut l = 1.0;
-            if pz > 0.0 {
-                let iz = 1.0 / pz;
-                let du = intr.fx * (r[(0, 0)] * x + r[(0, 1)] * y + r[(0, 2)] * z + t.x) * iz + intr.cx - us[i];
-                let dv = intr.fy * (r[(1, 0)] * x + r[(1, 1)] * y + r[(1, 2)] * z + t.y) * iz + intr.cy - vs[i];
-                let r2 = du * du + dv * dv;
-                if r2 < tau2 {
-                    l = magsac.loss_fast(r2);
-                    inliers += 1;
-                }
-            }
-            loss += l;
-            if loss >= bound {
-                return None;
-            }
-        }
+        let points = Points { x: &p.x, y: &p.y, z: &p.z, u: &p.u, v: &p.v };
+        let (l, k) = score_points(points, &p.intrinsics, magsac, &view.camera_pose(pose), bound - loss, None, 1.0)?;
+        loss += l;
+        inliers += k;
     }
     Some(Scored { pose: *pose, loss, inliers })
 }

@@ -385,7 +385,7 @@ impl Shuffled {
 /// threshold with probability `delta`) to "as good as the best" (probability `epsilon`) exceeds
 /// `SPRT_DECISION`; a good model is wrongly dropped with probability below `1 / SPRT_DECISION`.
 #[derive(Debug, Clone, Copy)]
-struct Sprt {
+pub(crate) struct Sprt {
     log_inlier: f64,
     log_outlier: f64,
     log_decision: f64,
@@ -405,8 +405,7 @@ impl Sprt {
 
 /// The MAGSAC++ loss and inlier count of `pose`; `None` as soon as the loss reaches `bound` or the
 /// sequential test rejects it. `side` is 1 for a pose in front, -1 for one from
-/// [`EpnpFailure::Mirrored`] (points behind the source). The hot loop: no allocation, one pass over
-/// the shuffled points.
+/// [`EpnpFailure::Mirrored`] (points behind the source).
 fn score(
     points: &Shuffled,
     problem: &Problem,
@@ -416,11 +415,39 @@ fn score(
     sprt: Option<&Sprt>,
     side: f64,
 ) -> Option<Scored> {
+    let points = Points { x: &points.x, y: &points.y, z: &points.z, u: &points.u, v: &points.v };
+    let (loss, inliers) = score_points(points, &problem.intrinsics, magsac, pose, bound, sprt, side)?;
+    Some(Scored { pose: *pose, loss, inliers })
+}
+
+/// Points (object frame) and their pixels, structure of arrays: what [`score_points`] reads.
+#[derive(Clone, Copy)]
+pub(crate) struct Points<'a> {
+    pub(crate) x: &'a [f64],
+    pub(crate) y: &'a [f64],
+    pub(crate) z: &'a [f64],
+    pub(crate) u: &'a [f64],
+    pub(crate) v: &'a [f64],
+}
+
+/// The MAGSAC++ loss and inlier count of `points` seen through `intr` at `pose` (object ->
+/// camera); `None` as soon as the loss reaches `bound` or `sprt` rejects the pose. `side` is 1
+/// for points in front of the camera, -1 for a mirrored pose. The hot loop of the robust
+/// solvers (one camera and the rig): no allocation, one pass over the points.
+#[inline]
+pub(crate) fn score_points(
+    points: Points<'_>,
+    intr: &Intrinsics,
+    magsac: &MagsacLoss,
+    pose: &Pose,
+    bound: f64,
+    sprt: Option<&Sprt>,
+    side: f64,
+) -> Option<(f64, usize)> {
     let n = points.x.len();
     let (xs, ys, zs, us, vs) = (&points.x[..n], &points.y[..n], &points.z[..n], &points.u[..n], &points.v[..n]);
     let r = pose.rotation().matrix();
     let t = pose.translation();
-    let intr = &problem.intrinsics;
     let tau2 = magsac.threshold() * magsac.threshold();
     let (log_in, log_out, log_decision) =
         sprt.map_or((0.0, 0.0, f64::INFINITY), |s| (s.log_inlier, s.log_outlier, s.log_decision));
@@ -449,7 +476,7 @@ fn score(
             return None;
         }
     }
-    Some(Scored { pose: *pose, loss, inliers })
+    Some((loss, inliers))
 }
 
 /// Fills `weights` with the MAGSAC++ weights at `pose`; returns the inlier count and their
