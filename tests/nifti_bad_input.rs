@@ -132,12 +132,6 @@ proptest! {
     }
 }
 
-/// The resident set of this process (bytes), from /proc (Linux); `None` elsewhere.
-fn resident_bytes() -> Option<u64> {
-    let statm = std::fs::read_to_string("/proc/self/statm").ok()?;
-    Some(statm.split_whitespace().nth(1)?.parse::<u64>().ok()? * 4096)
-}
-
 /// A NIfTI file whose header claims `dims` (f32) followed by `data` bytes.
 fn claiming(dims: [i16; 3], data: usize) -> Vec<u8> {
     let mut bytes = nifti_bytes(&small_volume());
@@ -165,10 +159,10 @@ fn a_file_claiming_more_voxels_than_the_limit_is_refused_before_they_are_read() 
         gz.finish().unwrap_or_else(|e| panic!("{e}"))
     };
     assert!(bomb.len() < 8 << 20, "{} bytes packed", bomb.len());
-    let before = resident_bytes();
+    let before = rayemb_dev::resident_bytes();
     let err = Volume::from_nifti_bytes(&bomb).unwrap_err();
     assert!(err.to_string().contains("claims 1073741824 voxels"), "{err}");
-    if let (Some(a), Some(b)) = (before, resident_bytes()) {
+    if let (Some(a), Some(b)) = (before, rayemb_dev::resident_bytes()) {
         assert!(b < a + (64 << 20), "reading the bomb took {} MiB", (b.saturating_sub(a)) >> 20);
     }
     // Just under the limit, a header with too few voxel bytes is the truncation error it was.

@@ -21,13 +21,6 @@ const REGISTRATIONS: usize = 200;
 /// Distinct X-rays, each registered `REGISTRATIONS / VIEWS` times.
 const VIEWS: usize = 20;
 
-/// The resident set of this process (bytes), from /proc (Linux); `None` elsewhere.
-fn resident_bytes() -> Option<u64> {
-    let statm = std::fs::read_to_string("/proc/self/statm").ok()?;
-    let pages: u64 = statm.split_whitespace().nth(1)?.parse().ok()?;
-    Some(pages * 4096)
-}
-
 #[test]
 #[ignore = "a soak of 200 registrations on 8 threads (about a minute in release); CI runs it with --ignored"]
 fn one_registration_shared_by_eight_threads_gives_the_single_threaded_poses() {
@@ -72,7 +65,7 @@ fn one_registration_shared_by_eight_threads_gives_the_single_threaded_poses() {
                     let mut f = found.lock().unwrap_or_else(|e| e.into_inner());
                     f.push((i, pose));
                     if [40, 100, 160].contains(&f.len()) {
-                        resident.lock().unwrap_or_else(|e| e.into_inner()).push(resident_bytes());
+                        resident.lock().unwrap_or_else(|e| e.into_inner()).push(rayemb_dev::resident_bytes());
                     }
                 }
             });

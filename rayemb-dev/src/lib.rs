@@ -11,6 +11,13 @@ pub mod reference;
 /// The error type of the dev helpers.
 pub type DevError = Box<dyn std::error::Error + Send + Sync>;
 
+/// The resident set of this process (bytes), from /proc (Linux; `None` elsewhere): the tests
+/// that a file cannot exhaust memory, and that memory stays flat under load, read it.
+pub fn resident_bytes() -> Option<u64> {
+    let statm = std::fs::read_to_string("/proc/self/statm").ok()?;
+    Some(statm.split_whitespace().nth(1)?.parse::<u64>().ok()? * 4096)
+}
+
 /// The repository root (where `Cargo.toml` of the workspace lives, one level above this crate).
 pub fn repo_root() -> std::path::PathBuf {
     let crate_dir = std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR"));
