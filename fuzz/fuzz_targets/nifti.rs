@@ -1,9 +1,5 @@
 //! Any bytes given to the NIfTI readers must give a volume or an error, never a panic.
+//! The body is `rayemb_dev::fuzz::nifti`, which `tests/fuzz_smoke.rs` also runs on stable.
 #![no_main]
 
-use libfuzzer_sys::fuzz_target;
-
-fuzz_target!(|data: &[u8]| {
-    let _ = rayemb_drr::Volume::from_nifti_bytes(data);
-    let _ = rayemb_drr::LabelMap::from_nifti_labels_bytes(data);
-});
+libfuzzer_sys::fuzz_target!(|data: &[u8]| rayemb_dev::fuzz::nifti(data));

@@ -1,12 +1,6 @@
 //! Any bytes given to the X-ray readers (PNG, TIFF, npy, DICOM, recognised by content) must give
 //! an image or an error, never a panic or an allocation the bytes do not back.
+//! The body is `rayemb_dev::fuzz::xray`, which `tests/fuzz_smoke.rs` also runs on stable.
 #![no_main]
 
-use libfuzzer_sys::fuzz_target;
-
-fuzz_target!(|data: &[u8]| {
-    if let Ok(file) = rayemb_image::XrayFile::from_bytes(data) {
-        // What a caller does next with a decoded image.
-        let _ = file.image.check_finite();
-    }
-});
+libfuzzer_sys::fuzz_target!(|data: &[u8]| rayemb_dev::fuzz::xray(data));

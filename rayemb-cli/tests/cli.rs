@@ -162,6 +162,12 @@ fn bad_inputs_are_named_with_exit_code_3() {
     let mut args = base(&xray);
     args.extend(["--config".to_string(), s.path("typed.json")]);
     run(args, "invalid type");
+    // A config asking for more templates than rayemb prepares: refused before any is rendered.
+    std::fs::write(s.path("huge.json"), r#"{"templates": {"lao_rao": [-0.7, 0.7], "cra_cau": [-0.3, 0.3], "lao_rao_steps": 100000, "cra_cau_steps": 100000, "source_to_isocenter": 850}}"#)
+        .unwrap();
+    let mut args = base(&xray);
+    args.extend(["--config".to_string(), s.path("huge.json")]);
+    run(args, "MAX_TEMPLATES");
     // An unknown intensity model.
     let mut args = base(&xray);
     args.extend(["--intensity", "log"].map(String::from));

@@ -4,6 +4,7 @@
 
 pub mod c_arm;
 pub mod eval_dev;
+pub mod fuzz;
 pub mod npy;
 pub mod pnp_reference;
 pub mod reference;

@@ -11,7 +11,7 @@
 
 use std::collections::BTreeSet;
 use std::fs::File;
-use std::io::{BufReader, Read, Seek, SeekFrom};
+use std::io::Read;
 use std::path::{Path, PathBuf};
 
 use dicom_dictionary_std::uids;
@@ -22,7 +22,7 @@ use rayemb_image::dicom::{DicomFile, attr, check_transfer_syntax, error_chain};
 use rayon::prelude::*;
 
 use crate::error::DrrError;
-use crate::volume::Volume;
+use crate::volume::{MAX_VOXELS, Volume};
 
 /// Gaps along the normal may differ from the series' median gap by this fraction of it...
 const GAP_REL_TOL: f64 = 0.01;
@@ -83,19 +83,21 @@ fn read_header(path: &Path) -> Result<Option<SliceHeader>, DrrError> {
         }
         return Ok(None);
     }
-    // The meta group alone first: DICOMDIRs and compressed slices are told apart without
-    // reading the pixel data.
-    file.seek(SeekFrom::Start(128)).map_err(|e| DrrError::io(path, e))?;
-    let meta = FileMetaTable::from_reader(BufReader::new(file))
+    drop(file);
+    // The whole file through the length guard (the meta group's parser, too, allocates what a
+    // length field claims), then the meta group alone: DICOMDIRs and compressed slices are
+    // told apart before the data set is parsed.
+    let bytes = DicomFile::read_checked(path, MAX_SLICE_BYTES)?;
+    let meta = FileMetaTable::from_reader(&bytes[128..])
         .map_err(|e| dicom_err(path, format!("file meta group: {}", error_chain(&e))))?;
     if meta.media_storage_sop_class_uid() == uids::MEDIA_STORAGE_DIRECTORY_STORAGE {
         return Ok(None);
     }
     check_transfer_syntax(meta.transfer_syntax(), path)?;
-    // The whole file, pixel data included: dicom-rs ends a data set quietly at the end of the
-    // file, so a file cut between two elements reads as a shorter one, and only the presence
-    // of PixelData (the last element of an image) shows that it is complete.
-    let f = DicomFile::open(path, MAX_SLICE_BYTES)?;
+    // Pixel data included: dicom-rs ends a data set quietly at the end of the file, so a file
+    // cut between two elements reads as a shorter one, and only the presence of PixelData (the
+    // last element of an image) shows that it is complete.
+    let f = DicomFile::from_bytes(&bytes, path)?;
     if f.get(attr::PIXEL_DATA).is_none() {
         return Err(f.missing(attr::PIXEL_DATA).into());
     }
@@ -118,6 +120,13 @@ fn header_of(f: &DicomFile) -> Result<SliceHeader, DrrError> {
     };
     let rows = positive_dim(attr::ROWS)?;
     let columns = positive_dim(attr::COLUMNS)?;
+    // Before the volume is allocated from what the headers claim: each slice's pixels must be
+    // in its file, so the allocation is bounded by the bytes of the series.
+    f.check_pixel_count(rows, columns)?;
+    let bits_allocated = f.required_u16(attr::BITS_ALLOCATED)?;
+    if let Some(pixel_data) = f.get(attr::PIXEL_DATA) {
+        f.check_pixel_data_holds(pixel_data, rows, columns, bits_allocated)?;
+    }
     let pixel_spacing = f.floats_n::<2>(attr::PIXEL_SPACING)?;
     if pixel_spacing.iter().any(|s| *s <= 0.0) {
         return Err(f.invalid(attr::PIXEL_SPACING, "spacings must be > 0").into());
@@ -316,10 +325,13 @@ fn build(dir: &Path, slices: Vec<SliceHeader>) -> Result<Volume<f32>, DrrError> 
     let (nx, ny) = (slices[0].columns as usize, slices[0].rows as usize);
     let per_slice = nx * ny;
     let dims = [nx, ny, slices.len()];
-    let total = per_slice.checked_mul(slices.len()).ok_or_else(|| DrrError::InvalidParameter {
-        what: "volume dimensions",
-        reason: format!("{dims:?} overflow"),
-    })?;
+    let total = per_slice.saturating_mul(slices.len());
+    if total > MAX_VOXELS {
+        return Err(dicom_err(
+            dir,
+            format!("the series has {dims:?} = {total} voxels, more than the {MAX_VOXELS} rayemb reads (MAX_VOXELS)"),
+        ));
+    }
     let mut data = vec![0f32; total];
     let results: Vec<Result<(), DrrError>> =
         data.par_chunks_mut(per_slice).zip(slices.par_iter()).map(|(out, s)| read_pixels(s, out)).collect();
@@ -424,5 +436,41 @@ impl Volume<f32> {
     pub fn open(path: impl AsRef<Path>) -> Result<Self, DrrError> {
         let path = path.as_ref();
         if path.is_dir() { Self::from_dicom_series(path) } else { Self::from_nifti(path) }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// What the headers of `n` evenly spaced axial slices of `rows` x `columns` pixels say.
+    fn headers(n: usize, rows: u32, columns: u32) -> Vec<SliceHeader> {
+        (0..n)
+            .map(|k| SliceHeader {
+                path: PathBuf::from(format!("slice{k}.dcm")),
+                series_uid: "1.2.3".into(),
+                rows,
+                columns,
+                pixel_spacing: [0.5, 0.5],
+                orientation: [Vector3::x(), Vector3::y()],
+                position: Vector3::new(0.0, 0.0, k as f64),
+                thickness: Some(1.0),
+            })
+            .collect()
+    }
+
+    #[test]
+    fn a_series_of_more_voxels_than_the_limit_is_refused_before_it_is_allocated() {
+        // 9 slices of 8192 x 8192 pixels, each within the image limit, are 2^29 + 2^26 voxels;
+        // the files do not exist, so reaching them would be an I/O error instead.
+        let err = build(Path::new("series"), headers(9, 8192, 8192)).unwrap_err();
+        let msg = err.to_string();
+        assert!(msg.contains("603979776 voxels") && msg.contains("MAX_VOXELS"), "{msg}");
+        // 8 of them are exactly the limit, and are read (here: the missing first file).
+        let err = build(Path::new("series"), headers(8, 8192, 8192)).unwrap_err();
+        assert!(
+            matches!(&err, DrrError::Image(_) | DrrError::Io { .. }) && err.to_string().contains("slice0.dcm"),
+            "{err}"
+        );
     }
 }

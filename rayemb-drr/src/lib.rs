@@ -48,12 +48,12 @@ mod volume;
 pub use attenuation::{BONE_HU, HuConversion, MU_WATER};
 pub use error::DrrError;
 pub use mask::{BoneSource, Mask, TOTALSEGMENTATOR_BONES};
-pub use nifti::{MAX_VOXELS, nifti_bytes};
+pub use nifti::nifti_bytes;
 pub use phantom::{Phantom, PhantomBuilder, PhantomLabel};
 pub use render::{RayExtent, Renderer};
 pub use siddon::Siddon;
 pub use trilinear::Trilinear;
-pub use volume::{LabelMap, Volume};
+pub use volume::{LabelMap, MAX_VOXELS, Volume};
 
 /// Re-exported so users name the same matrix types as rayemb.
 pub use nalgebra;

@@ -12,13 +12,7 @@ use nalgebra::{Matrix3, Matrix4, Quaternion, UnitQuaternion, Vector3};
 use nifti::{Endianness, NiftiHeader, NiftiType};
 
 use crate::error::DrrError;
-use crate::volume::{LabelMap, Volume};
-
-/// The largest volume read: 2^29 voxels (a 1024 x 1024 x 512 CT, 2 GiB as `f32`). Checked
-/// from the header, before the voxels are decompressed or allocated, so that a file claiming
-/// more is refused instead of exhausting memory (reading holds the voxels about four times over
-/// for a moment: the file's bytes, their values, the volume).
-pub const MAX_VOXELS: usize = 1 << 29;
+use crate::volume::{LabelMap, MAX_VOXELS, Volume};
 
 /// Largest decompressed file accepted when its header cannot bound it (8 GiB).
 const MAX_DECOMPRESSED: u64 = 8 << 30;

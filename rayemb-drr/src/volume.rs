@@ -8,6 +8,13 @@ use nalgebra::{Matrix3, Matrix4, Point3, Vector3};
 use crate::bricks::Bricks;
 use crate::error::DrrError;
 
+/// The largest volume read: 2^29 voxels (a 1024 x 1024 x 512 CT, 2 GiB as `f32`). The NIfTI
+/// reader checks it from the header, before the voxels are decompressed or allocated, and the
+/// DICOM series reader from the slices' headers, so that a file claiming more is refused
+/// instead of exhausting memory (reading holds the voxels about four times over for a moment:
+/// the file's bytes, their values, the volume).
+pub const MAX_VOXELS: usize = 1 << 29;
+
 /// A 3D grid of voxels with its voxel-to-world affine.
 ///
 /// Data is stored with the first axis fastest: voxel `(i, j, k)` is at

@@ -373,6 +373,52 @@ fn a_length_field_claiming_gigabytes_is_refused_before_any_allocation() {
 }
 
 #[test]
+fn a_file_meta_element_claiming_more_bytes_than_the_file_is_refused_before_it_is_read() {
+    // Found by tests/fuzz_smoke.rs: the meta group was parsed without the length guard, and
+    // MediaStorageSOPClassUID's VR turned from UI into OB made the parser take the UID's first
+    // characters for a 4-byte length and allocate 740 MB for an 8 kB file.
+    let dir = tempdir();
+    let positions = [[0.0, 0.0, 0.0], [0.0, 0.0, 1.0]];
+    let paths = write_all(dir.path(), &stack("1.2.3.9", AXIAL, &positions), &["a.dcm", "b.dcm"]);
+    let mut bytes = std::fs::read(&paths[0]).unwrap_or_else(|e| panic!("{e}"));
+    let at = bytes.windows(6).position(|w| w == [0x02, 0x00, 0x02, 0x00, b'U', b'I']);
+    let at = at.unwrap_or_else(|| panic!("no MediaStorageSOPClassUID"));
+    bytes[at + 4..at + 6].copy_from_slice(b"OB");
+    std::fs::write(&paths[0], &bytes).unwrap_or_else(|e| panic!("{e}"));
+    match Volume::from_dicom_series(dir.path()).unwrap_err() {
+        DrrError::Image(ImageError::Decode { path, reason, .. }) => {
+            assert_eq!(path, paths[0]);
+            assert!(reason.contains("(0002,0002)") && reason.contains("declares"), "{reason}");
+        }
+        other => panic!("expected the length guard's error, got {other}"),
+    }
+}
+
+#[test]
+fn slices_claiming_more_pixels_than_they_hold_or_than_the_limit_are_refused_before_the_volume_is_allocated() {
+    let positions = [[0.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, 0.0, 2.0]];
+    for (rows, columns) in [(64, 64), (65535, 65535)] {
+        let dir = tempdir();
+        // Every slice claims `rows x columns`, with the 3 x 4 pixels of the stack.
+        let slices: Vec<Slice> =
+            stack("1.2.3.9", AXIAL, &positions).into_iter().map(|s| Slice { rows, columns, ..s }).collect();
+        let paths = write_all(dir.path(), &slices, &SHUFFLED);
+        let err = Volume::from_dicom_series(dir.path()).unwrap_err();
+        let msg = err.to_string();
+        match (&err, rows) {
+            (DrrError::Image(ImageError::Decode { path, reason, .. }), 64) => {
+                assert!(paths.contains(path), "{msg}");
+                assert!(reason.contains("PixelData holds 24 bytes") && reason.contains("needs 8192"), "{reason}");
+            }
+            (DrrError::Image(ImageError::TooLarge { path, height: 65535, width: 65535, .. }), 65535) => {
+                assert!(paths.contains(path) && msg.contains("MAX_PIXELS"), "{msg}");
+            }
+            _ => panic!("{rows} x {columns}: {msg}"),
+        }
+    }
+}
+
+#[test]
 fn slices_on_another_grid_or_without_a_position_are_refused() {
     let positions = [[0.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, 0.0, 2.0]];
     let base = stack("1.2.3.9", AXIAL, &positions);

@@ -60,7 +60,7 @@ pub use intrinsics::Intrinsics;
 pub use metrics::{ErrorSummary, gfr, mean, median, mpd, mtre, percentile};
 pub use projection::{Camera, Ray};
 pub use rigid::{Axis, EulerConvention, Pose, RigidTransform};
-pub use template_grid::TemplateGrid;
+pub use template_grid::{MAX_TEMPLATES, TemplateGrid};
 
 /// Re-exported so users name the same point and matrix types as rayemb.
 pub use nalgebra;

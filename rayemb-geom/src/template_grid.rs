@@ -7,6 +7,11 @@ use serde::{Deserialize, Serialize};
 use crate::carm::CArmPose;
 use crate::error::{GeomError, finite, positive};
 
+/// The most template views a grid may have: 4096 (the paper's grid has 324). Each view is a
+/// rendered and embedded template, so the grid sizes a preparation's memory and time; a
+/// config asking for more is refused ([`TemplateGrid::views`]) instead of allocating them.
+pub const MAX_TEMPLATES: usize = 4096;
+
 /// A regular grid of template views around an isocentre (CT world). The defaults are the paper's:
 /// 18 x 18 = 324 views over ±45° LAO/RAO and ±22.5° CRA/CAU, endpoints included, no in-plane
 /// rotation, at 850 mm from the isocentre.
@@ -97,7 +102,8 @@ impl TemplateGrid {
     /// assert_eq!(TemplateGrid::default().len(), 324);
     /// ```
     pub fn len(&self) -> usize {
-        self.lao_rao_steps * self.cra_cau_steps
+        // Saturating: a grid read from a file may claim any counts.
+        self.lao_rao_steps.saturating_mul(self.cra_cau_steps)
     }
 
     /// Whether the grid has no views.
@@ -117,6 +123,7 @@ impl TemplateGrid {
     /// # use rayemb_geom::TemplateGrid; use rayemb_geom::nalgebra::Point3;
     /// let views = TemplateGrid::default().with_steps(2, 3).views(Point3::origin())?;
     /// assert_eq!(views[1].lao_rao, views[0].lao_rao);
+    /// assert!(TemplateGrid::default().with_steps(1 << 40, 1 << 40).views(Point3::origin()).is_err());
     /// # Ok::<(), rayemb_geom::GeomError>(())
     /// ```
     pub fn views(&self, isocenter: Point3<f64>) -> Result<Vec<CArmPose>, GeomError> {
@@ -129,6 +136,15 @@ impl TemplateGrid {
         }
         if self.is_empty() {
             return Err(GeomError::InvalidRange { what: "template grid", reason: "zero steps".into() });
+        }
+        if self.len() > MAX_TEMPLATES {
+            return Err(GeomError::InvalidRange {
+                what: "template grid",
+                reason: format!(
+                    "{} x {} views, more than the {MAX_TEMPLATES} rayemb prepares (MAX_TEMPLATES)",
+                    self.lao_rao_steps, self.cra_cau_steps
+                ),
+            });
         }
         positive("source_to_isocenter", self.source_to_isocenter)?;
         let mut out = Vec::with_capacity(self.len());

@@ -87,6 +87,23 @@ pub enum ImageError {
         /// What the decoder reported.
         reason: String,
     },
+    /// An image larger than the readers take ([`MAX_PIXELS`](crate::MAX_PIXELS)), refused from
+    /// its header before its pixels are decoded or allocated.
+    #[error(
+        "{path}: {format} image of {height} x {width} pixels is larger than the {limit} pixels rayemb reads (MAX_PIXELS)"
+    )]
+    TooLarge {
+        /// The file (`<bytes>` for [`XrayFile::from_bytes`](crate::XrayFile::from_bytes)).
+        path: PathBuf,
+        /// Its format.
+        format: XrayFormat,
+        /// The rows the header claims.
+        height: u64,
+        /// The columns the header claims.
+        width: u64,
+        /// [`MAX_PIXELS`](crate::MAX_PIXELS).
+        limit: usize,
+    },
     /// A file that could not be encoded.
     #[error("{path}: cannot encode {format} file: {reason}")]
     Encode {

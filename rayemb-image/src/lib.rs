@@ -9,7 +9,7 @@
 //!   content and returns the pixels as stored (DICOM rescale applied, never normalised or
 //!   inverted) with the [`XrayMeta`] the file carries: pixel spacing, source distances,
 //!   photometric interpretation, pixel intensity relationship (raw `LIN` or `LOG`), bits
-//!   stored;
+//!   stored; a file claiming more than [`MAX_PIXELS`] is refused from its header;
 //! - the [`IntensityModel`] that converts an X-ray to line integrals once (line integrals as
 //!   they are, raw intensities by `-ln(I / I0)`, display-inverted images by a flip), with
 //!   [`IntensityModel::from_meta`] for what a file's tags imply, and the [`FieldOfView`] (a
@@ -39,6 +39,7 @@ mod fov;
 mod fov_detect;
 mod image;
 mod intensity;
+mod limit;
 mod npy;
 mod png;
 mod read;
@@ -55,5 +56,6 @@ pub use fov::{Circle, FieldOfView};
 pub use fov_detect::{DetectedFov, detect_fov};
 pub use image::Image;
 pub use intensity::IntensityModel;
+pub use limit::MAX_PIXELS;
 pub use png::{PngOptions, Window};
 pub use xray_file::{IntensityRelationship, Photometric, XrayFile, XrayFormat, XrayMeta};

@@ -38,15 +38,14 @@ pub(crate) fn read_npy(bytes: &[u8], path: &Path) -> Result<XrayFile, ImageError
         if shape.len() != 2 {
             return Err(unsupported_shape(shape));
         }
-        if shape[0].checked_mul(shape[1]).is_none() {
-            return Err(decode_error(format!("shape {shape:?} has more elements than fit in memory")));
-        }
+        crate::limit::check_pixel_count(path, XrayFormat::Npy, shape[0], shape[1])?;
     }
     let npy = NpyFile::new(bytes).map_err(|e| decode_error(e.to_string()))?;
     let shape = npy.shape().to_vec();
     let &[rows, cols] = shape.as_slice() else {
         return Err(unsupported_shape(shape));
     };
+    crate::limit::check_pixel_count(path, XrayFormat::Npy, rows, cols)?;
     let dtype = npy.dtype();
     let unsupported_dtype = || ImageError::UnsupportedPixelType {
         path: path.to_path_buf(),
@@ -210,14 +209,14 @@ mod tests {
     fn a_huge_shape_is_an_error_not_a_panic() {
         let huge = npy_with_header("{'descr': '<f4', 'fortran_order': False, 'shape': (4294967296, 4294967296), }\n");
         let err = read_npy(&huge, Path::new("h.npy")).unwrap_err();
-        assert!(matches!(err, ImageError::Decode { .. }), "{err}");
+        assert!(matches!(err, ImageError::TooLarge { height: 4294967296, .. }), "{err}");
         let cube =
             npy_with_header("{'descr': '<f4', 'fortran_order': False, 'shape': (0, 4294967296, 4294967296), }\n");
         let err = read_npy(&cube, Path::new("c.npy")).unwrap_err();
         assert!(matches!(err, ImageError::UnsupportedShape { ref shape, .. } if shape.len() == 3), "{err}");
-        // A 2-D header claiming more data than the file holds.
-        let big = npy_with_header("{'descr': '<f4', 'fortran_order': False, 'shape': (100000, 100000), }\n");
+        // A 2-D header within the limit claiming more data than the file holds.
+        let big = npy_with_header("{'descr': '<f4', 'fortran_order': False, 'shape': (4000, 4000), }\n");
         let err = read_npy(&big, Path::new("b.npy")).unwrap_err();
-        assert!(err.to_string().contains("needs 40000000000 data bytes"), "{err}");
+        assert!(err.to_string().contains("needs 64000000 data bytes"), "{err}");
     }
 }

@@ -10,6 +10,7 @@ use std::path::Path;
 
 use crate::error::ImageError;
 use crate::image::Image;
+use crate::limit::check_pixel_count;
 use crate::xray_file::{XrayFile, XrayFormat, XrayMeta};
 
 impl XrayFile {
@@ -64,17 +65,25 @@ fn decode(bytes: &[u8], path: &Path) -> Result<XrayFile, ImageError> {
     }
 }
 
-/// PNG and TIFF through the `image` crate (whose default limits bound the memory a crafted
-/// header can ask for).
+/// PNG and TIFF through the `image` crate, refused above [`MAX_PIXELS`](crate::MAX_PIXELS) from the header.
 fn read_raster(bytes: &[u8], path: &Path, format: XrayFormat) -> Result<XrayFile, ImageError> {
     use image::DynamicImage as D;
     let image_format = if format == XrayFormat::Png { image::ImageFormat::Png } else { image::ImageFormat::Tiff };
-    let decoded = image::load_from_memory_with_format(bytes, image_format).map_err(|e| match e {
+    let image_error = |e: image::ImageError| match e {
         image::ImageError::Unsupported(u) => {
             ImageError::UnsupportedPixelType { path: path.to_path_buf(), format, pixel_type: u.to_string() }
         }
         other => ImageError::Decode { path: path.to_path_buf(), format, reason: other.to_string() },
-    })?;
+    };
+    // The dimensions from the header first: a few kilobytes of deflated zeros can claim an
+    // image of gigabytes, which the `image` crate's own limit (512 MiB of samples) would let
+    // through and the f32 conversion below quadruple.
+    let decoder = image::ImageReader::with_format(std::io::Cursor::new(bytes), image_format)
+        .into_decoder()
+        .map_err(image_error)?;
+    let (width, height) = image::ImageDecoder::dimensions(&decoder);
+    check_pixel_count(path, format, u64::from(height), u64::from(width))?;
+    let decoded = D::from_decoder(decoder).map_err(image_error)?;
     let (height, width) = (decoded.height() as usize, decoded.width() as usize);
     let colour = decoded.color();
     let (data, bits) = match &decoded {

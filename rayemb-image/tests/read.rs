@@ -485,17 +485,22 @@ fn resident_bytes() -> Option<u64> {
 }
 
 /// `tiff` (little-endian, as the image crate writes it) with its ImageWidth and ImageLength
-/// tags set to `side`, the strips left as they are.
+/// tags set to `side`, the strips left as they are (which the decoder finds inconsistent).
 fn tiff_claiming(tiff: &[u8], side: u32) -> Vec<u8> {
+    tiff_with(tiff, &[(256, side), (257, side)])
+}
+
+/// `tiff` (little-endian) with the values of the tags given set, as LONGs.
+fn tiff_with(tiff: &[u8], values: &[(u16, u32)]) -> Vec<u8> {
     let mut out = tiff.to_vec();
     let u16_at = |b: &[u8], at: usize| u16::from_le_bytes([b[at], b[at + 1]]);
     let ifd = u32::from_le_bytes(out[4..8].try_into().unwrap()) as usize;
     for e in 0..usize::from(u16_at(&out, ifd)) {
         let at = ifd + 2 + 12 * e;
-        if matches!(u16_at(&out, at), 256 | 257) {
+        if let Some(&(_, value)) = values.iter().find(|(tag, _)| *tag == u16_at(&out, at)) {
             // The value as a LONG, whatever type it had.
             out[at + 2..at + 4].copy_from_slice(&4u16.to_le_bytes());
-            out[at + 8..at + 12].copy_from_slice(&side.to_le_bytes());
+            out[at + 8..at + 12].copy_from_slice(&value.to_le_bytes());
         }
     }
     out
@@ -534,5 +539,78 @@ fn tiff_that_is_cut_short_or_claims_a_huge_image_is_an_error_within_bounded_memo
             bytes[at] = (state >> 32) as u8;
         }
         let _ = XrayFile::from_bytes(&bytes);
+    }
+}
+
+/// The CRC-32 of PNG chunks (ISO 3309, as PNG's specification gives it).
+fn crc32(bytes: &[u8]) -> u32 {
+    let mut crc = !0u32;
+    for &b in bytes {
+        crc ^= u32::from(b);
+        for _ in 0..8 {
+            crc = if crc & 1 == 1 { (crc >> 1) ^ 0xEDB8_8320 } else { crc >> 1 };
+        }
+    }
+    !crc
+}
+
+/// `png` with the width and height of its IHDR chunk (the first, at byte 8) set, its CRC redone.
+fn png_claiming(png: &[u8], width: u32, height: u32) -> Vec<u8> {
+    let mut out = png.to_vec();
+    assert_eq!(&out[12..16], b"IHDR");
+    out[16..20].copy_from_slice(&width.to_be_bytes());
+    out[20..24].copy_from_slice(&height.to_be_bytes());
+    let crc = crc32(&out[12..29]);
+    out[29..33].copy_from_slice(&crc.to_be_bytes());
+    out
+}
+
+#[test]
+fn images_claiming_more_pixels_than_the_limit_are_refused_from_the_header() {
+    let too_large = |err: &ImageError, format: XrayFormat| {
+        matches!(err, ImageError::TooLarge { format: f, limit, .. } if *f == format && *limit == rayemb_image::MAX_PIXELS)
+            && err.to_string().contains("MAX_PIXELS")
+    };
+    let before = resident_bytes();
+    // PNG: 2^20 x 2^20 (a terabyte) and 9000 x 9000 (just over the limit) claimed by a small
+    // file; the same file claiming 64 x 64 still reads.
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("a.png");
+    write_image(&path, image::GrayImage::from_pixel(64, 64, image::Luma([9])).into(), image::ImageFormat::Png);
+    let png = std::fs::read(&path).unwrap();
+    for (w, h) in [(1 << 20, 1 << 20), (9000, 9000), (1 << 27, 1)] {
+        let err = XrayFile::from_bytes(&png_claiming(&png, w, h)).unwrap_err();
+        assert!(too_large(&err, XrayFormat::Png), "{w} x {h}: {err}");
+        assert!(err.to_string().contains(&format!("{h} x {w} pixels")), "{err}");
+    }
+    assert_eq!(XrayFile::from_bytes(&png_claiming(&png, 64, 64)).unwrap().image.data()[0], 9.0);
+    // TIFF: 2^20 x 2^20 in one strip (RowsPerStrip, tag 278, set to match, so that the strips
+    // are consistent with the size and only the limit refuses it).
+    let tif = dir.path().join("a.tif");
+    write_image(&tif, image::GrayImage::from_pixel(64, 64, image::Luma([9])).into(), image::ImageFormat::Tiff);
+    let side = 1 << 20;
+    let claim = tiff_with(&std::fs::read(&tif).unwrap(), &[(256, side), (257, side), (278, side)]);
+    let err = XrayFile::from_bytes(&claim).unwrap_err();
+    assert!(too_large(&err, XrayFormat::Tiff), "{err}");
+    // npy: 100000 x 100000 u16 values claimed by a header and 8 bytes.
+    let mut header = "{'descr': '<u2', 'fortran_order': False, 'shape': (100000, 100000), }".to_string();
+    while !(10 + header.len() + 1).is_multiple_of(64) {
+        header.push(' ');
+    }
+    header.push('\n');
+    let mut npy = b"\x93NUMPY\x01\x00".to_vec();
+    npy.extend_from_slice(&u16::try_from(header.len()).unwrap().to_le_bytes());
+    npy.extend_from_slice(header.as_bytes());
+    npy.extend_from_slice(&[0; 8]);
+    let err = XrayFile::from_bytes(&npy).unwrap_err();
+    assert!(too_large(&err, XrayFormat::Npy), "{err}");
+    // DICOM: Rows = Columns = 65535 (4.3 billion pixels) with 8 bytes of pixel data.
+    let mut elements = grey_attributes(65535, 65535, 16, false);
+    elements.push(DataElement::new(tags::PIXEL_DATA, VR::OW, PrimitiveValue::U16(vec![0u16; 4].into())));
+    let err = XrayFile::from_bytes(&dicom_file(uids::EXPLICIT_VR_LITTLE_ENDIAN, elements)).unwrap_err();
+    assert!(too_large(&err, XrayFormat::Dicom), "{err}");
+    assert!(err.to_string().contains("65535 x 65535"), "{err}");
+    if let (Some(a), Some(b)) = (before, resident_bytes()) {
+        assert!(b < a + (64 << 20), "reading them took {} MiB", b.saturating_sub(a) >> 20);
     }
 }

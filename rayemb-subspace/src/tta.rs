@@ -208,11 +208,21 @@ impl TtaConfig {
     /// assert!(TtaConfig::default().validate(&bank).is_ok());
     /// let bad = TtaConfig::default().with_selection(TemplateSelection::Nearest { distances: vec![0.0], pool: 4 });
     /// assert!(bad.validate(&bank).is_err()); // one distance for two templates
+    /// assert!(TtaConfig::default().with_rounds(usize::MAX).validate(&bank).is_err());
     /// # Ok::<(), rayemb_subspace::SubspaceError>(())
     /// ```
     pub fn validate(&self, bank: &TemplateBank) -> Result<(), SubspaceError> {
         let t = self.templates_per_round;
         config(t >= 1, "templates_per_round", || "must be >= 1".to_string())?;
+        // The augmented rounds of every kept point are stacked at once.
+        let stacked = self.rounds.saturating_mul(self.top_k.min(bank.points()));
+        config(stacked <= MAX_STACKED_SUBSPACES, "rounds", || {
+            format!(
+                "{} rounds of {} kept points are {stacked} subspaces, more than {MAX_STACKED_SUBSPACES}",
+                self.rounds,
+                self.top_k.min(bank.points())
+            )
+        })?;
         if let TemplateSelection::Nearest { distances, pool } = &self.selection {
             check_len("template distances", bank.templates(), distances.len())?;
             config(distances.iter().all(|d| d.is_finite()), "distances", || "must all be finite".to_string())?;
@@ -224,6 +234,10 @@ impl TtaConfig {
         }
     }
 }
+
+/// The most subspaces the augmented rounds stack at once (`rounds x top_k`, the paper's 10 x
+/// 600 = 6000): 2^20, 512 MiB of bases at D = 32, T = 4.
+const MAX_STACKED_SUBSPACES: usize = 1 << 20;
 
 /// One point's winning round.
 ///

@@ -118,6 +118,11 @@ impl Default for RegistrationConfig {
     }
 }
 
+/// The most embeddings a template bank holds, bone points times templates: 2^24 (the paper's
+/// 3000 x 324 is about 2^20), 2 GiB at D = 32. A config asking for more is refused
+/// ([`PrepareConfig::validate`]) instead of allocating them.
+pub const MAX_BANK_ENTRIES: usize = 1 << 24;
+
 /// [`RegistrationConfig::low_similarity`]'s default.
 const LOW_SIMILARITY: f64 = 0.8;
 
@@ -367,12 +372,41 @@ impl Default for PrepareConfig {
 
 impl PrepareConfig {
     /// Checks at least 4 points, a positive finite bone multiplier and a working size of at
-    /// least 16 px; [`RegistrationConfig::validate`] calls it.
+    /// least 16 px, and that the template bank fits the limits: at most
+    /// [`MAX_TEMPLATES`](crate::geom::MAX_TEMPLATES) templates and [`MAX_BANK_ENTRIES`] points
+    /// times templates; [`RegistrationConfig::validate`] calls it.
+    ///
+    /// ```
+    /// let mut c = rayemb::PrepareConfig::default();
+    /// c.points = 100_000; // x 324 templates: a bank of 3.2e7 embeddings
+    /// assert!(c.validate().unwrap_err().to_string().contains("MAX_BANK_ENTRIES"));
+    /// ```
     pub fn validate(&self) -> Result<(), RayembError> {
         if self.points < 4 {
             return Err(RayembError::Config {
                 what: "points",
                 reason: format!("registration needs at least 4 points, the config asks for {}", self.points),
+            });
+        }
+        let templates = self.templates.len();
+        if templates > crate::geom::MAX_TEMPLATES {
+            return Err(RayembError::Config {
+                what: "templates",
+                reason: format!(
+                    "{} x {} views, more than the {} rayemb prepares (MAX_TEMPLATES)",
+                    self.templates.lao_rao_steps,
+                    self.templates.cra_cau_steps,
+                    crate::geom::MAX_TEMPLATES
+                ),
+            });
+        }
+        if self.points.saturating_mul(templates) > MAX_BANK_ENTRIES {
+            return Err(RayembError::Config {
+                what: "points",
+                reason: format!(
+                    "{} points in {templates} templates, more than the {MAX_BANK_ENTRIES} embeddings of a template bank (MAX_BANK_ENTRIES)",
+                    self.points
+                ),
             });
         }
         if !self.bone_multiplier.is_finite() || self.bone_multiplier <= 0.0 {

@@ -67,7 +67,7 @@ pub use rayemb_pnp as pnp;
 pub use rayemb_refine as refine;
 pub use rayemb_subspace as subspace;
 pub use registration::{
-    Hypothesis, MultiViewResult, PoseEstimate, PrepareConfig, Registration, RegistrationConfig, RegistrationResult,
-    View, ViewResult, Warning,
+    Hypothesis, MAX_BANK_ENTRIES, MultiViewResult, PoseEstimate, PrepareConfig, Registration, RegistrationConfig,
+    RegistrationResult, View, ViewResult, Warning,
 };
 pub use xray::Xray;

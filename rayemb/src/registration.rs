@@ -24,7 +24,7 @@ use crate::xray::{WorkingXray, Xray};
 
 mod multi_view;
 
-pub use crate::config::{PrepareConfig, RegistrationConfig};
+pub use crate::config::{MAX_BANK_ENTRIES, PrepareConfig, RegistrationConfig};
 pub use crate::result::{Hypothesis, PoseEstimate, RegistrationResult, Timings, Warning};
 pub use multi_view::{MultiViewResult, View, ViewResult};
 

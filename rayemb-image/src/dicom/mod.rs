@@ -174,21 +174,27 @@ impl DicomFile {
     /// element's length ([`check_dicom_lengths`]) and parses it. A file without the `DICM`
     /// magic at byte 128 is an [`ImageError::Decode`].
     pub fn open(path: &Path, max_bytes: u64) -> Result<Self, ImageError> {
+        Self::from_bytes(&Self::read_checked(path, max_bytes)?, path)
+    }
+
+    /// The bytes of the file at `path`, read whole (refused above `max_bytes`, before reading)
+    /// and through the length guard ([`check_dicom_lengths`]), for a reader that parses part of
+    /// them itself (the CT series reader reads the file meta group first) before
+    /// [`from_bytes`](Self::from_bytes).
+    pub fn read_checked(path: &Path, max_bytes: u64) -> Result<Vec<u8>, ImageError> {
         let size = std::fs::metadata(path).map_err(|e| ImageError::io(path, e))?.len();
         if size > max_bytes {
             return Err(decode_error(path, format!("{size} bytes, more than the {max_bytes} allowed for this file")));
         }
         let bytes = std::fs::read(path).map_err(|e| ImageError::io(path, e))?;
-        Self::from_bytes(&bytes, path)
+        check_magic_and_lengths(&bytes, path)?;
+        Ok(bytes)
     }
 
     /// Parses a file from its bytes (the 128-byte preamble and `DICM` included); `path` names it
     /// in errors. The length guard runs first, as in [`open`](Self::open).
     pub fn from_bytes(bytes: &[u8], path: &Path) -> Result<Self, ImageError> {
-        if bytes.get(128..132) != Some(b"DICM".as_slice()) {
-            return Err(decode_error(path, "no \"DICM\" magic at byte 128 (truncated, or not a DICOM Part 10 file)"));
-        }
-        check_dicom_lengths(bytes).map_err(|reason| decode_error(path, reason))?;
+        check_magic_and_lengths(bytes, path)?;
         // Parse from the magic on, whatever the preamble holds.
         let obj = OpenFileOptions::new().read_preamble(ReadPreamble::Never).from_reader(&bytes[128..]).map_err(
             |e| match &e {
@@ -326,10 +332,48 @@ impl DicomFile {
         }
     }
 
+    /// `Ok` for an image of `rows` x `cols` pixels, at most [`MAX_PIXELS`](crate::MAX_PIXELS):
+    /// [`ImageError::TooLarge`] naming this file otherwise.
+    pub fn check_pixel_count(&self, rows: u32, cols: u32) -> Result<(), ImageError> {
+        crate::limit::check_pixel_count(&self.path, XrayFormat::Dicom, u64::from(rows), u64::from(cols))
+    }
+
+    /// `Ok` when `pixel_data` (this file's PixelData element) holds at least the bytes of a
+    /// `rows` x `cols` image of `bits_allocated`-bit samples: a [`Decode`](ImageError::Decode)
+    /// error saying both otherwise, before the decoder allocates the image the header claims.
+    pub fn check_pixel_data_holds(
+        &self,
+        pixel_data: &InMemElement,
+        rows: u32,
+        cols: u32,
+        bits_allocated: u16,
+    ) -> Result<(), ImageError> {
+        let needed = u64::from(rows) * u64::from(cols) * u64::from(bits_allocated).div_ceil(8);
+        let held = match pixel_data.value() {
+            DicomValue::Primitive(p) => p.calculate_byte_len() as u64,
+            DicomValue::PixelSequence(s) => s.fragments().iter().map(|f| f.len() as u64).sum(),
+            DicomValue::Sequence(_) => return Err(self.decode_error("PixelData is a sequence of items")),
+        };
+        if held < needed {
+            return Err(self.decode_error(format!(
+                "PixelData holds {held} bytes, a {rows} x {cols} image of {bits_allocated}-bit samples needs {needed}"
+            )));
+        }
+        Ok(())
+    }
+
     /// An [`ImageError::Decode`] naming this file.
     pub fn decode_error(&self, reason: impl Into<String>) -> ImageError {
         decode_error(&self.path, reason)
     }
+}
+
+/// The `DICM` magic at byte 128, then the length guard.
+fn check_magic_and_lengths(bytes: &[u8], path: &Path) -> Result<(), ImageError> {
+    if bytes.get(128..132) != Some(b"DICM".as_slice()) {
+        return Err(decode_error(path, "no \"DICM\" magic at byte 128 (truncated, or not a DICOM Part 10 file)"));
+    }
+    check_dicom_lengths(bytes).map_err(|reason| decode_error(path, reason))
 }
 
 fn decode_error(path: &Path, reason: impl Into<String>) -> ImageError {

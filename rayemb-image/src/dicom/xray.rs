@@ -2,7 +2,6 @@
 
 use std::path::Path;
 
-use dicom_core::value::Value as DicomValue;
 use dicom_dictionary_std::tags;
 use dicom_pixeldata::PixelDecoder;
 
@@ -54,6 +53,7 @@ pub(crate) fn read_dicom(bytes: &[u8], path: &Path) -> Result<XrayFile, ImageErr
             return Err(a.invalid(attr, "an image needs at least one row and one column"));
         }
     }
+    a.check_pixel_count(u32::from(rows), u32::from(cols))?;
     let unsupported_pixels = |pixel_type: String| ImageError::UnsupportedPixelType {
         path: path.to_path_buf(),
         format: XrayFormat::Dicom,
@@ -85,17 +85,7 @@ pub(crate) fn read_dicom(bytes: &[u8], path: &Path) -> Result<XrayFile, ImageErr
         }
         return Err(a.missing(PIXEL_DATA));
     };
-    let needed = usize::from(rows) * usize::from(cols) * usize::from(bits_allocated / 8);
-    match pixel_data.value() {
-        DicomValue::Primitive(p) if p.calculate_byte_len() < needed => {
-            return Err(a.decode_error(format!(
-                "PixelData holds {} bytes, a {rows} x {cols} image of {bits_allocated}-bit samples needs {needed}",
-                p.calculate_byte_len()
-            )));
-        }
-        DicomValue::Sequence(_) => return Err(a.decode_error("PixelData is a sequence of items")),
-        _ => {}
-    }
+    a.check_pixel_data_holds(pixel_data, u32::from(rows), u32::from(cols), bits_allocated)?;
 
     // Rescale as read at the top level, where X-ray and CT files keep it; missing halves take
     // the defaults dicom-pixeldata applies (slope 1, intercept 0).

@@ -1,0 +1,6 @@
+//! Any bytes given as a prepared CT must give one or an error, never a panic or an allocation
+//! the bytes do not back.
+//! The body is `rayemb_dev::fuzz::prepared`, which `tests/fuzz_smoke.rs` also runs on stable.
+#![no_main]
+
+libfuzzer_sys::fuzz_target!(|data: &[u8]| rayemb_dev::fuzz::prepared(data));
