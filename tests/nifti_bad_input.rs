@@ -169,3 +169,20 @@ fn a_file_claiming_more_voxels_than_the_limit_is_refused_before_they_are_read() 
     let err = Volume::from_nifti_bytes(&claiming([1024, 1024, 512], 16)).unwrap_err();
     assert!(err.to_string().contains("truncated"), "{err}");
 }
+
+#[test]
+fn a_file_larger_than_any_volume_is_refused_before_it_is_read() {
+    // A sparse file of 4 GiB + 1 MiB + 1 byte: more than MAX_VOXELS f64 voxels and a header.
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("huge.nii");
+    let file = std::fs::File::create(&path).unwrap();
+    file.set_len((rayemb::drr::MAX_VOXELS as u64) * 8 + (1 << 20) + 1).unwrap();
+    let before = rayemb_dev::resident_bytes();
+    for err in [Volume::from_nifti(&path).unwrap_err(), LabelMap::from_nifti_labels(&path).unwrap_err()] {
+        let msg = err.to_string();
+        assert!(msg.contains("huge.nii") && msg.contains("MAX_VOXELS"), "{msg}");
+    }
+    if let (Some(a), Some(b)) = (before, rayemb_dev::resident_bytes()) {
+        assert!(b < a + (64 << 20), "refusing it took {} MiB", b.saturating_sub(a) >> 20);
+    }
+}

@@ -14,11 +14,22 @@ use nifti::{Endianness, NiftiHeader, NiftiType};
 use crate::error::DrrError;
 use crate::volume::{LabelMap, MAX_VOXELS, Volume};
 
+/// The largest NIfTI file read, gzipped or not: [`MAX_VOXELS`] voxels of 8 bytes behind a
+/// header and extensions of up to 1 MiB. Checked from the file's size before it is read.
+const MAX_NIFTI_FILE_BYTES: u64 = (MAX_VOXELS as u64) * 8 + (1 << 20);
+
 /// Largest decompressed file accepted when its header cannot bound it (8 GiB).
 const MAX_DECOMPRESSED: u64 = 8 << 30;
 
 /// Reads a file, gunzipping it when it starts with the gzip magic (whatever its name).
 fn read_bytes(path: &Path) -> Result<Vec<u8>, DrrError> {
+    let size = std::fs::metadata(path).map_err(|e| DrrError::io(path, e))?.len();
+    if size > MAX_NIFTI_FILE_BYTES {
+        return Err(DrrError::nifti(format!(
+            "{}: the file is {size} bytes, more than the {MAX_NIFTI_FILE_BYTES} of a volume of MAX_VOXELS f64 voxels",
+            path.display()
+        )));
+    }
     let raw = std::fs::read(path).map_err(|e| DrrError::io(path, e))?;
     gunzip_if_needed(raw)
 }

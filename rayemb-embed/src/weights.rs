@@ -19,6 +19,10 @@ use crate::preprocess::Preprocess;
 /// The version of the weights format.
 pub const WEIGHTS_FORMAT: &str = "rayemb-encoder-1";
 
+/// The largest weights file read (1 GiB; the default encoder's is 3.4 MB, a checkpoint with its
+/// optimiser moments three times that), checked from its size before it is read.
+const MAX_WEIGHTS_FILE_BYTES: u64 = 1 << 30;
+
 /// Names of tensors that are not encoder parameters (a checkpoint's optimiser state) start so.
 pub const EXTRA_PREFIX: &str = "optimizer.";
 
@@ -202,6 +206,13 @@ impl Weights {
 
     /// [`load`](Self::load), also returning the extra tensors (see `to_bytes_with`).
     pub(crate) fn load_with_extra(path: &Path, device: &Device) -> Result<(Self, HashMap<String, Tensor>), EmbedError> {
+        let size = std::fs::metadata(path).map_err(|e| EmbedError::Io { path: path.to_path_buf(), source: e })?.len();
+        if size > MAX_WEIGHTS_FILE_BYTES {
+            return Err(weights_err(
+                path,
+                format!("the file is {size} bytes, more than the {MAX_WEIGHTS_FILE_BYTES} of any encoder rayemb reads"),
+            ));
+        }
         let bytes = std::fs::read(path).map_err(|e| EmbedError::Io { path: path.to_path_buf(), source: e })?;
         Self::parse(&bytes, path, device)
     }

@@ -286,3 +286,14 @@ fn physical_view_continues_the_body_beyond_the_scan() {
     assert!(b as f64 > 1.1 * a as f64, "{a} pixels see matter without the extension, {b} with it");
     assert!(longer.data().iter().all(|v| v.is_finite()));
 }
+
+#[test]
+fn a_weights_file_larger_than_the_limit_is_refused_before_it_is_read() {
+    // A sparse file of 1 GiB + 1 byte.
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("huge.safetensors");
+    std::fs::File::create(&path).unwrap().set_len((1 << 30) + 1).unwrap();
+    let err = Weights::load(&path).unwrap_err();
+    let msg = err.to_string();
+    assert!(matches!(err, EmbedError::Weights { .. }) && msg.contains("1073741825 bytes"), "{msg}");
+}

@@ -87,6 +87,16 @@ pub enum ImageError {
         /// What the decoder reported.
         reason: String,
     },
+    /// A file larger than its reader takes, refused from its size before it is read.
+    #[error("{path}: the file is {bytes} bytes, more than the {limit} rayemb reads")]
+    FileTooLarge {
+        /// The file.
+        path: PathBuf,
+        /// Its size.
+        bytes: u64,
+        /// The limit ([`MAX_XRAY_FILE_BYTES`](crate::MAX_XRAY_FILE_BYTES) for X-rays).
+        limit: u64,
+    },
     /// An image larger than the readers take ([`MAX_PIXELS`](crate::MAX_PIXELS)), refused from
     /// its header before its pixels are decoded or allocated.
     #[error(

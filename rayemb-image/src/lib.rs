@@ -56,6 +56,6 @@ pub use fov::{Circle, FieldOfView};
 pub use fov_detect::{DetectedFov, detect_fov};
 pub use image::Image;
 pub use intensity::IntensityModel;
-pub use limit::MAX_PIXELS;
+pub use limit::{MAX_PIXELS, MAX_XRAY_FILE_BYTES};
 pub use png::{PngOptions, Window};
 pub use xray_file::{IntensityRelationship, Photometric, XrayFile, XrayFormat, XrayMeta};

@@ -13,6 +13,10 @@ use crate::format::XrayFormat;
 /// the decoded samples, the `f32` pixels), at most 16 bytes a pixel.
 pub const MAX_PIXELS: usize = 1 << 26;
 
+/// The largest X-ray file read: 1 GiB (an image at [`MAX_PIXELS`] takes 128 MiB as 16-bit
+/// DICOM, 512 MiB as an f64 npy array). Checked from the file's size before it is read.
+pub const MAX_XRAY_FILE_BYTES: u64 = 1 << 30;
+
 /// Refuses an image of more than [`MAX_PIXELS`] pixels.
 pub(crate) fn check_pixel_count(path: &Path, format: XrayFormat, height: u64, width: u64) -> Result<(), ImageError> {
     if u128::from(height) * u128::from(width) > MAX_PIXELS as u128 {

@@ -10,7 +10,7 @@ use std::path::Path;
 
 use crate::error::ImageError;
 use crate::image::Image;
-use crate::limit::check_pixel_count;
+use crate::limit::{MAX_XRAY_FILE_BYTES, check_pixel_count};
 use crate::xray_file::{XrayFile, XrayFormat, XrayMeta};
 
 impl XrayFile {
@@ -29,6 +29,10 @@ impl XrayFile {
     /// - npy: 2-D arrays of `f32`, `f64`, `u8`, `u16`, `i16` or `i32`, C or Fortran order
     ///   (`f64` and `i32` are rounded to the nearest f32).
     ///
+    /// A file over [`MAX_XRAY_FILE_BYTES`](crate::MAX_XRAY_FILE_BYTES) is refused before it is
+    /// read ([`ImageError::FileTooLarge`]), an image over [`MAX_PIXELS`](crate::MAX_PIXELS) from
+    /// its header ([`ImageError::TooLarge`]).
+    ///
     /// ```no_run
     /// use rayemb_image::{IntensityRelationship, XrayFile};
     /// let xray = XrayFile::read("fluoro.dcm")?;
@@ -40,6 +44,10 @@ impl XrayFile {
     /// ```
     pub fn read(path: impl AsRef<Path>) -> Result<XrayFile, ImageError> {
         let path = path.as_ref();
+        let size = std::fs::metadata(path).map_err(|e| ImageError::io(path, e))?.len();
+        if size > MAX_XRAY_FILE_BYTES {
+            return Err(ImageError::FileTooLarge { path: path.to_path_buf(), bytes: size, limit: MAX_XRAY_FILE_BYTES });
+        }
         let bytes = std::fs::read(path).map_err(|e| ImageError::io(path, e))?;
         decode(&bytes, path)
     }

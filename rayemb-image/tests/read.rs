@@ -614,3 +614,19 @@ fn images_claiming_more_pixels_than_the_limit_are_refused_from_the_header() {
         assert!(b < a + (64 << 20), "reading them took {} MiB", b.saturating_sub(a) >> 20);
     }
 }
+
+#[test]
+fn a_file_larger_than_the_limit_is_refused_before_it_is_read() {
+    // A sparse file: it claims a gigabyte of disk without taking one.
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("huge.dcm");
+    let file = std::fs::File::create(&path).unwrap();
+    file.set_len(rayemb_image::MAX_XRAY_FILE_BYTES + 1).unwrap();
+    let before = resident_bytes();
+    let err = XrayFile::read(&path).unwrap_err();
+    assert!(matches!(err, ImageError::FileTooLarge { bytes, limit, .. } if bytes == limit + 1), "{err}");
+    assert!(err.to_string().contains("huge.dcm"), "{err}");
+    if let (Some(a), Some(b)) = (before, resident_bytes()) {
+        assert!(b < a + (64 << 20), "refusing it took {} MiB", b.saturating_sub(a) >> 20);
+    }
+}
