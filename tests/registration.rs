@@ -178,12 +178,16 @@ fn correspondences_from_two_poses_register_to_the_one_the_xray_shows() {
             .register_correspondences(&xray, &points, &pixels, &scores)
             .unwrap();
     assert_eq!((full.hypothesis, full.pose), (found.hypothesis, found.pose));
+    // Unpruned, both starts ran the finest level; pruned, one did unless both ended in one basin.
+    assert_eq!(full.finest_level_starts, 2);
+    assert!((1..=2).contains(&found.finest_level_starts), "{}", found.finest_level_starts);
     // Without the second hypothesis the refinement starts from the wrong pose's consensus only
     // (on this simple phantom it may still get close), and scores no higher than the kept pose.
     let single = config.with_second_hypothesis(false);
     let reg = Registration::from_prepared(w, prepared, &det, single).unwrap();
     let one = reg.register_correspondences(&xray, &points, &pixels, &scores).unwrap();
     assert!(one.second_pnp.is_none() && one.hypothesis == Hypothesis::First && one.pnp.pose == found.pnp.pose);
+    assert_eq!(one.finest_level_starts, 1);
     let similarity = |e: &rayemb::PoseEstimate| e.refinement.as_ref().map_or(f64::NAN, |r| r.similarity);
     assert!(similarity(&found) > similarity(&one), "{} <= {}", similarity(&found), similarity(&one));
     // Correspondences it cannot use are errors, not panics.

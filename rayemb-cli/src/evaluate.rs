@@ -143,6 +143,7 @@ pub(crate) fn evaluate(args: EvaluateArgs) -> Result<(), CliError> {
                 line["rayemb_refined"] = view_json(&v.registered);
                 line["rayemb_refined"]["agreement"] = v.result.estimate.agreement.into();
                 line["rayemb_refined"]["hypothesis"] = v.result.estimate.hypothesis.index().into();
+                line["rayemb_refined"]["finest_level_starts"] = v.result.estimate.finest_level_starts.into();
                 line["rayemb_refined"]["similarity"] =
                     v.result.estimate.refinement.as_ref().map(|r| r.similarity).into();
                 line["ms"] = total.into();

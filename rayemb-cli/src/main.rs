@@ -589,6 +589,7 @@ fn register(args: RegisterArgs) -> Result<(), CliError> {
         "pnp_rmse_px": result.estimate.pnp.rmse_px,
         "refined": result.estimate.refinement.is_some(),
         "hypothesis": result.estimate.hypothesis.index(),
+        "finest_level_starts": result.estimate.finest_level_starts,
         "check_similarity": result.estimate.refinement.as_ref().map(|r| r.check_similarity),
         "check_drop": result.estimate.refinement.as_ref().map(|r| r.check_drop),
         "agreement": result.estimate.agreement,

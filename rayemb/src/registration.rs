@@ -393,6 +393,7 @@ impl Registration {
         let pnp_ms = ms_since(t);
 
         let (mut refine_ms, mut check_ms) = (0.0, 0.0);
+        let mut finest_level_starts = 0;
         // The coarse levels of pruned starts, timed apart from `finish`'s.
         let mut coarse_ms = 0.0;
         let mut finish = |pnp: &PnpResult, run: Option<RefineRun<'_>>| -> Result<Finished, RayembError> {
@@ -407,6 +408,7 @@ impl Registration {
                 (None, None) => None,
             };
             refine_ms += if refinement.is_some() { ms_since(t) } else { 0.0 };
+            finest_level_starts += usize::from(refinement.is_some());
             let pose = refinement.as_ref().map_or(pnp.pose, |r| r.pose);
             let agreement = if refinement.is_some() {
                 None
@@ -485,7 +487,18 @@ impl Registration {
                 a
             }
         };
-        Ok(PoseEstimate { pnp, second_pnp, hypothesis, refinement, pose, agreement, pnp_ms, refine_ms, check_ms })
+        Ok(PoseEstimate {
+            pnp,
+            second_pnp,
+            hypothesis,
+            finest_level_starts,
+            refinement,
+            pose,
+            agreement,
+            pnp_ms,
+            refine_ms,
+            check_ms,
+        })
     }
 
     /// `xray` as registration sees it: line integrals at the working resolution, with its

@@ -151,6 +151,11 @@ pub struct PoseEstimate {
     /// [`RegistrationConfig::prune_hypotheses`](crate::RegistrationConfig::prune_hypotheses); by [`agreement`](Self::agreement) without
     /// refinement).
     pub hypothesis: Hypothesis,
+    /// How many starts ran the finest refinement level, the costliest: 0 without refinement, 1
+    /// when there was one start or the coarser levels pruned the other
+    /// ([`RegistrationConfig::prune_hypotheses`](crate::RegistrationConfig::prune_hypotheses)),
+    /// 2 when both ran it (their coarse results in one basin, or pruning off).
+    pub finest_level_starts: usize,
     /// The refinement of the start kept, when the config has refinement.
     pub refinement: Option<Refinement>,
     /// How well the X-ray agrees with a DRR of the CT at [`pose`](Self::pose): their NCC
