@@ -2,7 +2,8 @@
 //! (`rayemb_dev::fuzz`), given every seed, every input kept in `fuzz/regressions/TARGET` (the
 //! findings of past fuzzing, each once a crash, an out-of-memory or a hang) and deterministic
 //! mutations of the seeds. Every input must return (a panic fails the test) and the peak
-//! resident set stays within the 2 GiB the fuzzer allows. Not coverage-guided: the real runs are
+//! resident set may grow by less than 256 MiB: no input here is over 1.1 MB, so more is an
+//! allocation the bytes do not back (the series reader's 740 MB, before its fix). Not coverage-guided: the real runs are
 //! `scripts/fuzz-run` (nightly), their results in docs/robustness.md.
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
@@ -121,7 +122,7 @@ fn every_fuzz_target_survives_its_seeds_its_past_findings_and_mutations() {
     }
     if let (Some(a), Some(b)) = (baseline, peak_resident_bytes()) {
         eprintln!("peak resident set {} MiB, {} MiB before", b >> 20, a >> 20);
-        assert!(b < a + (2 << 30), "the peak resident set grew by {} MiB", (b - a) >> 20);
+        assert!(b < a + (256 << 20), "the peak resident set grew by {} MiB", (b - a) >> 20);
     }
 }
 
