@@ -116,6 +116,31 @@ impl TemplateGrid {
         self.len() == 0
     }
 
+    /// `Ok` for a grid of 1 to [`MAX_TEMPLATES`] views.
+    ///
+    /// ```
+    /// # use rayemb_geom::TemplateGrid;
+    /// assert!(TemplateGrid::default().check_len().is_ok());
+    /// assert!(TemplateGrid::default().with_steps(0, 3).check_len().is_err());
+    /// let err = TemplateGrid::default().with_steps(100_000, 100_000).check_len().unwrap_err();
+    /// assert!(err.to_string().contains("MAX_TEMPLATES"));
+    /// ```
+    pub fn check_len(&self) -> Result<(), GeomError> {
+        if self.is_empty() {
+            return Err(GeomError::InvalidRange { what: "template grid", reason: "zero steps".into() });
+        }
+        if self.len() > MAX_TEMPLATES {
+            return Err(GeomError::InvalidRange {
+                what: "template grid",
+                reason: format!(
+                    "{} x {} views, more than the {MAX_TEMPLATES} rayemb prepares (MAX_TEMPLATES)",
+                    self.lao_rao_steps, self.cra_cau_steps
+                ),
+            });
+        }
+        Ok(())
+    }
+
     /// The views around `isocenter` (CT world), LAO/RAO-major: view `i * cra_cau_steps + j` has
     /// the `i`-th LAO/RAO and the `j`-th CRA/CAU angle.
     ///
@@ -134,18 +159,7 @@ impl TemplateGrid {
                 return Err(GeomError::InvalidRange { what, reason: format!("min {} > max {}", r[0], r[1]) });
             }
         }
-        if self.is_empty() {
-            return Err(GeomError::InvalidRange { what: "template grid", reason: "zero steps".into() });
-        }
-        if self.len() > MAX_TEMPLATES {
-            return Err(GeomError::InvalidRange {
-                what: "template grid",
-                reason: format!(
-                    "{} x {} views, more than the {MAX_TEMPLATES} rayemb prepares (MAX_TEMPLATES)",
-                    self.lao_rao_steps, self.cra_cau_steps
-                ),
-            });
-        }
+        self.check_len()?;
         positive("source_to_isocenter", self.source_to_isocenter)?;
         let mut out = Vec::with_capacity(self.len());
         for a in linspace(self.lao_rao, self.lao_rao_steps) {

@@ -388,18 +388,8 @@ impl PrepareConfig {
                 reason: format!("registration needs at least 4 points, the config asks for {}", self.points),
             });
         }
+        self.templates.check_len()?;
         let templates = self.templates.len();
-        if templates > crate::geom::MAX_TEMPLATES {
-            return Err(RayembError::Config {
-                what: "templates",
-                reason: format!(
-                    "{} x {} views, more than the {} rayemb prepares (MAX_TEMPLATES)",
-                    self.templates.lao_rao_steps,
-                    self.templates.cra_cau_steps,
-                    crate::geom::MAX_TEMPLATES
-                ),
-            });
-        }
         if self.points.saturating_mul(templates) > MAX_BANK_ENTRIES {
             return Err(RayembError::Config {
                 what: "points",
