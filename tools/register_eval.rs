@@ -173,6 +173,7 @@ fn main() -> Result<(), rayemb_dev::DevError> {
                 // Where PnP's error lies: along the viewing axis or across it (camera frame).
                 "pnp_depth_err_mm": at_pnp.depth_err_mm, "pnp_lateral_err_mm": at_pnp.lateral_err_mm,
                 "landmark_scale": scale, "agreement": r.estimate.agreement,
+                "hypothesis": r.estimate.hypothesis.index(), "finest_level_starts": r.estimate.finest_level_starts,
                 "refine_similarity": r.estimate.refinement.as_ref().map(|f| f.similarity),
                 "check_similarity": r.estimate.refinement.as_ref().map(|f| f.check_similarity),
                 "check_drop": r.estimate.refinement.as_ref().map(|f| f.check_drop),
