@@ -8,16 +8,10 @@
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
 use rayemb_dev::fuzz::{Seed, TARGETS, seeds};
+use rayemb_dev::peak_resident_bytes;
 
 /// Mutations tried per seed.
 const MUTATIONS: usize = 60;
-
-/// The peak resident set of this process (bytes), from /proc (Linux; `None` elsewhere).
-fn peak_resident_bytes() -> Option<u64> {
-    let status = std::fs::read_to_string("/proc/self/status").ok()?;
-    let line = status.lines().find(|l| l.starts_with("VmHWM:"))?;
-    Some(line.split_whitespace().nth(1)?.parse::<u64>().ok()? * 1024)
-}
 
 /// xorshift64: the mutations are the same on every run.
 struct Rng(u64);

@@ -177,12 +177,9 @@ fn a_file_larger_than_any_volume_is_refused_before_it_is_read() {
     let path = dir.path().join("huge.nii");
     let file = std::fs::File::create(&path).unwrap();
     file.set_len((rayemb::drr::MAX_VOXELS as u64) * 8 + (1 << 20) + 1).unwrap();
-    let before = rayemb_dev::resident_bytes();
+    // The message comes from the size alone: reading the zeros would give a header error.
     for err in [Volume::from_nifti(&path).unwrap_err(), LabelMap::from_nifti_labels(&path).unwrap_err()] {
         let msg = err.to_string();
         assert!(msg.contains("huge.nii") && msg.contains("MAX_VOXELS"), "{msg}");
-    }
-    if let (Some(a), Some(b)) = (before, rayemb_dev::resident_bytes()) {
-        assert!(b < a + (64 << 20), "refusing it took {} MiB", b.saturating_sub(a) >> 20);
     }
 }

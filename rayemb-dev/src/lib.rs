@@ -19,6 +19,15 @@ pub fn resident_bytes() -> Option<u64> {
     Some(statm.split_whitespace().nth(1)?.parse::<u64>().ok()? * 4096)
 }
 
+/// The peak resident set of this process so far (bytes, `VmHWM` from /proc; Linux, `None`
+/// elsewhere): what a test reads to see the most an input made the process hold, even after it
+/// was freed.
+pub fn peak_resident_bytes() -> Option<u64> {
+    let status = std::fs::read_to_string("/proc/self/status").ok()?;
+    let line = status.lines().find(|l| l.starts_with("VmHWM:"))?;
+    Some(line.split_whitespace().nth(1)?.parse::<u64>().ok()? * 1024)
+}
+
 /// The repository root (where `Cargo.toml` of the workspace lives, one level above this crate).
 pub fn repo_root() -> std::path::PathBuf {
     let crate_dir = std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR"));

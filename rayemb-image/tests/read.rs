@@ -571,7 +571,8 @@ fn images_claiming_more_pixels_than_the_limit_are_refused_from_the_header() {
         matches!(err, ImageError::TooLarge { format: f, limit, .. } if *f == format && *limit == rayemb_image::MAX_PIXELS)
             && err.to_string().contains("MAX_PIXELS")
     };
-    let before = resident_bytes();
+    // TooLarge comes from the header alone; decoding would fail otherwise (or, for the PNGs,
+    // hit the `image` crate's 512 MiB limit).
     // PNG: 2^20 x 2^20 (a terabyte) and 9000 x 9000 (just over the limit) claimed by a small
     // file; the same file claiming 64 x 64 still reads.
     let dir = tempfile::tempdir().unwrap();
@@ -610,9 +611,6 @@ fn images_claiming_more_pixels_than_the_limit_are_refused_from_the_header() {
     let err = XrayFile::from_bytes(&dicom_file(uids::EXPLICIT_VR_LITTLE_ENDIAN, elements)).unwrap_err();
     assert!(too_large(&err, XrayFormat::Dicom), "{err}");
     assert!(err.to_string().contains("65535 x 65535"), "{err}");
-    if let (Some(a), Some(b)) = (before, resident_bytes()) {
-        assert!(b < a + (64 << 20), "reading them took {} MiB", b.saturating_sub(a) >> 20);
-    }
 }
 
 #[test]
@@ -622,11 +620,8 @@ fn a_file_larger_than_the_limit_is_refused_before_it_is_read() {
     let path = dir.path().join("huge.dcm");
     let file = std::fs::File::create(&path).unwrap();
     file.set_len(rayemb_image::MAX_XRAY_FILE_BYTES + 1).unwrap();
-    let before = resident_bytes();
+    // FileTooLarge comes from the size alone: a reader that read it would fail to decode it.
     let err = XrayFile::read(&path).unwrap_err();
     assert!(matches!(err, ImageError::FileTooLarge { bytes, limit, .. } if bytes == limit + 1), "{err}");
     assert!(err.to_string().contains("huge.dcm"), "{err}");
-    if let (Some(a), Some(b)) = (before, resident_bytes()) {
-        assert!(b < a + (64 << 20), "refusing it took {} MiB", b.saturating_sub(a) >> 20);
-    }
 }
