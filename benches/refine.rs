@@ -1,6 +1,7 @@
 //! Pose-refinement speed: one iteration (DRR with its pose Jacobian, multi-scale NCC with its
 //! pixel gradient, the pose gradient) at each resolution of the default schedule and at full
-//! resolution, and one whole default refinement of an eval-dev view, on the example CT
+//! resolution, one whole default refinement of an eval-dev view, and the search over poses
+//! (`Refiner::search` over the template grid's 972 candidates), on the example CT
 //! (`data/cxr.nii.gz`, from `scripts/fetch-example-ct`; skipped with a message when missing).
 //!
 //! ```text
@@ -10,9 +11,11 @@
 use criterion::{BenchmarkId, Criterion, criterion_group, criterion_main};
 use rayemb::drr::nalgebra::Point3;
 use rayemb::drr::{HuConversion, Volume};
-use rayemb::geom::Camera;
+use rayemb::geom::{Camera, TemplateGrid};
 use rayemb::image::Image;
-use rayemb::refine::{MarchVolume, RayMarcher, RefineConfig, Refiner, Similarity, SimilarityWorkspace, pose_gradient};
+use rayemb::refine::{
+    MarchVolume, PoseSearch, RayMarcher, RefineConfig, Refiner, Similarity, SimilarityWorkspace, pose_gradient,
+};
 use rayemb_dev::eval_dev::{EvalDev, perturbed_pose};
 
 fn binned(img: &Image, b: usize) -> Vec<f32> {
@@ -110,6 +113,19 @@ fn refine(c: &mut Criterion) {
         Err(e) => panic!("{e}"),
     };
     group.bench_function("precise_256px_case000", |b| b.iter(|| precise.refine(&case.image, &start).ok()));
+    group.finish();
+
+    // The search over poses of `RegistrationConfig::search_starts`' default: the paper's 18 x 18
+    // template grid, each view rolled by -7, 0 and 7 degrees (972 candidates), at 32 px.
+    let candidates = match rayemb::SearchStarts::default().candidates(&TemplateGrid::default(), density.center()) {
+        Ok(c) => c,
+        Err(e) => panic!("{e}"),
+    };
+    let mut group = c.benchmark_group("refine/search");
+    group.sample_size(10);
+    group.bench_function("972_candidates_32px_case000", |b| {
+        b.iter(|| precise.search(&case.image, None, case.camera.detector(), &candidates, &PoseSearch::default()).ok())
+    });
     group.finish();
 }
 

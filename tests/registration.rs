@@ -288,6 +288,20 @@ fn bad_registration_settings_are_errors_before_any_rendering() {
         .with_pnp(rayemb::pnp::PnpConfig::default().with_depth_range_mm(Some([600.0, 2000.0])));
     let e = Registration::new(w.clone(), ct, &phantom.bone_mask(), &det, apart).unwrap_err();
     assert!(matches!(&e, RayembError::Config { what: "bone_depth", reason } if reason.contains("overlap")), "{e}");
+    for (search, what) in [
+        (rayemb::SearchStarts { starts: 0, ..Default::default() }, "search_starts.starts"),
+        (rayemb::SearchStarts { in_plane: vec![0.1, f64::INFINITY], ..Default::default() }, "search_starts.in_plane"),
+        (rayemb::SearchStarts { in_plane: Vec::new(), ..Default::default() }, "search_starts.in_plane"),
+    ] {
+        let bad = RegistrationConfig::default().with_search_starts(Some(search));
+        let e = Registration::new(w.clone(), ct, &phantom.bone_mask(), &det, bad).unwrap_err();
+        assert!(matches!(&e, RayembError::Config { what: w, .. } if *w == what), "{e}");
+    }
+    let coarse = rayemb::refine::PoseSearch { size: 2, ..Default::default() };
+    let bad = RegistrationConfig::default()
+        .with_search_starts(Some(rayemb::SearchStarts { search: coarse, ..Default::default() }));
+    let e = Registration::new(w.clone(), ct, &phantom.bone_mask(), &det, bad).unwrap_err();
+    assert!(e.to_string().contains("pose search size"), "{e}");
     let nothing = Mask::from_labels(phantom.labels(), &[]);
     let e = Registration::new(w, ct, &nothing, &det, RegistrationConfig::default()).unwrap_err();
     assert!(matches!(&e, RayembError::EmptyMask), "{e}");
@@ -331,4 +345,58 @@ fn a_preparation_reports_its_progress_to_the_end() {
     assert_eq!(last(PrepareStage::EmbeddingTemplates), Some((9, 9)));
     assert_eq!(last(PrepareStage::RefinementVolumes), Some((1, 1)));
     assert_eq!(seen.iter().filter(|p| p.stage == PrepareStage::RenderingTemplates).count(), 9);
+}
+
+#[test]
+fn a_pose_search_rescues_a_start_that_correspondences_put_far_off() {
+    // Every correspondence is consistent with a decoy 50 degrees off the X-ray's view (lost
+    // landmarks that agree with each other): PnP, and both of its hypotheses, start there. The
+    // search over the template grid's poses (`search_starts`) finds the X-ray's.
+    use rayemb::SearchStarts;
+    use rayemb::drr::{HuConversion, Renderer, Siddon};
+    use rayemb::geom::{CArmPose, Camera};
+    let phantom = Phantom::builder().build().unwrap();
+    let density = HuConversion::diffdrr().with_bone_multiplier(2.0).apply(phantom.hu()).unwrap();
+    let det = Detector::square(128, 300.0, 1020.0).unwrap();
+    // Near the grid's view at LAO 22.5 degrees, rolled 5 degrees, 20 mm across the beam.
+    let truth = CArmPose::new(0.37, 0.03, 0.09, 880.0, density.center() + nalgebra::Vector3::new(20.0, 0.0, 0.0))
+        .world_to_camera();
+    let decoy = CArmPose::new(-0.5, 0.38, -0.25, 760.0, density.center() + nalgebra::Vector3::new(-40.0, 30.0, 0.0))
+        .world_to_camera();
+    let xray = rayemb::Xray::new(Siddon::default().render(&density, &Camera::new(det, truth)).unwrap());
+    let config = RegistrationConfig::default().with_templates(TemplateGrid::default().with_steps(5, 3)).with_points(60);
+    let w = weights("phantoms.safetensors");
+    let prepared = rayemb::prepared::PreparedCt::new(&w, phantom.hu(), &phantom.bone_mask(), &det, &config).unwrap();
+    let points: Vec<_> = prepared.points()[..20].to_vec();
+    let pixels: Vec<_> = points.iter().map(|p| Camera::new(det, decoy).project(p).unwrap()).collect();
+    let check = rayemb::landmarks::sample_points(&phantom.bone_mask(), 100, 7).unwrap();
+    let register = |config: RegistrationConfig| {
+        let reg = Registration::from_prepared(w.clone(), prepared.clone(), &det, config).unwrap();
+        let found = reg.register_correspondences(&xray, &points, &pixels, &[1.0; 20]).unwrap();
+        let err = mtre(&check, &truth, &found.pose).unwrap();
+        eprintln!(
+            "{:?}: mTRE {err:.2} mm, drop {:?}",
+            found.hypothesis,
+            found.refinement.as_ref().map(|r| r.check_drop)
+        );
+        (found, err)
+    };
+    let (lost, lost_err) = register(config.clone().with_search_starts(None));
+    assert!(lost_err > 10.0 && lost.hypothesis != Hypothesis::Search, "mTRE {lost_err:.2} mm");
+    let always = SearchStarts { only_when_flat: false, ..SearchStarts::default() };
+    let (found, err) = register(config.clone().with_search_starts(Some(always)));
+    assert_eq!(found.hypothesis, Hypothesis::Search, "mTRE {err:.2} mm");
+    assert!(err < 2.0, "mTRE {err:.2} mm");
+    assert!(found.finest_level_starts > lost.finest_level_starts);
+    // The default rule (on by default) searches only when the pose from the correspondences
+    // sits on a flat peak, and then keeps a search start only on a sharp one.
+    let flat = lost.refinement.as_ref().unwrap().check_drop < config.flat_similarity.unwrap();
+    assert_eq!(config.search_starts, Some(SearchStarts::default()));
+    let (when_flat, err) = register(config.clone());
+    assert_eq!(when_flat.hypothesis == Hypothesis::Search, flat, "mTRE {err:.2} mm");
+    if flat {
+        assert!(err < 2.0 && when_flat.refinement.as_ref().unwrap().check_drop >= 0.03, "mTRE {err:.2} mm");
+    } else {
+        assert_eq!(when_flat.pose, lost.pose);
+    }
 }

@@ -48,6 +48,10 @@ struct Args {
     /// Keep them (`with_scan_coverage(None)`), as before the default left them out.
     #[arg(long)]
     keep_beyond_scan: bool,
+    /// No search over the template grid's poses (`RegistrationConfig::search_starts` off), as
+    /// before the default searched when a refined pose sits on a flat similarity peak.
+    #[arg(long)]
+    no_search: bool,
     /// Its CT (NIfTI, HU).
     ct: PathBuf,
     /// The CT's bone mask: a TotalSegmentator label map or a binary 0/1 mask (all 0 and 1:
@@ -127,6 +131,9 @@ fn main() -> Result<(), rayemb_dev::DevError> {
     {
         let coverage = if args.keep_beyond_scan { None } else { Some(1.0) };
         config = config.with_refine(Some(r.with_scan_coverage(coverage)));
+    }
+    if args.no_search {
+        config = config.with_search_starts(None);
     }
     if args.print_config {
         println!("{}", serde_json::to_string_pretty(&config)?);

@@ -211,6 +211,11 @@ struct SetupArgs {
     /// shows the body continuing there, the CT's DRR shows air).
     #[arg(long)]
     keep_beyond_scan: bool,
+    /// Never search the template grid's poses for a refinement start (by default a refined
+    /// pose on a flat similarity peak, a likely failure, is searched for again from there:
+    /// `RegistrationConfig::search_starts`).
+    #[arg(long)]
+    no_search: bool,
 }
 
 #[derive(clap::Args)]
@@ -418,7 +423,8 @@ fn load_weights(path: Option<&Path>) -> Result<Weights, CliError> {
     }
 }
 
-/// `--config` (or `base`), then `--seed` and `--full-resolution` or `--match-intensity` over it.
+/// `--config` (or `base`), then `--seed`, `--full-resolution` or `--match-intensity`, and the
+/// flags that change one setting (`--reject-outliers`, `--no-search`, `--keep-beyond-scan`) over it.
 fn config_for(setup: &SetupArgs, base: RegistrationConfig) -> Result<RegistrationConfig, CliError> {
     let config = match &setup.config {
         Some(p) => {
@@ -447,6 +453,7 @@ fn config_for(setup: &SetupArgs, base: RegistrationConfig) -> Result<Registratio
         }
         _ => config,
     };
+    let config = if setup.no_search { config.with_search_starts(None) } else { config };
     Ok(match (&config.refine, setup.keep_beyond_scan) {
         (Some(r), true) => {
             let r = r.clone().with_scan_coverage(None);

@@ -237,6 +237,13 @@ fn a_prepared_ct_registers_from_the_command_line_and_refuses_what_it_was_not_mad
     let checked =
         rayemb(&["register", "--prepared", &prepared, "--ct", &ct, "--mask", &bone, "--weights", &w, "--xray", &xray]);
     assert!(checked.status.success(), "{}", String::from_utf8_lossy(&checked.stderr));
+    // A pose on a sharp similarity peak is never searched for again: `--no-search` changes
+    // nothing here (the search itself is rayemb's test).
+    let unsearched = rayemb(&["register", "--prepared", &prepared, "--weights", &w, "--xray", &xray, "--no-search"]);
+    assert!(unsearched.status.success(), "{}", String::from_utf8_lossy(&unsearched.stderr));
+    let c: serde_json::Value = serde_json::from_slice(&unsearched.stdout).unwrap();
+    assert_eq!(c["world_to_camera"], b["world_to_camera"]);
+    assert!(b["hypothesis"].as_u64().is_some_and(|h| h < 2), "{}", b["hypothesis"]);
 
     // Other weights (the embedded default), another CT, another mask, another seed, another
     // detector, a file that is not a prepared CT: each refused, named.

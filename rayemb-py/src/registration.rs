@@ -267,7 +267,8 @@ impl PyResult_ {
         s.to_pyarray(py)
     }
 
-    /// Whether each landmark is a PnP inlier (n, of the pose kept).
+    /// Whether each landmark is a PnP inlier (n) of the solve the pose kept started from (the
+    /// first solve's when it started from the search over poses).
     #[getter]
     fn inliers<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray1<bool>> {
         let e = &self.result.estimate;

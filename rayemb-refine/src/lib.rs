@@ -59,6 +59,7 @@ mod ncc;
 mod pyramid;
 mod ray_march;
 mod refine;
+mod search;
 
 pub use adam::{Adam, StepLr};
 pub use config::{DepthSearch, EarlyStop, Level, OutlierRejection, RefineConfig, Settle, Sparse};
@@ -69,3 +70,4 @@ pub use ncc::{PatchSize, Similarity, SimilarityWorkspace, global_ncc, global_ncc
 pub use pyramid::RefinePyramid;
 pub use ray_march::{MarchVolume, RayMarcher, perturb, pose_gradient};
 pub use refine::{RefineRun, Refinement, Refiner};
+pub use search::{PoseSearch, SearchHit};

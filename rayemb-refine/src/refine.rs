@@ -252,6 +252,11 @@ impl Refiner {
         self.center
     }
 
+    /// The volume of the first (coarsest) level.
+    pub(crate) fn coarsest_volume(&self) -> &MarchVolume {
+        &self.volumes[self.level_volume[0]]
+    }
+
     /// Refines `initial`'s pose (CT world -> camera) so that DRRs match `xray`, an image of
     /// `initial`'s detector size (row 0 at the top; any intensity scale: line integrals or
     /// log-converted X-rays, brighter where more attenuating).

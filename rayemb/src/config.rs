@@ -99,6 +99,81 @@ pub struct RegistrationConfig {
     /// ([`Settle`]: falling steps at the last level, where a view pair's error is its views'
     /// lateral precision). `None`: the schedule alone.
     pub views_settle: Option<Settle>,
+    /// Starts that do not come from the landmarks: a search over the template grid's poses
+    /// ([`SearchStarts`]), refined like the PnP starts and kept when the refinement scores
+    /// them higher. For X-rays whose landmarks are lost (heavy scatter, the body beyond the
+    /// scan), from which PnP starts far outside the refinement's basin. By default it searches
+    /// only when the refined PnP start sits on a flat similarity peak
+    /// ([`SearchStarts::only_when_flat`]), so registrations that succeed cost nothing more;
+    /// docs/physics.md has what it gains and costs. `None`: no search.
+    pub search_starts: Option<SearchStarts>,
+}
+
+/// Refinement starts from a coarse search over poses ([`Refiner::search`](crate::refine::Refiner::search)):
+/// the template grid's views, each also rolled about the beam by [`in_plane`](Self::in_plane),
+/// ranked by the gradient correlation of small DRRs with the X-ray (each shifted across the
+/// beam to its best match), the best few refined.
+///
+/// ```
+/// let s = rayemb::SearchStarts::default();
+/// assert!(s.only_when_flat && s.starts == 3 && s.in_plane.len() == 3);
+/// ```
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct SearchStarts {
+    /// How the candidates are compared with the X-ray.
+    pub search: crate::refine::PoseSearch,
+    /// Rolls about the beam tried at each template view (radians); the benchmarks' views roll
+    /// by up to 10 degrees.
+    pub in_plane: Vec<f64>,
+    /// How many of the best-ranked candidates are refined (candidates in one basin with one
+    /// taken before are passed over).
+    pub starts: usize,
+    /// Search only when the refined pose from the landmarks sits on a flat similarity peak
+    /// (its [`check_drop`](crate::refine::Refinement::check_drop) below
+    /// [`RegistrationConfig::flat_similarity`], a
+    /// [`Warning::FlatSimilarity`](crate::Warning::FlatSimilarity)), and replace it only by a
+    /// search start whose refined pose sits on a sharp one (the best of those by the
+    /// refinement's similarity) (`true`); or search always and keep whichever refined pose
+    /// sits on a sharp peak when the other does not, else the one of higher similarity
+    /// (`false`). On the physical benchmarks a wrong pose can score a higher similarity than
+    /// the right one, but a flat peak is nearly always a wrong pose (docs/physics.md); without
+    /// `flat_similarity` the first rule never searches.
+    pub only_when_flat: bool,
+}
+
+impl SearchStarts {
+    /// The candidate poses (CT world -> camera): each view of `grid` about `center` (CT world,
+    /// mm), rolled by each of [`in_plane`](Self::in_plane).
+    ///
+    /// ```
+    /// use rayemb::geom::{TemplateGrid, nalgebra::Point3};
+    /// let poses = rayemb::SearchStarts::default().candidates(&TemplateGrid::default(), Point3::origin())?;
+    /// assert_eq!(poses.len(), 18 * 18 * 3);
+    /// # Ok::<(), rayemb::RayembError>(())
+    /// ```
+    pub fn candidates(
+        &self,
+        grid: &crate::geom::TemplateGrid,
+        center: nalgebra::Point3<f64>,
+    ) -> Result<Vec<crate::geom::Pose>, RayembError> {
+        Ok(grid
+            .views(center)?
+            .iter()
+            .flat_map(|v| {
+                self.in_plane.iter().map(move |roll| crate::geom::CArmPose { in_plane: v.in_plane + roll, ..*v })
+            })
+            .map(|v| v.world_to_camera())
+            .collect())
+    }
+}
+
+impl Default for SearchStarts {
+    /// The default search, rolls of -7, 0 and 7 degrees, 3 starts, only when flat.
+    fn default() -> Self {
+        let r = 7f64.to_radians();
+        Self { search: Default::default(), in_plane: vec![-r, 0.0, r], starts: 3, only_when_flat: true }
+    }
 }
 
 impl Default for RegistrationConfig {
@@ -114,6 +189,7 @@ impl Default for RegistrationConfig {
             low_similarity: Some(LOW_SIMILARITY),
             flat_similarity: Some(FLAT_SIMILARITY),
             views_settle: Some(Settle::default()),
+            search_starts: Some(SearchStarts::default()),
         }
     }
 }
@@ -172,6 +248,21 @@ impl RegistrationConfig {
         if let Some(settle) = &self.views_settle {
             settle.validate()?;
         }
+        if let Some(s) = &self.search_starts {
+            s.search.validate()?;
+            if s.in_plane.is_empty() || s.in_plane.len() > 64 || s.in_plane.iter().any(|r| !r.is_finite()) {
+                return Err(RayembError::Config {
+                    what: "search_starts.in_plane",
+                    reason: format!("1-64 finite angles, got {:?}", s.in_plane),
+                });
+            }
+            if !(1..=64).contains(&s.starts) {
+                return Err(RayembError::Config {
+                    what: "search_starts.starts",
+                    reason: format!("1-64, got {}", s.starts),
+                });
+            }
+        }
         Ok(())
     }
 
@@ -221,6 +312,12 @@ impl RegistrationConfig {
     /// Sets [`prune_hypotheses`](Self::prune_hypotheses) (default `true`).
     pub fn with_prune_hypotheses(mut self, prune_hypotheses: bool) -> Self {
         self.prune_hypotheses = prune_hypotheses;
+        self
+    }
+
+    /// Sets [`search_starts`](Self::search_starts) (default `Some(SearchStarts::default())`).
+    pub fn with_search_starts(mut self, search_starts: Option<SearchStarts>) -> Self {
+        self.search_starts = search_starts;
         self
     }
 

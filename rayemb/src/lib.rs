@@ -68,6 +68,6 @@ pub use rayemb_refine as refine;
 pub use rayemb_subspace as subspace;
 pub use registration::{
     Hypothesis, MAX_BANK_ENTRIES, MultiViewResult, PoseEstimate, PrepareConfig, Registration, RegistrationConfig,
-    RegistrationResult, View, ViewResult, Warning,
+    RegistrationResult, SearchStarts, View, ViewResult, Warning,
 };
 pub use xray::Xray;

@@ -24,7 +24,7 @@ use crate::xray::{WorkingXray, Xray};
 
 mod multi_view;
 
-pub use crate::config::{MAX_BANK_ENTRIES, PrepareConfig, RegistrationConfig};
+pub use crate::config::{MAX_BANK_ENTRIES, PrepareConfig, RegistrationConfig, SearchStarts};
 pub use crate::result::{Hypothesis, PoseEstimate, RegistrationResult, Timings, Warning};
 pub use multi_view::{MultiViewResult, View, ViewResult};
 
@@ -45,6 +45,20 @@ fn better(a: &Finished, b: &Finished) -> bool {
         (Some(ra), Some(rb)) => ra.similarity > rb.similarity,
         _ => a.agreement > b.agreement,
     }
+}
+
+/// [`better`], except that a pose on a sharp similarity peak beats one on a flat peak
+/// (`flat`: [`RegistrationConfig::flat_similarity`]) whatever their similarities: on X-rays
+/// unlike the CT's DRRs (scatter, the body beyond the scan), a wrong pose that fits the fog or
+/// the outline can score higher than the right one, but not as sharply.
+fn sharper_or_better(a: &Finished, b: &Finished, flat: Option<f64>) -> bool {
+    if let (Some(t), Some(ra), Some(rb)) = (flat, &a.refinement, &b.refinement) {
+        let (sharp_a, sharp_b) = (ra.check_drop >= t, rb.check_drop >= t);
+        if sharp_a != sharp_b {
+            return sharp_a;
+        }
+    }
+    better(a, b)
 }
 
 /// Two refinement starts whose best poses after the coarse levels put the CT's centre closer
@@ -477,6 +491,17 @@ impl Registration {
             }
         };
         refine_ms += coarse_ms;
+        let t = Instant::now();
+        let (found, searched) = self.search_start(working, &chosen)?;
+        finest_level_starts += searched;
+        let chosen = match found {
+            Some(found) => {
+                hypothesis = Hypothesis::Search;
+                found
+            }
+            None => chosen,
+        };
+        refine_ms += ms_since(t);
         let Finished { refinement, pose, agreement } = chosen;
         let agreement = match agreement {
             Some(a) => a,
@@ -499,6 +524,55 @@ impl Registration {
             refine_ms,
             check_ms,
         })
+    }
+
+    /// The refined start of [`RegistrationConfig::search_starts`] that replaces `chosen`, the
+    /// refined PnP start, under [`SearchStarts::only_when_flat`]'s rule (`None` when none does,
+    /// or the search is off or there is no refinement), and how many starts it refined.
+    ///
+    /// [`SearchStarts::only_when_flat`]: crate::SearchStarts::only_when_flat
+    fn search_start(&self, working: &WorkingXray, chosen: &Finished) -> Result<(Option<Finished>, usize), RayembError> {
+        let (Some(s), Some(refiner), Some(r)) = (&self.config.search_starts, &self.refiner, &chosen.refinement) else {
+            return Ok((None, 0));
+        };
+        let flat = self.config.flat_similarity;
+        let sharp = |r: &Refinement| flat.is_none_or(|t| r.check_drop >= t);
+        if s.only_when_flat && (flat.is_none() || sharp(r)) {
+            return Ok((None, 0));
+        }
+        let center = self.attenuation.center();
+        let candidates = s.candidates(&self.config.prepare.templates, center)?;
+        // A search the X-ray cannot take (a field of view too small at its size) leaves the PnP
+        // start, as a second PnP start the refinement cannot take is dropped.
+        let Ok(hits) = refiner.search(&working.image, working.fov.as_ref(), &working.detector, &candidates, &s.search)
+        else {
+            return Ok((None, 0));
+        };
+        let mut taken: Vec<Pose> = Vec::new();
+        let mut best: Option<Finished> = None;
+        for hit in hits {
+            if taken.len() == s.starts {
+                break;
+            }
+            if taken.iter().any(|p| same_basin(p, &hit.pose, &center)) {
+                continue;
+            }
+            taken.push(hit.pose);
+            let camera = Camera::new(working.detector, hit.pose);
+            // A start the refinement cannot take is passed over, as a second PnP start is.
+            let Ok(refinement) = refiner.refine_masked(&working.image, working.fov.as_ref(), &camera) else {
+                continue;
+            };
+            let found = Finished { pose: refinement.pose, refinement: Some(refinement), agreement: None };
+            if s.only_when_flat && !found.refinement.as_ref().is_some_and(sharp) {
+                continue;
+            }
+            if best.as_ref().is_none_or(|b| sharper_or_better(&found, b, flat)) {
+                best = Some(found);
+            }
+        }
+        let refined = taken.len();
+        Ok((best.filter(|b| s.only_when_flat || sharper_or_better(b, chosen, flat)), refined))
     }
 
     /// `xray` as registration sees it: line integrals at the working resolution, with its

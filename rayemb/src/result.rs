@@ -21,7 +21,7 @@ pub struct Timings {
     pub landmarks_ms: f64,
     /// The robust PnP solve.
     pub pnp_ms: f64,
-    /// Refinement (0 without it).
+    /// Refinement of every start, the search over poses included (0 without refinement).
     pub refine_ms: f64,
     /// The agreement check of the found pose ([`PoseEstimate::agreement`]).
     pub check_ms: f64,
@@ -154,7 +154,8 @@ pub struct PoseEstimate {
     /// How many starts ran the finest refinement level, the costliest: 0 without refinement, 1
     /// when there was one start or the coarser levels pruned the other
     /// ([`RegistrationConfig::prune_hypotheses`](crate::RegistrationConfig::prune_hypotheses)),
-    /// 2 when both ran it (their coarse results in one basin, or pruning off).
+    /// 2 when both ran it (their coarse results in one basin, or pruning off); plus the starts
+    /// of the search over poses, when it ran ([`RegistrationConfig::search_starts`](crate::RegistrationConfig::search_starts)).
     pub finest_level_starts: usize,
     /// The refinement of the start kept, when the config has refinement.
     pub refinement: Option<Refinement>,
@@ -164,7 +165,8 @@ pub struct PoseEstimate {
     /// value means the X-ray is likely not line integrals
     /// ([`Warning::NegativeAgreement`]).
     pub agreement: f64,
-    /// Milliseconds in PnP (both solves), refinement (every start) and the agreement check.
+    /// Milliseconds in PnP (both solves), refinement (every start, and the search over poses)
+    /// and the agreement check.
     pub pnp_ms: f64,
     /// See [`pnp_ms`](Self::pnp_ms).
     pub refine_ms: f64,
@@ -172,7 +174,8 @@ pub struct PoseEstimate {
     pub check_ms: f64,
 }
 
-/// Which PnP solve a registration's pose starts from ([`RegistrationConfig::second_hypothesis`](crate::RegistrationConfig::second_hypothesis)).
+/// Which start a registration's pose comes from: a PnP solve ([`RegistrationConfig::second_hypothesis`](crate::RegistrationConfig::second_hypothesis))
+/// or the search over poses.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub enum Hypothesis {
     /// The solve on all the landmarks ([`PoseEstimate::pnp`]).
@@ -180,11 +183,14 @@ pub enum Hypothesis {
     /// The solve on the first one's outliers ([`PoseEstimate::second_pnp`]), kept when
     /// its refined pose explains the X-ray better.
     Second,
+    /// A start from the search over poses ([`RegistrationConfig::search_starts`](crate::RegistrationConfig::search_starts)),
+    /// kept when its refined pose explains the X-ray better than the PnP starts'.
+    Search,
 }
 
 impl Hypothesis {
-    /// 0 for [`First`](Self::First), 1 for [`Second`](Self::Second): the number the command's
-    /// JSON writes.
+    /// 0 for [`First`](Self::First), 1 for [`Second`](Self::Second), 2 for
+    /// [`Search`](Self::Search): the number the command's JSON writes.
     ///
     /// ```
     /// assert_eq!(rayemb::registration::Hypothesis::Second.index(), 1);
@@ -193,6 +199,7 @@ impl Hypothesis {
         match self {
             Self::First => 0,
             Self::Second => 1,
+            Self::Search => 2,
         }
     }
 }
