@@ -153,7 +153,9 @@ impl Refiner {
     /// rendered from the coarsest level's volume at [`PoseSearch::size`], is shifted across the
     /// image by up to [`PoseSearch::max_shift`], and the shift with the highest gradient
     /// correlation's evidence ([`SearchHit::evidence`]) moves the candidate across the beam (by
-    /// the shift times the CT centre's depth over the focal length). Best first.
+    /// the shift times the CT centre's depth over the focal length). Best first; a candidate none
+    /// of whose shifts compares at least 16 pixels (its DRR misses the field of view) is left
+    /// out.
     ///
     /// ```
     /// use rayemb_drr::{Phantom, Renderer, Siddon};
