@@ -16,7 +16,7 @@ use rayemb_image::Image;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use crate::error::RefineError;
+use crate::error::{RefineError, check_finite, check_weights};
 use crate::ray_march::RayMarcher;
 use crate::refine::Refiner;
 
@@ -81,11 +81,29 @@ pub struct SearchHit {
     /// The pixels compared there: inside the X-ray's field of view, and the DRR's where the
     /// refinement leaves out the pixels beyond the scan.
     pub pixels: usize,
-    /// What the hits are ranked by: `score` times the square root of `pixels`, about the
-    /// correlation's z-score.
-    pub evidence: f64,
     /// The shift found (search pixels: columns, rows).
     pub shift_px: (isize, isize),
+}
+
+impl SearchHit {
+    /// What the hits are ranked by: [`score`](Self::score) times the square root of
+    /// [`pixels`](Self::pixels), about the correlation's z-score. A correlation over few pixels
+    /// is weak evidence: a candidate whose DRR covers a corner of the X-ray can match a few of
+    /// its edges by chance.
+    ///
+    /// ```
+    /// # use rayemb_geom::Pose;
+    /// let hit = rayemb_refine::SearchHit { index: 0, pose: Pose::identity(), score: 0.5, pixels: 400, shift_px: (0, 0) };
+    /// assert_eq!(hit.evidence(), 10.0);
+    /// ```
+    pub fn evidence(&self) -> f64 {
+        evidence(self.score, self.pixels)
+    }
+}
+
+/// [`SearchHit::evidence`] of a correlation `score` over `pixels`.
+fn evidence(score: f64, pixels: usize) -> f64 {
+    score * (pixels as f64).sqrt()
 }
 
 /// The fewest pixels a shift must compare.
@@ -191,6 +209,13 @@ impl Refiner {
                 got: xray.data().len(),
             });
         }
+        check_finite("X-ray for the pose search", xray.data())?;
+        if let Some(f) = fov {
+            if (f.height(), f.width()) != (h0, w0) {
+                return Err(RefineError::MaskSize { expected: [h0, w0], got: [f.height(), f.width()] });
+            }
+            check_weights("FOV mask for the pose search", f.data())?;
+        }
         let scale = search.size as f64 / h0.max(w0) as f64;
         let (h, w) = (((h0 as f64 * scale).round() as usize).max(8), ((w0 as f64 * scale).round() as usize).max(8));
         let small = detector.rescaled(h, w)?;
@@ -228,16 +253,13 @@ impl Refiner {
                     None => gradients(drr.data(), &all_valid, h, w),
                 };
                 // (evidence, correlation, pixels compared, shift)
-                let mut best = (f64::NEG_INFINITY, 0.0, 0usize, (0isize, 0isize));
+                let mut best = (f64::NEG_INFINITY, f64::NEG_INFINITY, 0usize, (0isize, 0isize));
                 let score_at = |dx: isize, dy: isize| {
                     let t = shift_sums(&q, &d, h, w, dx, dy);
                     let n = t[0].round() as usize;
-                    // A correlation over few pixels is weak evidence: a candidate seeing a corner
-                    // of the X-ray can match a few of its edges by chance. Ranked by the
-                    // correlation's z-score, about r sqrt(n).
                     (n >= MIN_PIXELS).then(|| {
                         let score = 0.5 * (ncc(t[0], &t[1..6]) + ncc(t[0], &t[6..11]));
-                        (score * (n as f64).sqrt(), score, n, (dx, dy))
+                        (evidence(score, n), score, n, (dx, dy))
                     })
                 };
                 for dy in -my..=my {
@@ -249,15 +271,16 @@ impl Refiner {
                         }
                     }
                 }
-                let (evidence, score, pixels, (dx, dy)) = best;
+                let (_, score, pixels, (dx, dy)) = best;
                 let depth = pose.apply(&center).z;
                 let across = Vector3::new(dx as f64 * depth / intrinsics.fx, dy as f64 * depth / intrinsics.fy, 0.0);
                 let moved = Pose::new(*pose.rotation(), pose.translation() + across);
-                Ok(SearchHit { index, pose: moved, score, pixels, evidence, shift_px: (dx, dy) })
+                Ok(SearchHit { index, pose: moved, score, pixels, shift_px: (dx, dy) })
             })
             .collect::<Result<Vec<_>, RefineError>>()?;
-        hits.retain(|h| h.evidence.is_finite());
-        hits.sort_by(|a, b| b.evidence.total_cmp(&a.evidence));
+        // Candidates no shift of which compared enough pixels keep their initial -inf.
+        hits.retain(|h| h.score.is_finite());
+        hits.sort_by(|a, b| b.evidence().total_cmp(&a.evidence()));
         Ok(hits)
     }
 }

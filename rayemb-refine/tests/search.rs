@@ -44,7 +44,7 @@ fn search(mu: &Volume<f32>, xray: &Image, fov: Option<&Image>, truth: &Camera) -
         .search(xray, fov, truth.detector(), &candidates(mu), &PoseSearch::default())
         .unwrap_or_else(|e| panic!("{e}"));
     assert_eq!(hits.len(), 35);
-    assert!(hits.windows(2).all(|w| w[0].evidence >= w[1].evidence));
+    assert!(hits.windows(2).all(|w| w[0].evidence() >= w[1].evidence()));
     assert!(hits.iter().all(|h| h.pixels >= 16 && h.score.abs() <= 1.0));
     let (rot, mm) = hits[0].pose.distance(truth.world_to_camera());
     (rot.to_degrees(), mm)
@@ -102,6 +102,15 @@ fn the_search_refuses_bad_settings_and_an_xray_of_another_size() {
     ] {
         assert!(refiner.search(&xray, None, truth.detector(), &c, &bad).is_err(), "{bad:?}");
     }
+    // A field of view of another size, or non-finite pixels, are errors that name them.
+    let small = Image::new(32, 32, vec![1.0; 1024]).unwrap_or_else(|e| panic!("{e}"));
+    let e = refiner.search(&xray, Some(&small), truth.detector(), &c, &PoseSearch::default()).unwrap_err();
+    assert!(matches!(e, rayemb_refine::RefineError::MaskSize { .. }), "{e}");
+    let mut data = vec![0.5; 4096];
+    data[100] = f32::NAN;
+    let nan = Image::new(64, 64, data).unwrap_or_else(|e| panic!("{e}"));
+    let e = refiner.search(&nan, None, truth.detector(), &c, &PoseSearch::default()).unwrap_err();
+    assert!(e.to_string().contains("pose search"), "{e}");
     // An empty field of view leaves nothing to compare.
     let none = Image::new(64, 64, vec![0.0; 4096]).unwrap_or_else(|e| panic!("{e}"));
     assert!(refiner.search(&xray, Some(&none), truth.detector(), &c, &PoseSearch::default()).is_err());
