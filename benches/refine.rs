@@ -1,7 +1,7 @@
 //! Pose-refinement speed: one iteration (DRR with its pose Jacobian, multi-scale NCC with its
 //! pixel gradient, the pose gradient) at each resolution of the default schedule and at full
 //! resolution, one whole default refinement of an eval-dev view, and the search over poses
-//! (`Refiner::search` over the template grid's 972 candidates), on the example CT
+//! (`Refiner::search` over the template grid's 972 candidates) and the tile check's parts, on the example CT
 //! (`data/cxr.nii.gz`, from `scripts/fetch-example-ct`; skipped with a message when missing).
 //!
 //! ```text
@@ -11,10 +11,12 @@
 use criterion::{BenchmarkId, Criterion, criterion_group, criterion_main};
 use rayemb::drr::nalgebra::Point3;
 use rayemb::drr::{HuConversion, Volume};
+use rayemb::drr::{Renderer, Siddon};
 use rayemb::geom::{Camera, TemplateGrid};
 use rayemb::image::Image;
 use rayemb::refine::{
-    MarchVolume, PoseSearch, RayMarcher, RefineConfig, Refiner, Similarity, SimilarityWorkspace, pose_gradient,
+    MarchVolume, PoseSearch, RayMarcher, RefineConfig, Refiner, Similarity, SimilarityWorkspace, TileAlignment,
+    pose_gradient, tile_alignment,
 };
 use rayemb_dev::eval_dev::{EvalDev, perturbed_pose};
 
@@ -126,6 +128,22 @@ fn refine(c: &mut Criterion) {
     group.bench_function("972_candidates_32px_case000", |b| {
         b.iter(|| precise.search(&case.image, None, case.camera.detector(), &candidates, &PoseSearch::default()).ok())
     });
+    group.finish();
+
+    // The tile check of `RegistrationConfig::alignment_check` at the true pose: its DRR at the
+    // 256 px working resolution (Siddon, as the registration renders it; here of the density,
+    // where the registration renders the templates' block-averaged attenuation), the mask of
+    // the pixels the refinement compares, and the tile matching.
+    let tiles = TileAlignment::default();
+    let drr = match Siddon::default().render(&density, &case.camera) {
+        Ok(d) => d,
+        Err(e) => panic!("{e}"),
+    };
+    let mut group = c.benchmark_group("refine/tile_check");
+    group.sample_size(10);
+    group.bench_function("drr_256px_case000", |b| b.iter(|| Siddon::default().render(&density, &case.camera).ok()));
+    group.bench_function("mask_256px_case000", |b| b.iter(|| precise.comparison_mask(&case.camera, None).ok()));
+    group.bench_function("tiles_256px_case000", |b| b.iter(|| tile_alignment(&drr, &case.image, None, &tiles).ok()));
     group.finish();
 }
 

@@ -100,13 +100,17 @@ fn registration_of_a_phantom_xray_recovers_its_pose() {
     // Confidence thresholds no similarity reaches flag the result, and only with them.
     single.low_similarity = Some(1.01);
     single.flat_similarity = Some(1.0);
+    single.alignment_check = Some(rayemb::AlignmentCheck { min_tiles: 100_000, ..Default::default() });
     let one = Registration::from_prepared(w.clone(), prepared.clone(), &det, single).unwrap().register(&xray).unwrap();
     assert!(one.estimate.second_pnp.is_none() && one.estimate.hypothesis == Hypothesis::First);
     assert!(
         matches!(
             one.warnings[..],
-            [rayemb::Warning::LowSimilarity { threshold: 1.01, .. }, rayemb::Warning::FlatSimilarity { threshold: 1.0, drop }]
-                if drop > RegistrationConfig::default().flat_similarity.unwrap()
+            [
+                rayemb::Warning::LowSimilarity { threshold: 1.01, .. },
+                rayemb::Warning::FlatSimilarity { threshold: 1.0, drop },
+                rayemb::Warning::Misaligned { min_tiles: 100_000, aligned, tiles, .. },
+            ] if drop > RegistrationConfig::default().flat_similarity.unwrap() && aligned == tiles && tiles > 0
         ),
         "{:?}",
         one.warnings
@@ -297,6 +301,19 @@ fn bad_registration_settings_are_errors_before_any_rendering() {
         let e = Registration::new(w.clone(), ct, &phantom.bone_mask(), &det, bad).unwrap_err();
         assert!(matches!(&e, RayembError::Config { what: w, .. } if *w == what), "{e}");
     }
+    for (check, what) in [
+        (rayemb::AlignmentCheck { min_aligned: 1.5, ..Default::default() }, "alignment_check.min_aligned"),
+        (rayemb::AlignmentCheck { min_tiles: 0, ..Default::default() }, "alignment_check.min_tiles"),
+    ] {
+        let bad = RegistrationConfig::default().with_alignment_check(Some(check));
+        let e = Registration::new(w.clone(), ct, &phantom.bone_mask(), &det, bad).unwrap_err();
+        assert!(matches!(&e, RayembError::Config { what: w, .. } if *w == what), "{e}");
+    }
+    let tiles = rayemb::refine::TileAlignment { reach: f64::NAN, ..Default::default() };
+    let bad = RegistrationConfig::default()
+        .with_alignment_check(Some(rayemb::AlignmentCheck { tiles, ..Default::default() }));
+    let e = Registration::new(w.clone(), ct, &phantom.bone_mask(), &det, bad).unwrap_err();
+    assert!(e.to_string().contains("tile alignment's reach"), "{e}");
     let coarse = rayemb::refine::PoseSearch { size: 2, ..Default::default() };
     let bad = RegistrationConfig::default()
         .with_search_starts(Some(rayemb::SearchStarts { search: coarse, ..Default::default() }));
@@ -375,9 +392,10 @@ fn a_pose_search_rescues_a_start_that_correspondences_put_far_off() {
         let found = reg.register_correspondences(&xray, &points, &pixels, &[1.0; 20]).unwrap();
         let err = mtre(&check, &truth, &found.pose).unwrap();
         eprintln!(
-            "{:?}: mTRE {err:.2} mm, drop {:?}",
+            "{:?}: mTRE {err:.2} mm, drop {:?}, {:?}",
             found.hypothesis,
-            found.refinement.as_ref().map(|r| r.check_drop)
+            found.refinement.as_ref().map(|r| r.check_drop),
+            found.alignment
         );
         (found, err)
     };
@@ -387,6 +405,11 @@ fn a_pose_search_rescues_a_start_that_correspondences_put_far_off() {
     let (found, err) = register(config.clone().with_search_starts(Some(always)));
     assert_eq!(found.hypothesis, Hypothesis::Search, "mTRE {err:.2} mm");
     assert!(err < 2.0, "mTRE {err:.2} mm");
+    // The tile check (on by default) flags the decoy's pose and passes the rescued one.
+    let check = config.alignment_check.unwrap();
+    let (at_decoy, at_truth) = (lost.alignment.unwrap(), found.alignment.unwrap());
+    assert!(check.flags(&at_decoy) && !check.flags(&at_truth), "{at_decoy:?} {at_truth:?}");
+    assert!(at_truth.tiles >= check.min_tiles && at_truth.fraction() >= 0.8, "{at_truth:?}");
     assert!(found.finest_level_starts > lost.finest_level_starts);
     // The default rule (on by default) searches only when the pose from the correspondences
     // sits on a flat peak, and then keeps a search start only on a sharp one.
@@ -399,4 +422,15 @@ fn a_pose_search_rescues_a_start_that_correspondences_put_far_off() {
     } else {
         assert_eq!(when_flat.pose, lost.pose);
     }
+    // Without the flatness check nothing calls the decoy's pose a failure but the tile check:
+    // the search runs from it only with `when_misaligned` (the default), and then keeps a start
+    // the check passes.
+    let mut unflagged = config.clone();
+    unflagged.flat_similarity = None;
+    let only_flat = SearchStarts { when_misaligned: false, ..SearchStarts::default() };
+    let (kept, _) = register(unflagged.clone().with_search_starts(Some(only_flat)));
+    assert_eq!(kept.pose, lost.pose);
+    let (rescued, err) = register(unflagged);
+    assert_eq!(rescued.hypothesis, Hypothesis::Search, "mTRE {err:.2} mm");
+    assert!(err < 2.0 && !check.flags(&rescued.alignment.unwrap()), "mTRE {err:.2} mm, {:?}", rescued.alignment);
 }

@@ -184,12 +184,17 @@ fn main() -> Result<(), rayemb_dev::DevError> {
                 "refine_similarity": r.estimate.refinement.as_ref().map(|f| f.similarity),
                 "check_similarity": r.estimate.refinement.as_ref().map(|f| f.check_similarity),
                 "check_drop": r.estimate.refinement.as_ref().map(|f| f.check_drop),
+                "alignment_tiles": r.estimate.alignment.map(|a| a.tiles),
+                "alignment_aligned": r.estimate.alignment.map(|a| a.aligned),
+                "check_ms": r.timings.check_ms,
                 "warnings": r.warnings.iter().map(|w| format!("{w:?}").split([' ', '{']).next().unwrap_or_default().to_string()).collect::<Vec<_>>(),
                 "fitted_gamma": r.estimate.refinement.as_ref().and_then(|f| f.contrast).map(|c| c.gamma),
                 "fitted_bone_factor": r.estimate.refinement.as_ref().and_then(|f| f.contrast).and_then(|c| c.bone_factor),
                 "depth_shift_mm": r.estimate.refinement.as_ref().and_then(|f| f.depth_shift_mm),
                 "ms": ms, "landmarks_ms": r.timings.landmarks_ms, "pnp_ms": r.timings.pnp_ms,
                 "refine_ms": r.timings.refine_ms, "partial_view": case.meta.render.partial_view,
+                // The registered pose (CT world -> camera, 4x4 rows), for checks run afterwards.
+                "pose": rows(&r.estimate.pose),
             })
         );
         refined.push(Some(at_end));
@@ -216,6 +221,12 @@ fn main() -> Result<(), rayemb_dev::DevError> {
         })
     );
     Ok(())
+}
+
+/// A pose's 4x4 matrix as rows.
+fn rows(pose: &rayemb::geom::Pose) -> [[f64; 4]; 4] {
+    let m = pose.to_matrix4();
+    std::array::from_fn(|i| std::array::from_fn(|j| m[(i, j)]))
 }
 
 /// Root-mean-square distance of pixels from their mean.

@@ -142,6 +142,7 @@ pub(crate) fn evaluate(args: EvaluateArgs) -> Result<(), CliError> {
                 line["rayemb"]["landmark_median_px"] = percentile(&v.pnp.landmark_errors_px, 50.0).ok().into();
                 line["rayemb_refined"] = view_json(&v.registered);
                 line["rayemb_refined"]["agreement"] = v.result.estimate.agreement.into();
+                line["rayemb_refined"]["aligned_tiles"] = v.result.estimate.alignment.map(|a| a.fraction()).into();
                 line["rayemb_refined"]["hypothesis"] = v.result.estimate.hypothesis.index().into();
                 line["rayemb_refined"]["finest_level_starts"] = v.result.estimate.finest_level_starts.into();
                 line["rayemb_refined"]["similarity"] =

@@ -600,6 +600,7 @@ fn register(args: RegisterArgs) -> Result<(), CliError> {
         "check_similarity": result.estimate.refinement.as_ref().map(|r| r.check_similarity),
         "check_drop": result.estimate.refinement.as_ref().map(|r| r.check_drop),
         "agreement": result.estimate.agreement,
+        "alignment": result.estimate.alignment.map(|a| serde_json::json!({"tiles": a.tiles, "aligned": a.aligned})),
         "warnings": result.warnings.iter().map(warning_text).collect::<Vec<_>>(),
         "intensity": intensity.name(),
         "fov": {

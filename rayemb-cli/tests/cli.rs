@@ -93,6 +93,9 @@ fn a_dicom_xray_registers_from_the_command_line() {
     assert!(json["agreement"].as_f64().unwrap() > 0.5);
     // A good pose: its similarity peaks sharply there, and nothing warns.
     assert!(json["check_drop"].as_f64().unwrap() > 0.03, "{}", json["check_drop"]);
+    let (aligned, tiles) =
+        (json["alignment"]["aligned"].as_u64().unwrap(), json["alignment"]["tiles"].as_u64().unwrap());
+    assert!(tiles >= 4 && 2 * aligned >= tiles, "{}", json["alignment"]);
     assert_eq!(json["warnings"].as_array().map(Vec::len), Some(0), "{}", json["warnings"]);
     assert!(json["timings_ms"]["total"].as_f64().unwrap() > 0.0);
     let overlay = image::open(s.path("overlay.png")).unwrap();

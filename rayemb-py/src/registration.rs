@@ -298,6 +298,13 @@ impl PyResult_ {
         self.result.estimate.refinement.as_ref().map(|r| r.check_drop)
     }
 
+    /// The tile check at the pose: `(aligned, tiles)`, the tiles of the CT's DRR that line up
+    /// with the X-ray and those with edges to judge by (`None` when the check is off).
+    #[getter]
+    fn alignment(&self) -> Option<(usize, usize)> {
+        self.result.estimate.alignment.map(|a| (a.aligned, a.tiles))
+    }
+
     /// What looks wrong with the pose, as messages.
     #[getter]
     fn warnings(&self) -> Vec<String> {

@@ -59,6 +59,8 @@ def test_a_phantom_xray_registers(scene):
     assert r.inliers.dtype == np.bool_ and r.inliers.sum() > 100
     assert r.world_to_camera.shape == (4, 4) and np.allclose(r.world_to_camera[3], [0, 0, 0, 1])
     assert r.warnings == [] and r.agreement > 0.5 and r.check_drop > 0.0
+    aligned, tiles = r.alignment
+    assert tiles >= 4 and aligned >= tiles / 2
     assert set(r.timings) == {"input", "landmarks", "pnp", "refine", "check", "total"}
     # A landmark's 3D point projects near its 2D landmark at the true pose (inliers mostly).
     k = det.intrinsics

@@ -18,6 +18,8 @@
 //!   [`Level::with_bone_matching`]): a level first fits the X-ray's response curve and bone
 //!   contrast to the DRR at the pose it starts from, and an optional last search along the
 //!   viewing direction ([`DepthSearch`]);
+//! - a check of a registered pose tile by tile ([`tile_alignment`]): whether the DRR's edges
+//!   sit where the X-ray's are, whatever the contrast;
 //! - joint refinement of several calibrated views ([`Refiner::refine_views`]): one CT-to-rig
 //!   pose, the views' similarities averaged, each view's gradient through its own camera.
 //!
@@ -48,6 +50,7 @@
 #![deny(missing_docs)]
 
 mod adam;
+mod alignment;
 mod config;
 mod depth;
 mod error;
@@ -62,6 +65,7 @@ mod refine;
 mod search;
 
 pub use adam::{Adam, StepLr};
+pub use alignment::{Alignment, TileAlignment, tile_alignment};
 pub use config::{DepthSearch, EarlyStop, Level, OutlierRejection, RefineConfig, Settle, Sparse};
 pub use error::RefineError;
 pub use intensity::{FittedContrast, ResponseCurve};

@@ -257,6 +257,31 @@ impl Refiner {
         &self.volumes[self.level_volume[0]]
     }
 
+    /// The weights of the pixels of `camera` the refinement compares: the field of view `fov`
+    /// (every pixel when `None`) times, when [`RefineConfig::scan_coverage`] is set, the scan's
+    /// coverage ([`MarchVolume::scan_coverage`]), or the field alone where the coverage would
+    /// keep under a quarter of it (as every level does). `None` when every pixel counts. The
+    /// scan's box is the same at every level, so the coarsest volume answers for all of them.
+    ///
+    /// Errors: a field of view of another size than `camera`'s detector, weights outside
+    /// `[0, 1]`.
+    pub fn comparison_mask(&self, camera: &Camera, fov: Option<&Image>) -> Result<Option<Image>, RefineError> {
+        let (h, w) = (camera.detector().height(), camera.detector().width());
+        if let Some(f) = fov {
+            if (f.height(), f.width()) != (h, w) {
+                return Err(RefineError::MaskSize { expected: [h, w], got: [f.height(), f.width()] });
+            }
+            crate::error::check_weights("FOV mask", f.data())?;
+        }
+        match self.config.scan_coverage {
+            Some(fraction) => {
+                let coverage = self.coarsest_volume().scan_coverage(camera, fraction)?;
+                Ok(Some(crate::level_setup::within_scan(coverage, fov)))
+            }
+            None => Ok(fov.cloned()),
+        }
+    }
+
     /// Refines `initial`'s pose (CT world -> camera) so that DRRs match `xray`, an image of
     /// `initial`'s detector size (row 0 at the top; any intensity scale: line integrals or
     /// log-converted X-rays, brighter where more attenuating).

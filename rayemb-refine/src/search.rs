@@ -112,7 +112,7 @@ const MIN_PIXELS: usize = 16;
 /// Central differences of `img` along columns and rows where both neighbours are inside
 /// `valid`, as `[gx, gy, weight]` planes (weight 1 where the differences exist, 0 elsewhere,
 /// with the differences 0 there).
-fn gradients(img: &[f32], valid: &[bool], h: usize, w: usize) -> [Vec<f32>; 3] {
+pub(crate) fn gradients(img: &[f32], valid: &[bool], h: usize, w: usize) -> [Vec<f32>; 3] {
     let (mut gx, mut gy, mut m) = (vec![0f32; h * w], vec![0f32; h * w], vec![0f32; h * w]);
     for r in 1..h.saturating_sub(1) {
         for c in 1..w.saturating_sub(1) {

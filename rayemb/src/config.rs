@@ -104,9 +104,56 @@ pub struct RegistrationConfig {
     /// them higher. For X-rays whose landmarks are lost (heavy scatter, the body beyond the
     /// scan), from which PnP starts far outside the refinement's basin. By default it searches
     /// only when the refined PnP start sits on a flat similarity peak
-    /// ([`SearchStarts::only_when_flat`]), so registrations that succeed cost nothing more;
+    /// ([`SearchStarts::only_when_flat`]) or fails the tile check
+    /// ([`SearchStarts::when_misaligned`]), so registrations that succeed cost nothing more;
     /// docs/physics.md has what it gains and costs. `None`: no search.
     pub search_starts: Option<SearchStarts>,
+    /// The tile check of the found pose ([`AlignmentCheck`]): a pose at which too few tiles of
+    /// the DRR line up with the X-ray carries a [`Warning::Misaligned`](crate::Warning::Misaligned),
+    /// whatever the image's contrast, fog or noise. docs/physics.md has the views it was chosen
+    /// on and the views it was tested on. `None`: no check.
+    pub alignment_check: Option<AlignmentCheck>,
+}
+
+/// The tile check of a found pose ([`RegistrationConfig::alignment_check`]): a DRR at the
+/// pose, at the working resolution, cut into tiles that are each matched to the X-ray over
+/// small shifts ([`tile_alignment`](crate::refine::tile_alignment)), inside the field of view
+/// and, where the refinement leaves out the pixels beyond the scan, inside the scan's coverage.
+/// The pose is flagged when fewer than [`min_aligned`](Self::min_aligned) of the tiles match
+/// best where they are, or when fewer than [`min_tiles`](Self::min_tiles) tiles have edges to
+/// judge by.
+///
+/// ```
+/// use rayemb::{AlignmentCheck, refine::Alignment};
+/// let c = AlignmentCheck::default();
+/// assert!(c.flags(&Alignment { tiles: 20, aligned: 9 }));
+/// assert!(!c.flags(&Alignment { tiles: 20, aligned: 10 }));
+/// assert!(c.flags(&Alignment { tiles: 3, aligned: 3 }));
+/// ```
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct AlignmentCheck {
+    /// How the tiles are cut and matched.
+    pub tiles: crate::refine::TileAlignment,
+    /// The least fraction of the tiles that must line up (0-1).
+    pub min_aligned: f64,
+    /// The fewest tiles with edges to judge a pose by (at least 1): a pose that puts almost no
+    /// bone edge inside the field of view explains little of the X-ray.
+    pub min_tiles: usize,
+}
+
+impl Default for AlignmentCheck {
+    /// The default tiles, half of them aligned, at least 4 tiles.
+    fn default() -> Self {
+        Self { tiles: Default::default(), min_aligned: 0.5, min_tiles: 4 }
+    }
+}
+
+impl AlignmentCheck {
+    /// Whether `alignment` fails the check.
+    pub fn flags(&self, alignment: &crate::refine::Alignment) -> bool {
+        alignment.tiles < self.min_tiles || alignment.fraction() < self.min_aligned
+    }
 }
 
 /// Refinement starts from a coarse search over poses ([`Refiner::search`](crate::refine::Refiner::search)):
@@ -116,7 +163,7 @@ pub struct RegistrationConfig {
 ///
 /// ```
 /// let s = rayemb::SearchStarts::default();
-/// assert!(s.only_when_flat && s.starts == 3 && s.in_plane.len() == 3);
+/// assert!(s.only_when_flat && s.when_misaligned && s.starts == 3 && s.in_plane.len() == 3);
 /// ```
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -138,8 +185,15 @@ pub struct SearchStarts {
     /// sits on a sharp peak when the other does not, else the one of higher similarity
     /// (`false`). On the physical benchmarks a wrong pose can score a higher similarity than
     /// the right one, but a flat peak is nearly always a wrong pose (docs/physics.md); without
-    /// `flat_similarity` the first rule never searches.
+    /// `flat_similarity` the first rule searches only for [`when_misaligned`](Self::when_misaligned).
     pub only_when_flat: bool,
+    /// With [`only_when_flat`](Self::only_when_flat) and [`RegistrationConfig::alignment_check`]:
+    /// search also when the refined pose from the landmarks sits on a sharp peak but fails the
+    /// tile check, and replace it then only by a search start that passes; among the search's
+    /// starts, one that passes the check is preferred to one that fails it. On the physical
+    /// benchmarks a wrong pose can sit on a sharp peak; the tile check still flags it
+    /// (docs/physics.md). Default `true`.
+    pub when_misaligned: bool,
 }
 
 impl SearchStarts {
@@ -169,10 +223,16 @@ impl SearchStarts {
 }
 
 impl Default for SearchStarts {
-    /// The default search, rolls of -7, 0 and 7 degrees, 3 starts, only when flat.
+    /// The default search, rolls of -7, 0 and 7 degrees, 3 starts, only when flat or misaligned.
     fn default() -> Self {
         let r = 7f64.to_radians();
-        Self { search: Default::default(), in_plane: vec![-r, 0.0, r], starts: 3, only_when_flat: true }
+        Self {
+            search: Default::default(),
+            in_plane: vec![-r, 0.0, r],
+            starts: 3,
+            only_when_flat: true,
+            when_misaligned: true,
+        }
     }
 }
 
@@ -190,6 +250,7 @@ impl Default for RegistrationConfig {
             flat_similarity: Some(FLAT_SIMILARITY),
             views_settle: Some(Settle::default()),
             search_starts: Some(SearchStarts::default()),
+            alignment_check: Some(AlignmentCheck::default()),
         }
     }
 }
@@ -263,6 +324,21 @@ impl RegistrationConfig {
                 });
             }
         }
+        if let Some(a) = &self.alignment_check {
+            a.tiles.validate()?;
+            if !(0.0..=1.0).contains(&a.min_aligned) {
+                return Err(RayembError::Config {
+                    what: "alignment_check.min_aligned",
+                    reason: format!("in [0, 1], got {}", a.min_aligned),
+                });
+            }
+            if a.min_tiles == 0 {
+                return Err(RayembError::Config {
+                    what: "alignment_check.min_tiles",
+                    reason: "at least 1, got 0".into(),
+                });
+            }
+        }
         Ok(())
     }
 
@@ -318,6 +394,12 @@ impl RegistrationConfig {
     /// Sets [`search_starts`](Self::search_starts) (default `Some(SearchStarts::default())`).
     pub fn with_search_starts(mut self, search_starts: Option<SearchStarts>) -> Self {
         self.search_starts = search_starts;
+        self
+    }
+
+    /// Sets [`alignment_check`](Self::alignment_check) (default `Some(AlignmentCheck::default())`).
+    pub fn with_alignment_check(mut self, alignment_check: Option<AlignmentCheck>) -> Self {
+        self.alignment_check = alignment_check;
         self
     }
 

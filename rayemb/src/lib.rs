@@ -67,7 +67,7 @@ pub use rayemb_pnp as pnp;
 pub use rayemb_refine as refine;
 pub use rayemb_subspace as subspace;
 pub use registration::{
-    Hypothesis, MAX_BANK_ENTRIES, MultiViewResult, PoseEstimate, PrepareConfig, Registration, RegistrationConfig,
-    RegistrationResult, SearchStarts, View, ViewResult, Warning,
+    AlignmentCheck, Hypothesis, MAX_BANK_ENTRIES, MultiViewResult, PoseEstimate, PrepareConfig, Registration,
+    RegistrationConfig, RegistrationResult, SearchStarts, View, ViewResult, Warning,
 };
 pub use xray::Xray;

@@ -18,13 +18,13 @@ use crate::image::Image;
 use crate::landmarks::{SimilarityMap, Templates, detect, similarity_maps};
 use crate::pnp::{Correspondences, Intrinsics, PnpResult, PnpSolver};
 use crate::prepared::PreparedCt;
-use crate::refine::{RefineRun, Refinement, Refiner, global_ncc};
+use crate::refine::{Alignment, RefineRun, Refinement, Refiner, global_ncc};
 use crate::subspace::{TemplateBank, TtaConfig};
 use crate::xray::{WorkingXray, Xray};
 
 mod multi_view;
 
-pub use crate::config::{MAX_BANK_ENTRIES, PrepareConfig, RegistrationConfig, SearchStarts};
+pub use crate::config::{AlignmentCheck, MAX_BANK_ENTRIES, PrepareConfig, RegistrationConfig, SearchStarts};
 pub use crate::result::{Hypothesis, PoseEstimate, RegistrationResult, Timings, Warning};
 pub use multi_view::{MultiViewResult, View, ViewResult};
 
@@ -46,6 +46,9 @@ fn better(a: &Finished, b: &Finished) -> bool {
         _ => a.agreement > b.agreement,
     }
 }
+
+/// A refined start and its tile check (`None` when the check is off).
+type Checked = (Finished, Option<Alignment>);
 
 /// [`better`], except that a pose on a sharp similarity peak beats one on a flat peak
 /// (`flat`: [`RegistrationConfig::flat_similarity`]) whatever their similarities: on X-rays
@@ -310,6 +313,9 @@ impl Registration {
         {
             warnings.push(Warning::FlatSimilarity { drop: r.check_drop, threshold });
         }
+        if let (Some(check), Some(a)) = (&self.config.alignment_check, &estimate.alignment) {
+            warnings.extend(Warning::misaligned(check, a));
+        }
         // Landmarks are reported in the pixels of the X-ray as given.
         let (sx, sy) = working.scale_to(&self.detector);
         for l in &mut landmarks {
@@ -492,14 +498,20 @@ impl Registration {
         };
         refine_ms += coarse_ms;
         let t = Instant::now();
-        let (found, searched) = self.search_start(working, &chosen)?;
+        let alignment = match self.config.alignment_check {
+            Some(c) => Some(self.alignment(working, &chosen.pose, &c.tiles)?),
+            None => None,
+        };
+        check_ms += ms_since(t);
+        let t = Instant::now();
+        let (found, searched) = self.search_start(working, &chosen, alignment.as_ref())?;
         finest_level_starts += searched;
-        let chosen = match found {
-            Some(found) => {
+        let (chosen, alignment) = match found {
+            Some((found, a)) => {
                 hypothesis = Hypothesis::Search;
-                found
+                (found, a)
             }
-            None => chosen,
+            None => (chosen, alignment),
         };
         refine_ms += ms_since(t);
         let Finished { refinement, pose, agreement } = chosen;
@@ -520,6 +532,7 @@ impl Registration {
             refinement,
             pose,
             agreement,
+            alignment,
             pnp_ms,
             refine_ms,
             check_ms,
@@ -527,17 +540,31 @@ impl Registration {
     }
 
     /// The refined start of [`RegistrationConfig::search_starts`] that replaces `chosen`, the
-    /// refined PnP start, under [`SearchStarts::only_when_flat`]'s rule (`None` when none does,
-    /// or the search is off or there is no refinement), and how many starts it refined.
+    /// refined PnP start whose tile check is `alignment`, under [`SearchStarts::only_when_flat`]'s
+    /// rule, with its own tile check (`None` when none replaces it, or the search is off or
+    /// there is no refinement), and how many starts it refined.
+    ///
+    /// With [`SearchStarts::when_misaligned`] and the tile check on, a start the check flags is
+    /// searched from too, though its peak is sharp; a search start the check passes is then
+    /// preferred to one it flags, and replaces a sharp `chosen` only then.
     ///
     /// [`SearchStarts::only_when_flat`]: crate::SearchStarts::only_when_flat
-    fn search_start(&self, working: &WorkingXray, chosen: &Finished) -> Result<(Option<Finished>, usize), RayembError> {
+    /// [`SearchStarts::when_misaligned`]: crate::SearchStarts::when_misaligned
+    fn search_start(
+        &self,
+        working: &WorkingXray,
+        chosen: &Finished,
+        alignment: Option<&Alignment>,
+    ) -> Result<(Option<Checked>, usize), RayembError> {
         let (Some(s), Some(refiner), Some(r)) = (&self.config.search_starts, &self.refiner, &chosen.refinement) else {
             return Ok((None, 0));
         };
         let flat = self.config.flat_similarity;
         let sharp = |r: &Refinement| flat.is_none_or(|t| r.check_drop >= t);
-        if s.only_when_flat && (flat.is_none() || sharp(r)) {
+        let check = self.config.alignment_check.filter(|_| s.when_misaligned);
+        let misaligned = |a: Option<&Alignment>| matches!((check, a), (Some(c), Some(a)) if c.flags(a));
+        let chosen_flat = flat.is_some() && !sharp(r);
+        if s.only_when_flat && !chosen_flat && !misaligned(alignment) {
             return Ok((None, 0));
         }
         let center = self.attenuation.center();
@@ -549,7 +576,7 @@ impl Registration {
             return Ok((None, 0));
         };
         let mut taken: Vec<Pose> = Vec::new();
-        let mut best: Option<Finished> = None;
+        let mut best: Option<Checked> = None;
         for hit in hits {
             if taken.len() == s.starts {
                 break;
@@ -567,12 +594,33 @@ impl Registration {
             if s.only_when_flat && !found.refinement.as_ref().is_some_and(sharp) {
                 continue;
             }
-            if best.as_ref().is_none_or(|b| sharper_or_better(&found, b, flat)) {
-                best = Some(found);
+            // A start the check cannot judge is passed over too.
+            let a = match self.config.alignment_check {
+                Some(c) => match self.alignment(working, &found.pose, &c.tiles) {
+                    Ok(a) => Some(a),
+                    Err(_) => continue,
+                },
+                None => None,
+            };
+            let beats = |b: &Checked| match (misaligned(a.as_ref()), misaligned(b.1.as_ref())) {
+                (false, true) => true,
+                (true, false) => false,
+                _ => sharper_or_better(&found, &b.0, flat),
+            };
+            if best.as_ref().is_none_or(beats) {
+                best = Some((found, a));
             }
         }
         let refined = taken.len();
-        Ok((best.filter(|b| s.only_when_flat || sharper_or_better(b, chosen, flat)), refined))
+        let keep = |b: &Checked| {
+            if s.only_when_flat {
+                // A sharp start is replaced only by one the tile check passes.
+                chosen_flat || !misaligned(b.1.as_ref())
+            } else {
+                sharper_or_better(&b.0, chosen, flat)
+            }
+        };
+        Ok((best.filter(keep), refined))
     }
 
     /// `xray` as registration sees it: line integrals at the working resolution, with its
@@ -599,6 +647,24 @@ impl Registration {
         let (a, b): (Vec<f32>, Vec<f32>) =
             (0..ch * cw).filter(|i| inside(*i)).map(|i| (drr.data()[i], xray.data()[i])).unzip();
         Ok(global_ncc(&a, &b, None)?)
+    }
+
+    /// The tile check at `pose` ([`RegistrationConfig::alignment_check`]): a DRR of the
+    /// templates' attenuation at the working resolution against the working X-ray, inside the
+    /// pixels the refinement compares (the field of view and the scan's coverage).
+    pub(crate) fn alignment(
+        &self,
+        working: &WorkingXray,
+        pose: &crate::geom::Pose,
+        tiles: &crate::refine::TileAlignment,
+    ) -> Result<crate::refine::Alignment, RayembError> {
+        let camera = Camera::new(working.detector, *pose);
+        let drr = Siddon::default().render(&self.attenuation, &camera)?;
+        let mask = match &self.refiner {
+            Some(r) => r.comparison_mask(&camera, working.fov.as_ref())?,
+            None => working.fov.clone(),
+        };
+        Ok(crate::refine::tile_alignment(&drr, &working.image, mask.as_ref(), tiles)?)
     }
 
     /// The bone points (CT world, mm) landmarks index.

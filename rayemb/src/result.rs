@@ -23,7 +23,8 @@ pub struct Timings {
     pub pnp_ms: f64,
     /// Refinement of every start, the search over poses included (0 without refinement).
     pub refine_ms: f64,
-    /// The agreement check of the found pose ([`PoseEstimate::agreement`]).
+    /// The agreement check of the found pose ([`PoseEstimate::agreement`]) and the tile check
+    /// ([`PoseEstimate::alignment`]).
     pub check_ms: f64,
 }
 
@@ -128,6 +129,36 @@ pub enum Warning {
         /// The threshold it fell below.
         threshold: f64,
     },
+    /// Too few tiles of the DRR at the found pose line up with the X-ray
+    /// ([`RegistrationConfig::alignment_check`](crate::RegistrationConfig::alignment_check)): the
+    /// sign of a gross failure that holds whatever the image's contrast.
+    #[error(
+        "only {aligned} of {tiles} tiles of the CT's DRR at the found pose line up with the X-ray (at least \
+         {min_aligned:.2} of them, and {min_tiles} tiles, are needed): the bone edges sit elsewhere, and the pose \
+         is likely a gross failure"
+    )]
+    Misaligned {
+        /// Tiles that line up.
+        aligned: usize,
+        /// Tiles with edges to judge by.
+        tiles: usize,
+        /// The fraction required ([`AlignmentCheck::min_aligned`](crate::AlignmentCheck::min_aligned)).
+        min_aligned: f64,
+        /// The tiles required ([`AlignmentCheck::min_tiles`](crate::AlignmentCheck::min_tiles)).
+        min_tiles: usize,
+    },
+}
+
+impl Warning {
+    /// The [`Misaligned`](Self::Misaligned) warning of `alignment` when `check` flags it.
+    pub(crate) fn misaligned(check: &crate::AlignmentCheck, alignment: &crate::refine::Alignment) -> Option<Self> {
+        check.flags(alignment).then_some(Self::Misaligned {
+            aligned: alignment.aligned,
+            tiles: alignment.tiles,
+            min_aligned: check.min_aligned,
+            min_tiles: check.min_tiles,
+        })
+    }
 }
 
 /// The pose [`Registration`](crate::Registration) finds from 2D/3D correspondences
@@ -165,8 +196,13 @@ pub struct PoseEstimate {
     /// value means the X-ray is likely not line integrals
     /// ([`Warning::NegativeAgreement`]).
     pub agreement: f64,
-    /// Milliseconds in PnP (both solves), refinement (every start, and the search over poses)
-    /// and the agreement check.
+    /// The tile check at [`pose`](Self::pose)
+    /// ([`RegistrationConfig::alignment_check`](crate::RegistrationConfig::alignment_check)):
+    /// how many tiles of the DRR there line up with the X-ray; `None` when the check is off.
+    pub alignment: Option<crate::refine::Alignment>,
+    /// Milliseconds in PnP (both solves), refinement (every start, and the search over poses
+    /// with its starts' tile checks) and the checks (agreement, and the tile check of the
+    /// refined PnP start).
     pub pnp_ms: f64,
     /// See [`pnp_ms`](Self::pnp_ms).
     pub refine_ms: f64,

@@ -93,6 +93,10 @@ pub struct ViewResult {
     pub inliers: usize,
     /// The joint refinement's scores of this view (`None` without refinement).
     pub refinement: Option<ViewRefinement>,
+    /// The tile check at [`world_to_camera`](Self::world_to_camera)
+    /// ([`RegistrationConfig::alignment_check`](crate::RegistrationConfig::alignment_check);
+    /// `None` when off).
+    pub alignment: Option<crate::refine::Alignment>,
     /// What looks wrong in this view.
     pub warnings: Vec<Warning>,
 }
@@ -228,6 +232,17 @@ impl Registration {
         let refine_ms = ms_since(t);
         let ct_to_rig = refinement.as_ref().map_or(pnp.pose, |r| r.pose);
 
+        let t = Instant::now();
+        let alignments = match &self.config.alignment_check {
+            Some(c) => working
+                .iter()
+                .zip(views)
+                .map(|(w, v)| self.alignment(w, &ct_to_rig.then(&v.camera_from_rig), &c.tiles).map(Some))
+                .collect::<Result<Vec<_>, _>>()?,
+            None => vec![None; views.len()],
+        };
+        let check_ms = ms_since(t);
+
         let results = views
             .iter()
             .zip(&working)
@@ -252,6 +267,10 @@ impl Registration {
                         warnings.push(Warning::FlatSimilarity { drop: r.check_drop, threshold });
                     }
                 }
+                let alignment = alignments[i];
+                if let (Some(check), Some(a)) = (&self.config.alignment_check, &alignment) {
+                    warnings.extend(Warning::misaligned(check, a));
+                }
                 let (sx, sy) = w.scale_to(&v.detector);
                 for l in &mut found {
                     l.pixel = Point2::new(l.pixel.x * sx, l.pixel.y * sy);
@@ -261,6 +280,7 @@ impl Registration {
                     landmarks: found,
                     inliers: fit.num_inliers,
                     refinement: view_refinement,
+                    alignment,
                     warnings,
                 }
             })
@@ -270,7 +290,7 @@ impl Registration {
             pnp,
             refinement,
             views: results,
-            timings: Timings { input_ms, landmarks_ms, pnp_ms, refine_ms, check_ms: 0.0 },
+            timings: Timings { input_ms, landmarks_ms, pnp_ms, refine_ms, check_ms },
         })
     }
 }
