@@ -92,6 +92,8 @@ fn two_views_ninety_degrees_apart_fix_the_depth_one_view_leaves_open() {
     assert!(joint.views[1].world_to_camera.distance(&b_pose).1 < 1e-9);
     assert_eq!(joint.warnings().count(), 0, "{:?}", joint.warnings().collect::<Vec<_>>());
     assert!(joint.views.iter().all(|v| v.inliers > 100 && v.landmarks.len() > 300));
+    // Each view's tile check ran at its own pose, and passed.
+    assert!(joint.views.iter().all(|v| v.alignment.is_some_and(|a| a.tiles >= 4 && 2 * a.aligned >= a.tiles)));
     assert!(joint.timings.landmarks_ms > 0.0 && joint.timings.refine_ms > 0.0);
 
     // Seeded: the same views give the same pose.

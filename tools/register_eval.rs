@@ -187,7 +187,7 @@ fn main() -> Result<(), rayemb_dev::DevError> {
                 "alignment_tiles": r.estimate.alignment.map(|a| a.tiles),
                 "alignment_aligned": r.estimate.alignment.map(|a| a.aligned),
                 "check_ms": r.timings.check_ms,
-                "warnings": r.warnings.iter().map(|w| format!("{w:?}").split([' ', '{']).next().unwrap_or_default().to_string()).collect::<Vec<_>>(),
+                "warnings": r.warnings.iter().map(rayemb::Warning::name).collect::<Vec<_>>(),
                 "fitted_gamma": r.estimate.refinement.as_ref().and_then(|f| f.contrast).map(|c| c.gamma),
                 "fitted_bone_factor": r.estimate.refinement.as_ref().and_then(|f| f.contrast).and_then(|c| c.bone_factor),
                 "depth_shift_mm": r.estimate.refinement.as_ref().and_then(|f| f.depth_shift_mm),

@@ -8,7 +8,7 @@ use indicatif::{ProgressBar, ProgressStyle};
 use rayemb::benchmark::Benchmark;
 use rayemb::drr::{BoneSource, Volume};
 use rayemb::embed::Weights;
-use rayemb::eval::{ApBaseline, MethodSummary, RegisteredView, Table, ViewMetrics};
+use rayemb::eval::{ApBaseline, FlagRates, MethodSummary, RegisteredView, Table, ViewMetrics};
 use rayemb::fixed_landmark::FixedLandmarks;
 use rayemb::geom::percentile;
 use rayemb::registration::Timings;
@@ -71,7 +71,8 @@ type MethodRun<'a> = (&'static str, &'a [Option<ViewMetrics>], &'a [f64]);
 const HEATMAP_POINTS: usize = 4;
 
 /// Registers every view with each method, printing one JSON line per view and the summary
-/// `{"cases", "methods": {name: MethodSummary}, "ms_per_image"}` last.
+/// `{"cases", "methods": {name: MethodSummary}, "ms_per_image", "stages", "confidence"}` last
+/// (`confidence`: for each warning of the registered views, and any, a `FlagRates`).
 pub(crate) fn evaluate(args: EvaluateArgs) -> Result<(), CliError> {
     let set = Benchmark::open(&args.dataset).map_err(input("dataset"))?;
     let n = args.cases.map_or(set.len(), |c| c.min(set.len()));
@@ -122,6 +123,8 @@ pub(crate) fn evaluate(args: EvaluateArgs) -> Result<(), CliError> {
     // Every landmark's (similarity, 2D error in px) for Fig. 6 right.
     let mut similarity_errors: Vec<(f32, f64)> = Vec::new();
     let mut heatmap_drawn = false;
+    // Each registered view's mTRE (None: an error) and its warnings, for the confidence summary.
+    let mut flagged: Vec<(Option<f64>, Vec<&'static str>)> = Vec::new();
     for i in 0..n {
         let case = set.load(i).map_err(input("dataset"))?;
         // The X-ray with the intensity model its case.json names (a physical benchmark's raw or
@@ -143,6 +146,9 @@ pub(crate) fn evaluate(args: EvaluateArgs) -> Result<(), CliError> {
                 line["rayemb_refined"] = view_json(&v.registered);
                 line["rayemb_refined"]["agreement"] = v.result.estimate.agreement.into();
                 line["rayemb_refined"]["aligned_tiles"] = v.result.estimate.alignment.map(|a| a.fraction()).into();
+                let warnings: Vec<&'static str> = v.result.warnings.iter().map(rayemb::Warning::name).collect();
+                line["rayemb_refined"]["warnings"] = warnings.clone().into();
+                flagged.push((Some(v.registered.mtre_mm), warnings));
                 line["rayemb_refined"]["hypothesis"] = v.result.estimate.hypothesis.index().into();
                 line["rayemb_refined"]["finest_level_starts"] = v.result.estimate.finest_level_starts.into();
                 line["rayemb_refined"]["similarity"] =
@@ -166,6 +172,7 @@ pub(crate) fn evaluate(args: EvaluateArgs) -> Result<(), CliError> {
             Err(e) => {
                 // A view the pipeline cannot register is a gross failure, as in the paper.
                 line["rayemb"] = serde_json::json!({"error": e.to_string()});
+                flagged.push((None, Vec::new()));
                 refined_ms.push(total);
                 pnp_ms.push(total);
                 pnp.push(None);
@@ -283,8 +290,25 @@ pub(crate) fn evaluate(args: EvaluateArgs) -> Result<(), CliError> {
     out["ms_per_image"] = mean(&refined_ms).into();
     out["prepare_ms"] = prepare_ms.into();
     out["stages"] = stage_summary(&stage_times);
+    out["confidence"] = confidence_summary(&flagged);
     println!("{out}");
     Ok(())
+}
+
+/// How each warning of the registered views (and any warning) separates the views over 10 mm
+/// from those under 2 mm: `{name: FlagRates}`.
+fn confidence_summary(views: &[(Option<f64>, Vec<&'static str>)]) -> serde_json::Value {
+    let names = ["Misaligned", "FlatSimilarity", "LowSimilarity", "NegativeAgreement", "FewInliers"];
+    let rates = |flag: &dyn Fn(&[&str]) -> bool| {
+        let v: Vec<(Option<f64>, bool)> = views.iter().map(|(m, w)| (*m, flag(w))).collect();
+        serde_json::to_value(FlagRates::new(&v)).unwrap_or_default()
+    };
+    let mut out = serde_json::Map::new();
+    for name in names {
+        out.insert(name.into(), rates(&|w| w.contains(&name)));
+    }
+    out.insert("any".into(), rates(&|w| !w.is_empty()));
+    out.into()
 }
 
 /// Each stage of the registered views: its median milliseconds, and its share of the time of all

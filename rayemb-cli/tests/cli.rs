@@ -402,6 +402,11 @@ fn a_benchmark_is_evaluated_by_every_method_with_the_papers_tables() {
     let views: Vec<f64> = lines[..2].iter().map(|l| l["rayemb_refined"]["mtre_mm"].as_f64().unwrap()).collect();
     let (lo, hi) = (views[0].min(views[1]), views[0].max(views[1]));
     assert!(lo > 0.0 && lo <= at("mtre_p25") && at("mtre_p25") <= at("mtre_p95") && at("mtre_p95") <= hi, "{views:?}");
+    // Both views are good, and nothing warns of them: the confidence summary counts them so.
+    let misaligned = &summary["confidence"]["Misaligned"];
+    assert_eq!((misaligned["good"].as_u64(), misaligned["good_flagged"].as_u64()), (Some(2), Some(0)), "{summary}");
+    assert_eq!(summary["confidence"]["any"]["failures"].as_u64(), Some(0), "{summary}");
+    assert!(lines[..2].iter().all(|l| l["rayemb_refined"]["warnings"].as_array().is_some_and(Vec::is_empty)));
     let md = std::fs::read_to_string(&tables).unwrap();
     assert!(md.contains("| rayemb_refined |") && md.contains("mPD 50th"), "{md}");
     assert!(stderr.contains("Table 1"), "the tables also go to stderr");

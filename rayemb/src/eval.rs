@@ -1,7 +1,9 @@
 //! Evaluation against known poses, as the paper reports it: per-view metrics (mTRE, mPD,
 //! rotation and translation error, PnP's depth and lateral error, landmark 2D errors), their
 //! aggregation per method (25th / 50th / 95th percentiles, GFR at 10 and 5 mm, success under
-//! 2 mm) and the paper's two tables (Table 1: mTRE, Table 2: mPD) as data, Markdown and JSON.
+//! 2 mm), the paper's two tables (Table 1: mTRE, Table 2: mPD) as data, Markdown and JSON, and
+//! how well a confidence check flags a method's gross failures and spares its good poses
+//! ([`FlagRates`]).
 //!
 //! ```
 //! use rayemb::eval::{MethodSummary, Table, ViewMetrics};
@@ -218,6 +220,66 @@ impl ApBaseline {
         let working = WorkingXray::new(xray, detector, working_size)?;
         let start = CArmPose::ap(850.0, self.center).world_to_camera();
         Ok(self.refiner.refine_masked(&working.image, working.fov.as_ref(), &Camera::new(working.detector, start))?)
+    }
+}
+
+/// How well a confidence check separates a method's gross failures (mTRE over 10 mm, GFR@10mm's)
+/// from its good poses (under 2 mm) over a set of views: how many of each it flagged. A view the
+/// method could not register (`None`) is a failure, and flagged (the error says so).
+///
+/// ```
+/// use rayemb::eval::FlagRates;
+/// // (mTRE in mm, or None for an error; whether the check flagged it)
+/// let views = [(Some(0.4), false), (Some(1.1), true), (Some(55.0), true), (Some(12.0), false), (None, false)];
+/// let r = FlagRates::new(&views);
+/// assert_eq!((r.failures, r.failures_flagged, r.good, r.good_flagged), (3, 2, 2, 1));
+/// assert_eq!((r.flagged_share(), r.false_alarm_share()), (Some(2.0 / 3.0), Some(0.5)));
+/// ```
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub struct FlagRates {
+    /// Views over 10 mm, errors included.
+    pub failures: usize,
+    /// Those flagged.
+    pub failures_flagged: usize,
+    /// Views under 2 mm.
+    pub good: usize,
+    /// Those flagged: false alarms.
+    pub good_flagged: usize,
+}
+
+impl FlagRates {
+    /// Counts `views`: each view's mTRE (mm; `None` where the method failed) and whether the
+    /// check flagged it.
+    pub fn new(views: &[(Option<f64>, bool)]) -> Self {
+        let mut r = Self { failures: 0, failures_flagged: 0, good: 0, good_flagged: 0 };
+        for &(mtre, flagged) in views {
+            match mtre {
+                None => {
+                    r.failures += 1;
+                    r.failures_flagged += 1;
+                }
+                Some(e) if e > 10.0 => {
+                    r.failures += 1;
+                    r.failures_flagged += usize::from(flagged);
+                }
+                Some(e) if e < 2.0 => {
+                    r.good += 1;
+                    r.good_flagged += usize::from(flagged);
+                }
+                Some(_) => {}
+            }
+        }
+        r
+    }
+
+    /// The share of the failures flagged (`None` without failures).
+    pub fn flagged_share(&self) -> Option<f64> {
+        (self.failures > 0).then(|| self.failures_flagged as f64 / self.failures as f64)
+    }
+
+    /// The share of the good views flagged (`None` without good views).
+    pub fn false_alarm_share(&self) -> Option<f64> {
+        (self.good > 0).then(|| self.good_flagged as f64 / self.good as f64)
     }
 }
 

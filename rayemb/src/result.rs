@@ -150,6 +150,22 @@ pub enum Warning {
 }
 
 impl Warning {
+    /// The variant's name, as the evaluation tools' JSON writes it.
+    ///
+    /// ```
+    /// let w = rayemb::Warning::FlatSimilarity { drop: 0.01, threshold: 0.03 };
+    /// assert_eq!(w.name(), "FlatSimilarity");
+    /// ```
+    pub fn name(&self) -> &'static str {
+        match self {
+            Self::NegativeAgreement { .. } => "NegativeAgreement",
+            Self::FewInliers { .. } => "FewInliers",
+            Self::LowSimilarity { .. } => "LowSimilarity",
+            Self::FlatSimilarity { .. } => "FlatSimilarity",
+            Self::Misaligned { .. } => "Misaligned",
+        }
+    }
+
     /// The [`Misaligned`](Self::Misaligned) warning of `alignment` when `check` flags it.
     pub(crate) fn misaligned(check: &crate::AlignmentCheck, alignment: &crate::refine::Alignment) -> Option<Self> {
         check.flags(alignment).then_some(Self::Misaligned {
