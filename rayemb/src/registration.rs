@@ -47,6 +47,41 @@ fn better(a: &Finished, b: &Finished) -> bool {
     }
 }
 
+/// The warnings of the confidence checks that `config` turns on, for a pose whose refinement
+/// ended at `checked` (its check similarity and drop; `None` without refinement) and whose tile
+/// check found `alignment`: [`Warning::LowSimilarity`], [`Warning::FlatSimilarity`],
+/// [`Warning::Misaligned`], in that order. One view's and each view of several alike.
+fn confidence_warnings(
+    config: &RegistrationConfig,
+    checked: Option<(f64, f64)>,
+    alignment: Option<&Alignment>,
+) -> Vec<Warning> {
+    let mut warnings = Vec::new();
+    if let Some((similarity, drop)) = checked {
+        if let Some(threshold) = config.low_similarity
+            && similarity < threshold
+        {
+            warnings.push(Warning::LowSimilarity { similarity, threshold });
+        }
+        if let Some(threshold) = config.flat_similarity
+            && drop < threshold
+        {
+            warnings.push(Warning::FlatSimilarity { drop, threshold });
+        }
+    }
+    if let (Some(check), Some(a)) = (&config.alignment_check, alignment)
+        && check.flags(a)
+    {
+        warnings.push(Warning::Misaligned {
+            aligned: a.aligned,
+            tiles: a.tiles,
+            min_aligned: check.min_aligned,
+            min_tiles: check.min_tiles,
+        });
+    }
+    warnings
+}
+
 /// A refined start and its tile check (`None` when the check is off).
 type Checked = (Finished, Option<Alignment>);
 
@@ -303,19 +338,8 @@ impl Registration {
         if (pnp.num_inliers as f64) < INLIER_WARNING * landmarks.len() as f64 {
             warnings.push(Warning::FewInliers { inliers: pnp.num_inliers, landmarks: landmarks.len() });
         }
-        if let (Some(threshold), Some(r)) = (self.config.low_similarity, refinement)
-            && r.check_similarity < threshold
-        {
-            warnings.push(Warning::LowSimilarity { similarity: r.check_similarity, threshold });
-        }
-        if let (Some(threshold), Some(r)) = (self.config.flat_similarity, refinement)
-            && r.check_drop < threshold
-        {
-            warnings.push(Warning::FlatSimilarity { drop: r.check_drop, threshold });
-        }
-        if let (Some(check), Some(a)) = (&self.config.alignment_check, &estimate.alignment) {
-            warnings.extend(Warning::misaligned(check, a));
-        }
+        let checked = refinement.as_ref().map(|r| (r.check_similarity, r.check_drop));
+        warnings.extend(confidence_warnings(&self.config, checked, estimate.alignment.as_ref()));
         // Landmarks are reported in the pixels of the X-ray as given.
         let (sx, sy) = working.scale_to(&self.detector);
         for l in &mut landmarks {

@@ -165,16 +165,6 @@ impl Warning {
             Self::Misaligned { .. } => "Misaligned",
         }
     }
-
-    /// The [`Misaligned`](Self::Misaligned) warning of `alignment` when `check` flags it.
-    pub(crate) fn misaligned(check: &crate::AlignmentCheck, alignment: &crate::refine::Alignment) -> Option<Self> {
-        check.flags(alignment).then_some(Self::Misaligned {
-            aligned: alignment.aligned,
-            tiles: alignment.tiles,
-            min_aligned: check.min_aligned,
-            min_tiles: check.min_tiles,
-        })
-    }
 }
 
 /// The pose [`Registration`](crate::Registration) finds from 2D/3D correspondences

@@ -255,22 +255,9 @@ impl Registration {
                 if (fit.num_inliers as f64) < INLIER_WARNING * found.len() as f64 {
                     warnings.push(Warning::FewInliers { inliers: fit.num_inliers, landmarks: found.len() });
                 }
-                if let Some(r) = &view_refinement {
-                    if let Some(threshold) = self.config.low_similarity
-                        && r.check_similarity < threshold
-                    {
-                        warnings.push(Warning::LowSimilarity { similarity: r.check_similarity, threshold });
-                    }
-                    if let Some(threshold) = self.config.flat_similarity
-                        && r.check_drop < threshold
-                    {
-                        warnings.push(Warning::FlatSimilarity { drop: r.check_drop, threshold });
-                    }
-                }
+                let checked = view_refinement.as_ref().map(|r| (r.check_similarity, r.check_drop));
                 let alignment = alignments[i];
-                if let (Some(check), Some(a)) = (&self.config.alignment_check, &alignment) {
-                    warnings.extend(Warning::misaligned(check, a));
-                }
+                warnings.extend(super::confidence_warnings(&self.config, checked, alignment.as_ref()));
                 let (sx, sy) = w.scale_to(&v.detector);
                 for l in &mut found {
                     l.pixel = Point2::new(l.pixel.x * sx, l.pixel.y * sy);
