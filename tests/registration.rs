@@ -185,6 +185,41 @@ fn correspondences_from_two_poses_register_to_the_one_the_xray_shows() {
     // Unpruned, both starts ran the finest level; pruned, one did unless both ended in one basin.
     assert_eq!(full.finest_level_starts, 2);
     assert!((1..=2).contains(&found.finest_level_starts), "{}", found.finest_level_starts);
+    // Without the restart, one start runs the finest level whatever the basins; with it, the
+    // start not finished ran it all the same, so both runs agree with each other when the
+    // starts parted.
+    let once =
+        Registration::from_prepared(w.clone(), prepared.clone(), &det, config.clone().with_restart_in_basin(false))
+            .unwrap()
+            .register_correspondences(&xray, &points, &pixels, &scores)
+            .unwrap();
+    assert_eq!(once.finest_level_starts, 1);
+    if found.finest_level_starts == 1 {
+        assert_eq!((once.hypothesis, once.pose), (found.hypothesis, found.pose));
+    }
+    // Two starts in one basin: eight landmarks a few pixels off the truth's projections, a
+    // consensus of their own near the truth.
+    let near: Vec<_> = points
+        .iter()
+        .enumerate()
+        .map(|(i, p)| {
+            let x = Camera::new(det, truth).project(p).unwrap();
+            if i < 12 { x } else { rayemb::geom::nalgebra::Point2::new(x.x + 12.0, x.y) }
+        })
+        .collect();
+    let both = reg.register_correspondences(&xray, &points, &near, &scores).unwrap();
+    assert!(both.second_pnp.is_some());
+    assert_eq!(both.finest_level_starts, 2, "the starts should end the coarse levels in one basin");
+    let restart = both.refinement.as_ref().map(|r| r.similarity);
+    let once =
+        Registration::from_prepared(w.clone(), prepared.clone(), &det, config.clone().with_restart_in_basin(false))
+            .unwrap()
+            .register_correspondences(&xray, &points, &near, &scores)
+            .unwrap();
+    assert_eq!(once.finest_level_starts, 1);
+    // The restart keeps the better of the two finest levels: never below the one run alone.
+    let alone = once.refinement.as_ref().map(|r| r.similarity);
+    assert!(restart >= alone, "{restart:?} < {alone:?}");
     // Without the second hypothesis the refinement starts from the wrong pose's consensus only
     // (on this simple phantom it may still get close), and scores no higher than the kept pose.
     let single = config.with_second_hypothesis(false);

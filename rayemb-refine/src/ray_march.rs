@@ -780,6 +780,10 @@ mod avx2 {
         let (vnx, vnxy) = (_mm256_set1_epi32(nx as i32), _mm256_set1_epi32(nxy as i32));
         let zero_i = _mm256_setzero_si256();
         let data = kernel.data.as_ptr();
+        let pairs = data.cast::<i64>();
+        let pair_order = _mm256_setr_epi32(0, 1, 4, 5, 2, 3, 6, 7);
+        let (dnx, dnxy) = (_mm_set1_epi32(nx as i32), _mm_set1_epi32(nxy as i32));
+        let dnx_nxy = _mm_set1_epi32((nx + nxy) as i32);
         let mut sums = Sums::default();
         let most = rays.most_samples();
         let mut k0 = 0;
@@ -805,15 +809,21 @@ mod avx2 {
                 // The corner block's offset: at most max + 1 along each axis, inside the volume.
                 let b =
                     _mm256_add_epi32(ix, _mm256_add_epi32(_mm256_mullo_epi32(iy, vnx), _mm256_mullo_epi32(iz, vnxy)));
-                let at = |o: __m256i| unsafe { _mm256_i32gather_ps::<4>(data, o) };
-                let one = _mm256_set1_epi32(1);
-                let b010 = _mm256_add_epi32(b, vnx);
-                let b001 = _mm256_add_epi32(b, vnxy);
-                let b011 = _mm256_add_epi32(b001, vnx);
-                let (c000, c100) = (at(b), at(_mm256_add_epi32(b, one)));
-                let (c010, c110) = (at(b010), at(_mm256_add_epi32(b010, one)));
-                let (c001, c101) = (at(b001), at(_mm256_add_epi32(b001, one)));
-                let (c011, c111) = (at(b011), at(_mm256_add_epi32(b011, one)));
+                // Each corner and its neighbour along x are adjacent in memory: one 64-bit
+                // gather fetches both, half the elements of two 32-bit gathers. Four lanes per
+                // gather, the lanes ordered (0, 1, 4, 5), (2, 3, 6, 7) so that unpacking the
+                // pairs' halves within each 128-bit lane puts the rays back in order.
+                let b = _mm256_permutevar8x32_epi32(b, pair_order);
+                let (lo, hi) = (_mm256_castsi256_si128(b), _mm256_extracti128_si256::<1>(b));
+                let pair = |d: __m128i| {
+                    let gather = |o: __m128i| unsafe { _mm256_castsi256_ps(_mm256_i32gather_epi64::<4>(pairs, o)) };
+                    let (a, b) = (gather(_mm_add_epi32(lo, d)), gather(_mm_add_epi32(hi, d)));
+                    (_mm256_shuffle_ps::<0b10_00_10_00>(a, b), _mm256_shuffle_ps::<0b11_01_11_01>(a, b))
+                };
+                let (c000, c100) = pair(_mm_setzero_si128());
+                let (c010, c110) = pair(dnx);
+                let (c001, c101) = pair(dnxy);
+                let (c011, c111) = pair(dnx_nxy);
                 let lerp = |a: __m256, b: __m256, t: __m256| _mm256_add_ps(a, _mm256_mul_ps(_mm256_sub_ps(b, a), t));
                 let c00 = lerp(c000, c100, fx);
                 let c10 = lerp(c010, c110, fx);

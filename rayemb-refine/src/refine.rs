@@ -378,10 +378,25 @@ pub struct RefineRun<'r> {
     rng: Option<ChaCha8Rng>,
     contrast: Option<FittedContrast>,
     searched: Option<(Pose, f64, f64)>,
-    check: f64,
-    check_drop: f64,
+    /// What the confidence check of [`finish`](RefineRun::finish) reuses of the last level,
+    /// once it has run.
+    last: Option<LastLevel>,
     /// The levels run so far.
     done: usize,
+}
+
+/// The last level's inputs and workspace, kept so that [`RefineRun::finish`] checks the pose
+/// on exactly what the level compared (in sparse mode, on its last draw of pixels) without
+/// setting the level up again; starts that run the last level and lose to another are never
+/// finished, and their check is never rendered.
+struct LastLevel {
+    image: Image,
+    mask: Option<Image>,
+    /// The volume with the fitted bone factor, when the level fitted one (else the refiner's).
+    mixed: Option<MarchVolume>,
+    marcher: RayMarcher,
+    detector: Detector,
+    workspace: LevelWorkspace,
 }
 
 impl std::fmt::Debug for RefineRun<'_> {
@@ -440,8 +455,7 @@ impl Refiner {
             rng: self.config.sparse.map(|s| ChaCha8Rng::seed_from_u64(s.seed)),
             contrast: None,
             searched: None,
-            check: f64::NEG_INFINITY,
-            check_drop: 0.0,
+            last: None,
             done: 0,
         })
     }
@@ -557,9 +571,12 @@ impl RefineRun<'_> {
     }
 
     /// The best similarity of the last level run (`-inf` before any): starts compare by it at
-    /// the same level (the scores of different levels do not compare).
+    /// the same level (the scores of different levels do not compare). After the schedule's
+    /// last level with a depth search, the searched pose's score, which
+    /// [`Refinement::similarity`] reports: starts that ran every level compare by it before
+    /// any is finished.
     pub fn best_similarity(&self) -> f64 {
-        self.best.0
+        self.searched.as_ref().map_or(self.best.0, |s| s.1)
     }
 
     /// The best pose of the last level run (CT world -> camera; the start before any).
@@ -578,20 +595,36 @@ impl RefineRun<'_> {
         Ok(())
     }
 
-    /// Runs the remaining levels, the last one's depth search and the confidence check.
+    /// Runs the remaining levels and the last one's depth search, then the confidence check of
+    /// the pose found (one DRR there and one at each of six small moves, compared by global
+    /// NCC on the last level's pixels): run every level first with
+    /// [`run_levels`](Self::run_levels) to compare starts by [`best_similarity`](Self::best_similarity)
+    /// and finish only the better, which gives the same refinement without the other's check.
     pub fn finish(mut self) -> Result<Refinement, RefineError> {
         let n = self.refiner.config.levels.len();
         self.run_levels(n)?;
-        let RefineRun { p0, pivot, best, searched, history, check, check_drop, contrast, .. } = self;
+        let RefineRun { refiner, p0, pivot, best, searched, history, contrast, last, .. } = self;
         let (pose, similarity, depth_shift_mm) = match searched {
             Some((pose, score, shift)) => (pose, score, Some(shift)),
             None => (perturb(&p0, &pivot, &best.1), best.0, None),
         };
+        let LastLevel { image, mask, mixed, marcher, detector, workspace: mut ws } =
+            last.ok_or(RefineError::InvalidParameter { what: "levels", reason: "no level was run".into() })?;
+        let volume = mixed.as_ref().unwrap_or(&refiner.volumes[refiner.level_volume[n - 1]]);
+        let (image, mask) = (&image, mask.as_ref());
+        let camera = Camera::new(detector, pose);
+        let check_similarity =
+            ws.evaluate(&marcher, volume, &camera, &pivot, image, mask, &Similarity::default(), false)?;
+        let mut moved = 0.0;
+        for delta in CHECK_MOVES {
+            let camera = Camera::new(detector, perturb(&pose, &pivot, &delta));
+            moved += ws.evaluate(&marcher, volume, &camera, &pivot, image, mask, &Similarity::default(), false)?;
+        }
         Ok(Refinement {
             pose,
             similarity,
-            check_similarity: check,
-            check_drop,
+            check_similarity,
+            check_drop: check_similarity - moved / CHECK_MOVES.len() as f64,
             iterations: history.len(),
             history,
             contrast,
@@ -603,20 +636,7 @@ impl RefineRun<'_> {
     /// partial state.
     fn run_level(&mut self, li: usize) -> Result<(), RefineError> {
         let RefineRun {
-            refiner,
-            images,
-            p0,
-            pivot,
-            adam,
-            history,
-            iteration,
-            best,
-            rng,
-            contrast,
-            searched,
-            check,
-            check_drop,
-            ..
+            refiner, images, p0, pivot, adam, history, iteration, best, rng, contrast, searched, last, ..
         } = self;
         let (refiner, p0, pivot): (&Refiner, Pose, Point3<f64>) = (refiner, *p0, *pivot);
         let config = &refiner.config;
@@ -689,15 +709,18 @@ impl RefineRun<'_> {
             *searched = Some((pose, score, shift));
         }
         if li + 1 == config.levels.len() {
-            let pose = searched.as_ref().map_or_else(|| perturb(&p0, &pivot, &best.1), |s| s.0);
-            let camera = Camera::new(detector, pose);
-            *check = ws.evaluate(&marcher, volume, &camera, &pivot, image, mask, &Similarity::default(), false)?;
-            let mut moved = 0.0;
-            for delta in CHECK_MOVES {
-                let camera = Camera::new(detector, perturb(&pose, &pivot, &delta));
-                moved += ws.evaluate(&marcher, volume, &camera, &pivot, image, mask, &Similarity::default(), false)?;
-            }
-            *check_drop = *check - moved / CHECK_MOVES.len() as f64;
+            let LevelInputs { image, volume, mask, marcher, .. } = inputs;
+            *last = Some(LastLevel {
+                image: image.into_owned(),
+                mask: mask.map(Cow::into_owned),
+                mixed: match volume {
+                    Cow::Owned(v) => Some(v),
+                    Cow::Borrowed(_) => None,
+                },
+                marcher,
+                detector,
+                workspace: ws,
+            });
         }
         Ok(())
     }

@@ -78,6 +78,11 @@ pub struct RegistrationConfig {
     /// 10 mm and 2 degrees) both run it: the better of two nearly equal optima is worth it.
     /// docs/speed.md has what it saves and costs. Default `true`.
     pub prune_hypotheses: bool,
+    /// With [`prune_hypotheses`](Self::prune_hypotheses): whether two starts that end the
+    /// coarse levels at one optimum both run the finest level, the better kept (`true`, a
+    /// restart), or only the one scoring higher at the coarse levels does (`false`, one
+    /// finest level less). docs/speed.md has what it saves and costs. Default `true`.
+    pub restart_in_basin: bool,
     /// The confidence check: a refined result whose check similarity at the refinement's finest
     /// level ([`Refinement::check_similarity`](crate::refine::Refinement::check_similarity):
     /// global and patch NCC, 0.5 each, inside the field of view, whatever the refinement's
@@ -246,6 +251,7 @@ impl Default for RegistrationConfig {
             bone_depth: Some([0.0, 1.0]),
             second_hypothesis: true,
             prune_hypotheses: true,
+            restart_in_basin: true,
             low_similarity: Some(LOW_SIMILARITY),
             flat_similarity: Some(FLAT_SIMILARITY),
             views_settle: Some(Settle::default()),
@@ -388,6 +394,12 @@ impl RegistrationConfig {
     /// Sets [`prune_hypotheses`](Self::prune_hypotheses) (default `true`).
     pub fn with_prune_hypotheses(mut self, prune_hypotheses: bool) -> Self {
         self.prune_hypotheses = prune_hypotheses;
+        self
+    }
+
+    /// Sets [`restart_in_basin`](Self::restart_in_basin) (default `true`).
+    pub fn with_restart_in_basin(mut self, restart_in_basin: bool) -> Self {
+        self.restart_in_basin = restart_in_basin;
         self
     }
 

@@ -438,8 +438,10 @@ impl Registration {
 
         let (mut refine_ms, mut check_ms) = (0.0, 0.0);
         let mut finest_level_starts = 0;
-        // The coarse levels of pruned starts, timed apart from `finish`'s.
+        // The levels of pruned starts run before `finish`, timed apart from it, and the starts
+        // that ran the finest level but lost (never finished).
         let mut coarse_ms = 0.0;
+        let mut unfinished_starts = 0;
         let mut finish = |pnp: &PnpResult, run: Option<RefineRun<'_>>| -> Result<Finished, RayembError> {
             let t = Instant::now();
             let refinement = match (run, &self.refiner) {
@@ -470,7 +472,8 @@ impl Registration {
                 // Both starts through every level but the finest; then the better alone, unless
                 // both ended at one optimum.
                 let t = Instant::now();
-                let coarse = r.config().levels.len() - 1;
+                let levels = r.config().levels.len();
+                let coarse = levels - 1;
                 let start = |pnp: &PnpResult| {
                     let mut run =
                         r.start(&working.image, working.fov.as_ref(), &Camera::new(working.detector, pnp.pose))?;
@@ -484,15 +487,30 @@ impl Registration {
                 coarse_ms = ms_since(t);
                 match other {
                     // Two starts in one basin are a restart: both run the finest level, where
-                    // the better of two nearly equal optima is worth its cost.
-                    Some(other) if same_basin(&first.best_pose(), &other.best_pose(), &self.attenuation.center()) => {
-                        let a = finish(&pnp, Some(first))?;
-                        match finish(second, Some(other)) {
-                            Ok(b) if better(&b, &a) => {
+                    // the better of two nearly equal optima is worth its cost; only the better
+                    // is finished (its confidence check), as the other's would be thrown away.
+                    Some(mut other)
+                        if self.config.restart_in_basin
+                            && same_basin(&first.best_pose(), &other.best_pose(), &self.attenuation.center()) =>
+                    {
+                        let t = Instant::now();
+                        let mut first = first;
+                        first.run_levels(levels)?;
+                        // As above, a second start the finest level cannot take is dropped.
+                        let other_ran = other.run_levels(levels).is_ok();
+                        coarse_ms += ms_since(t);
+                        let won = other_ran && other.best_similarity() > first.best_similarity();
+                        // A check the second start cannot take leaves the first, as before.
+                        match won.then(|| finish(second, Some(other))) {
+                            Some(Ok(b)) => {
+                                unfinished_starts = 1;
                                 hypothesis = Hypothesis::Second;
                                 Some(b)
                             }
-                            _ => Some(a),
+                            _ => {
+                                unfinished_starts = usize::from(other_ran && !won);
+                                Some(finish(&pnp, Some(first))?)
+                            }
                         }
                     }
                     Some(other) if other.best_similarity() > first.best_similarity() => {
@@ -521,6 +539,7 @@ impl Registration {
             }
         };
         refine_ms += coarse_ms;
+        finest_level_starts += unfinished_starts;
         let t = Instant::now();
         let alignment = match self.config.alignment_check {
             Some(c) => Some(self.alignment(working, &chosen.pose, &c.tiles)?),
