@@ -32,6 +32,11 @@ use crate::error::RefineError;
 /// (which changes no line integral: the interpolant is zero outside them either way) and padded
 /// with one layer of zeros on every side, so that interpolation needs no bounds checks.
 ///
+/// Its voxels are held as 16-bit codes on an even scale from the least value (or 0) to the
+/// largest (or 0), zero exactly among them: half the bytes of f32, so that the finest levels'
+/// volumes stay in cache, where the marcher would otherwise wait on memory. The step is 1/65535
+/// of that range (a CT's density to within about 1e-5 of bone's), far below a CT's noise.
+///
 /// ```
 /// use rayemb_drr::Phantom;
 /// use rayemb_refine::MarchVolume;
@@ -46,7 +51,10 @@ pub struct MarchVolume {
     dims: [usize; 3],
     cropped: [usize; 3],
     padded: [usize; 3],
-    data: Vec<f32>,
+    /// The padded voxels' codes: a value is `scale * (code - zero)`.
+    data: Vec<u16>,
+    scale: f64,
+    zero: u16,
     /// CT world -> padded voxel coordinates (the first non-zero voxel's centre at 1).
     world_to_padded: Matrix4<f64>,
     /// The original volume's box test needs its own map.
@@ -114,11 +122,16 @@ impl MarchVolume {
         if !weight.is_finite() {
             return Err(RefineError::InvalidParameter { what: "part weight", reason: format!("{weight}") });
         }
+        let values: Vec<f32> =
+            (0..self.data.len()).into_par_iter().map(|i| self.value(i) + weight * part.value(i)).collect();
+        let (data, scale, zero) = quantize(&values);
         Ok(Self {
             dims: self.dims,
             cropped: self.cropped,
             padded: self.padded,
-            data: self.data.iter().zip(&part.data).map(|(v, p)| v + weight * p).collect(),
+            data,
+            scale,
+            zero,
             world_to_padded: self.world_to_padded,
             world_to_voxel: self.world_to_voxel,
         })
@@ -138,14 +151,22 @@ impl MarchVolume {
             }
         }
         let shift = Matrix4::new_translation(&Vector3::new(1.0 - lo[0] as f64, 1.0 - lo[1] as f64, 1.0 - lo[2] as f64));
+        let (data, scale, zero) = quantize(&data);
         Self {
             dims,
             cropped,
             padded,
             data,
+            scale,
+            zero,
             world_to_padded: shift * volume.world_to_voxel(),
             world_to_voxel: *volume.world_to_voxel(),
         }
+    }
+
+    /// Padded voxel `i`'s value, as its code holds it.
+    fn value(&self, i: usize) -> f32 {
+        (self.scale * (f64::from(self.data[i]) - f64::from(self.zero))) as f32
     }
 
     /// The dimensions of the volume it was made from.
@@ -250,6 +271,33 @@ impl MarchVolume {
         let v = self.world_to_voxel.transform_point(p);
         (0..3).all(|a| v[a] >= -0.5 && v[a] <= self.dims[a] as f64 - 0.5)
     }
+}
+
+/// `values` as 16-bit codes, the scale and the code of zero ([`MarchVolume`]'s storage): the
+/// range from the least value (or 0) to the largest (or 0) in 65535 steps, rounded to the
+/// nearest; zero is a code of its own, so that the padding and the air are exactly zero.
+fn quantize(values: &[f32]) -> (Vec<u16>, f64, u16) {
+    // The least and largest are the same however rayon splits the work.
+    let (lo, hi) = values
+        .par_iter()
+        .fold(|| (0.0f32, 0.0f32), |(lo, hi), v| (lo.min(*v), hi.max(*v)))
+        .reduce(|| (0.0, 0.0), |a, b| (a.0.min(b.0), a.1.max(b.1)));
+    let (lo, hi) = (f64::from(lo), f64::from(hi));
+    if hi == lo {
+        return (vec![0; values.len()], 1.0, 0);
+    }
+    let steps = f64::from(u16::MAX);
+    // Zero on a code, and the least scale that keeps the least and the largest value on codes.
+    let zero = (-lo / (hi - lo) * steps).round();
+    let mut scale = 0.0f64;
+    if zero > 0.0 {
+        scale = scale.max(-lo / zero);
+    }
+    if zero < steps {
+        scale = scale.max(hi / (steps - zero));
+    }
+    let codes = values.par_iter().map(|v| (f64::from(*v) / scale + zero).round().clamp(0.0, steps) as u16).collect();
+    (codes, scale, zero as u16)
 }
 
 /// The smallest box `(lo, hi)` (voxel indices, inclusive) holding every non-zero voxel; `None`
@@ -603,7 +651,10 @@ fn simd_enabled() -> bool {
 /// Everything a ray needs, computed once per render.
 struct Kernel<'a> {
     step: f64,
-    data: &'a [f32],
+    data: &'a [u16],
+    /// The volume's code scale and code of zero.
+    scale: f64,
+    zero: f64,
     padded: [usize; 3],
     /// Camera-frame vectors to padded-voxel vectors.
     m: Matrix3<f64>,
@@ -617,7 +668,16 @@ impl<'a> Kernel<'a> {
         let c2v = volume.world_to_padded * camera.camera_to_world().to_matrix4();
         let m: Matrix3<f64> = c2v.fixed_view::<3, 3>(0, 0).into_owned();
         let origin = c2v.fixed_view::<3, 1>(0, 3).into_owned();
-        Self { step, data: &volume.data, padded: volume.padded, m, origin, pivot: pivot.coords }
+        Self {
+            step,
+            data: &volume.data,
+            scale: volume.scale,
+            zero: f64::from(volume.zero),
+            padded: volume.padded,
+            m,
+            origin,
+            pivot: pivot.coords,
+        }
     }
 
     /// The samples of the pixel's ray: those inside the padded box, where the interpolant can
@@ -692,10 +752,11 @@ impl<'a> Kernel<'a> {
                 let b = ix + nx * iy + nxy * iz;
                 // One bounds check for the eight corners.
                 let c = &data[b..b + nxy + nx + 2];
-                let (c000, c100) = (c[0], c[1]);
-                let (c010, c110) = (c[nx], c[nx + 1]);
-                let (c001, c101) = (c[nxy], c[nxy + 1]);
-                let (c011, c111) = (c[nxy + nx], c[nxy + nx + 1]);
+                // The codes interpolated: values are their affine image, applied once per ray.
+                let (c000, c100) = (f32::from(c[0]), f32::from(c[1]));
+                let (c010, c110) = (f32::from(c[nx]), f32::from(c[nx + 1]));
+                let (c001, c101) = (f32::from(c[nxy]), f32::from(c[nxy + 1]));
+                let (c011, c111) = (f32::from(c[nxy + nx]), f32::from(c[nxy + nx + 1]));
                 let c00 = lerp(c000, c100, fx);
                 let c10 = lerp(c010, c110, fx);
                 let c01 = lerp(c001, c101, fx);
@@ -728,12 +789,14 @@ impl<'a> Kernel<'a> {
             return (0.0, [0.0; 6]);
         }
         let step = self.step;
-        let value = (sums.value[l] * step) as f32;
+        // Each sample's interpolated code less zero's, times the scale: its value.
+        let value = ((sums.value[l] - self.zero * f64::from(ray.n)) * self.scale * step) as f32;
         if !JAC {
             return (value, [0.0; 6]);
         }
-        let g = Vector3::new(sums.grad[0][l], sums.grad[1][l], sums.grad[2][l]);
-        let gk = Vector3::new(sums.grad_k[0][l], sums.grad_k[1][l], sums.grad_k[2][l]);
+        let s = self.scale;
+        let g = Vector3::new(sums.grad[0][l], sums.grad[1][l], sums.grad[2][l]) * s;
+        let gk = Vector3::new(sums.grad_k[0][l], sums.grad_k[1][l], sums.grad_k[2][l]) * s;
         // Camera-frame gradients of mu, summed: H = M^T sum g, Ht = M^T sum (t - t_ref) g.
         let h = self.m.tr_mul(&g) * step;
         let ht = self.m.tr_mul(&gk) * (step * step);
@@ -780,10 +843,9 @@ mod avx2 {
         let (vnx, vnxy) = (_mm256_set1_epi32(nx as i32), _mm256_set1_epi32(nxy as i32));
         let zero_i = _mm256_setzero_si256();
         let data = kernel.data.as_ptr();
-        let pairs = data.cast::<i64>();
-        let pair_order = _mm256_setr_epi32(0, 1, 4, 5, 2, 3, 6, 7);
-        let (dnx, dnxy) = (_mm_set1_epi32(nx as i32), _mm_set1_epi32(nxy as i32));
-        let dnx_nxy = _mm_set1_epi32((nx + nxy) as i32);
+        let codes = data.cast::<i32>();
+        let low_half = _mm256_set1_epi32(0xFFFF);
+        let vnx_nxy = _mm256_set1_epi32((nx + nxy) as i32);
         let mut sums = Sums::default();
         let most = rays.most_samples();
         let mut k0 = 0;
@@ -809,21 +871,17 @@ mod avx2 {
                 // The corner block's offset: at most max + 1 along each axis, inside the volume.
                 let b =
                     _mm256_add_epi32(ix, _mm256_add_epi32(_mm256_mullo_epi32(iy, vnx), _mm256_mullo_epi32(iz, vnxy)));
-                // Each corner and its neighbour along x are adjacent in memory: one 64-bit
-                // gather fetches both, half the elements of two 32-bit gathers. Four lanes per
-                // gather, the lanes ordered (0, 1, 4, 5), (2, 3, 6, 7) so that unpacking the
-                // pairs' halves within each 128-bit lane puts the rays back in order.
-                let b = _mm256_permutevar8x32_epi32(b, pair_order);
-                let (lo, hi) = (_mm256_castsi256_si128(b), _mm256_extracti128_si256::<1>(b));
-                let pair = |d: __m128i| {
-                    let gather = |o: __m128i| unsafe { _mm256_castsi256_ps(_mm256_i32gather_epi64::<4>(pairs, o)) };
-                    let (a, b) = (gather(_mm_add_epi32(lo, d)), gather(_mm_add_epi32(hi, d)));
-                    (_mm256_shuffle_ps::<0b10_00_10_00>(a, b), _mm256_shuffle_ps::<0b11_01_11_01>(a, b))
+                // Each corner's code and its neighbour's along x are adjacent in memory: one
+                // 32-bit gather fetches both, four gathers the eight corners.
+                let at = |o: __m256i| unsafe { _mm256_i32gather_epi32::<2>(codes, o) };
+                let split = |pair: __m256i| {
+                    let low = _mm256_and_si256(pair, low_half);
+                    (_mm256_cvtepi32_ps(low), _mm256_cvtepi32_ps(_mm256_srli_epi32::<16>(pair)))
                 };
-                let (c000, c100) = pair(_mm_setzero_si128());
-                let (c010, c110) = pair(dnx);
-                let (c001, c101) = pair(dnxy);
-                let (c011, c111) = pair(dnx_nxy);
+                let (c000, c100) = split(at(b));
+                let (c010, c110) = split(at(_mm256_add_epi32(b, vnx)));
+                let (c001, c101) = split(at(_mm256_add_epi32(b, vnxy)));
+                let (c011, c111) = split(at(_mm256_add_epi32(b, vnx_nxy)));
                 let lerp = |a: __m256, b: __m256, t: __m256| _mm256_add_ps(a, _mm256_mul_ps(_mm256_sub_ps(b, a), t));
                 let c00 = lerp(c000, c100, fx);
                 let c10 = lerp(c010, c110, fx);
@@ -944,6 +1002,42 @@ mod tests {
         for (a, b) in ours.data().iter().zip(theirs.data()) {
             assert!((a - b).abs() < 0.01 * peak, "{a} vs {b}");
         }
+    }
+
+    #[test]
+    fn voxel_codes_hold_the_values_to_half_a_step_and_zero_exactly() {
+        use nalgebra::Matrix4;
+        // Negative and positive values, zeros among them, and a constant volume.
+        let values: Vec<f32> =
+            (0..5 * 4 * 3).map(|i| if i % 7 == 0 { 0.0 } else { (i as f32 - 20.0) * 0.37 }).collect();
+        let (lo, hi) = values.iter().fold((0f32, 0f32), |(a, b), v| (a.min(*v), b.max(*v)));
+        let vol = Volume::new([5, 4, 3], values.clone(), Matrix4::identity()).unwrap();
+        let m = MarchVolume::new(&vol).unwrap();
+        let step = f64::from(hi - lo) / 65535.0;
+        assert!(m.scale >= step && m.scale < step * 1.001, "{} vs {step}", m.scale);
+        // Every voxel's code, padding included (the volume is all support but its zero corners).
+        let p = m.padded;
+        let at = |x: usize, y: usize, z: usize| m.value(x + p[0] * (y + p[1] * z));
+        for z in 0..3 {
+            for y in 0..4 {
+                for x in 0..5 {
+                    let (v, c) = (values[x + 5 * (y + 4 * z)], at(x + 1, y + 1, z + 1));
+                    if v == 0.0 {
+                        assert_eq!(c, 0.0);
+                    }
+                    assert!(f64::from((v - c).abs()) <= 0.5 * m.scale * 1.0001, "{v} coded as {c}");
+                }
+            }
+        }
+        assert_eq!((at(0, 0, 0), at(p[0] - 1, p[1] - 1, p[2] - 1)), (0.0, 0.0));
+        // Mixing codes its sum anew: the bone part added with weight 0.5.
+        let part = Volume::new([5, 4, 3], vec![1.0f32; 60], Matrix4::identity()).unwrap();
+        let (a, b) = MarchVolume::pair(&vol, &part).unwrap();
+        let mixed = a.mixed(&b, 0.5).unwrap();
+        let i = 1 + p[0] * (1 + p[1]);
+        assert!((f64::from(mixed.value(i)) - f64::from(values[0] + 0.5)).abs() <= mixed.scale, "{}", mixed.value(i));
+        let flat = MarchVolume::new(&Volume::filled([3, 3, 3], 2.5f32, Matrix4::identity()).unwrap()).unwrap();
+        assert_eq!(flat.value(1 + flat.padded[0] * (1 + flat.padded[1])), 2.5);
     }
 
     #[test]

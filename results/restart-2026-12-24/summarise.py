@@ -1,14 +1,17 @@
 #!/usr/bin/env python3
-"""Each set's registration with one finest level per basin (this directory) against the default
-(../confidence-2026-12-24/when-misaligned/): median / 95th mTRE, GFR@10mm, share under 2 mm,
-median refine_ms, and the views whose mTRE moved. Usage: summarise.py [this directory]"""
+"""Each set's registration in a directory (by default this one: one finest level per basin)
+against the default registration of ../confidence-2026-12-24/when-misaligned/: median / 95th
+mTRE, GFR@10mm, share under 2 mm, median refine_ms (of runs taken at different times, so only
+roughly comparable), and the views whose mTRE moved.
+Usage: summarise.py [directory [its column's name [the directory to compare with]]]"""
 import json
 import statistics
 import sys
 from pathlib import Path
 
 here = Path(sys.argv[1] if len(sys.argv) > 1 else Path(__file__).parent)
-base = here / ".." / "confidence-2026-12-24" / "when-misaligned"
+label = sys.argv[2] if len(sys.argv) > 2 else "one finest level per basin"
+base = Path(sys.argv[3]) if len(sys.argv) > 3 else Path(__file__).parent / ".." / "confidence-2026-12-24" / "when-misaligned"
 sets = ["diffdrr-dev", "diffdrr-vhf", "diffdrr-abd", "phys-dev", "phys-abd", "phys-vhf", "zero-shot-phys-vhf"]
 
 
@@ -35,7 +38,7 @@ def row(vs):
             f"{100 * sum(x < 2 for x in m) / len(m):.0f} %, refine {statistics.median(ms):.0f} ms")
 
 
-print("| set | default | one finest level per basin |")
+print(f"| set | default | {label} |")
 print("|---|---|---|")
 moved = []
 for s in sets:
@@ -47,7 +50,7 @@ for s in sets:
         if c in b and a[c]["mtre_mm"] != b[c]["mtre_mm"]:
             moved.append((s, c, a[c]["mtre_mm"], b[c]["mtre_mm"], a[c]["finest_level_starts"], b[c]["finest_level_starts"]))
 print()
-print(f"{len(moved)} views moved (set, case, default mm, one-finest mm, finest starts default/one):")
+print(f"{len(moved)} views moved (set, case, default mm, {label} mm, finest-level starts default/{label}):")
 for s, c, x, y, fa, fb in moved:
     flag = " across 2 mm" if (x < 2) != (y < 2) else ""
     flag += " across 10 mm" if (x > 10) != (y > 10) else ""

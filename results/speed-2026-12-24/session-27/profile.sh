@@ -4,10 +4,10 @@
 # view on six eval-dev views (256 px, the default encoder), twice, nothing else running; each
 # line has the stage times the command prints (ms) and whether the two binaries' poses agree to
 # the last bit.
-# Usage: OLD=/tmp/old/rayemb NEW=target/release/rayemb results/speed-2026-12-25/profile.sh > profile.txt
+# Usage: OLD=/tmp/old/rayemb NEW=target/release/rayemb results/speed-2026-12-24/session-27/profile.sh > profile.txt
 set -euo pipefail
 here="$(cd "$(dirname "$0")" && pwd)"
-cd "$here/../.."
+cd "$here/../../.."
 shared="${SHARED:-../shared}"
 old="${OLD:?the rayemb binary of the commit before}"
 new="${NEW:-target/release/rayemb}"
