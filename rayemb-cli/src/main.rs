@@ -44,6 +44,22 @@ use rayemb::{RayembError, Registration, RegistrationConfig, Xray};
 #[global_allocator]
 static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
+/// Tells the allocator never to hand freed memory back to the system while the command runs.
+/// By default mimalloc returns it soon after it is freed, and the next buffer of that size
+/// faults fresh pages in again, each zeroed by the kernel (in huge pages, with compaction
+/// stalls on a busy host): on a virtual machine that zeroing took more time than the rest of a
+/// `register --prepared` call's set-up (docs/speed.md). A command lives seconds to hours and its
+/// peak memory is what it holds anyway.
+#[allow(unsafe_code)]
+fn keep_freed_memory() {
+    // SAFETY: mi_option_set only stores an option's value (a delay of -1: never purge); it is
+    // called first in main, before any other thread exists.
+    unsafe { libmimalloc_sys::mi_option_set(MI_OPTION_PURGE_DELAY, -1) };
+}
+
+/// mimalloc.h's `mi_option_purge_delay` (`reset_delay` before), which the bindings do not name.
+const MI_OPTION_PURGE_DELAY: libmimalloc_sys::mi_option_t = 15;
+
 /// 2D/3D registration of C-arm X-rays to a CT with ray embeddings (RayEmb, ACCV 2024).
 #[derive(Parser)]
 #[command(name = "rayemb", version, about)]
@@ -288,6 +304,7 @@ fn input<E: std::fmt::Display>(context: impl std::fmt::Display) -> impl FnOnce(E
 }
 
 fn main() -> ExitCode {
+    keep_freed_memory();
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Register(args) => register(*args),

@@ -122,9 +122,12 @@ impl MarchVolume {
         if !weight.is_finite() {
             return Err(RefineError::InvalidParameter { what: "part weight", reason: format!("{weight}") });
         }
-        let values: Vec<f32> =
-            (0..self.data.len()).into_par_iter().map(|i| self.value(i) + weight * part.value(i)).collect();
-        let (data, scale, zero) = quantize(&values);
+        let mix = |i: usize| self.value(i) + weight * part.value(i);
+        let n = self.data.len();
+        let (least, most) = span((0..n).into_par_iter().map(mix));
+        let coding = Coding::spanning(least, most);
+        let data = (0..n).into_par_iter().map(|i| coding.code(mix(i))).collect();
+        let Coding { scale, zero } = coding;
         Ok(Self {
             dims: self.dims,
             cropped: self.cropped,
@@ -142,16 +145,29 @@ impl MarchVolume {
         let (dims, src) = (volume.dims(), volume.data());
         let cropped = [hi[0] + 1 - lo[0], hi[1] + 1 - lo[1], hi[2] + 1 - lo[2]];
         let padded = [cropped[0] + 2, cropped[1] + 2, cropped[2] + 2];
-        let mut data = vec![0f32; padded[0] * padded[1] * padded[2]];
-        for k in 0..cropped[2] {
+        // The voxels lo..=hi coded straight into the padded grid: no f32 copy of the volume.
+        let row = |j: usize, k: usize| {
+            let from = lo[0] + dims[0] * (j + lo[1] + dims[1] * (k + lo[2]));
+            &src[from..from + cropped[0]]
+        };
+        let (least, most) = span(
+            (0..cropped[2])
+                .into_par_iter()
+                .flat_map_iter(|k| (0..cropped[1]).flat_map(move |j| row(j, k).iter().copied())),
+        );
+        let coding = Coding::spanning(least, most);
+        let slice = padded[0] * padded[1];
+        let mut data = vec![coding.zero; slice * padded[2]];
+        data.par_chunks_mut(slice).skip(1).take(cropped[2]).enumerate().for_each(|(k, out)| {
             for j in 0..cropped[1] {
-                let from = lo[0] + dims[0] * (j + lo[1] + dims[1] * (k + lo[2]));
-                let to = 1 + padded[0] * (j + 1 + padded[1] * (k + 1));
-                data[to..to + cropped[0]].copy_from_slice(&src[from..from + cropped[0]]);
+                let to = 1 + padded[0] * (j + 1);
+                for (o, v) in out[to..to + cropped[0]].iter_mut().zip(row(j, k)) {
+                    *o = coding.code(*v);
+                }
             }
-        }
+        });
         let shift = Matrix4::new_translation(&Vector3::new(1.0 - lo[0] as f64, 1.0 - lo[1] as f64, 1.0 - lo[2] as f64));
-        let (data, scale, zero) = quantize(&data);
+        let Coding { scale, zero } = coding;
         Self {
             dims,
             cropped,
@@ -273,31 +289,46 @@ impl MarchVolume {
     }
 }
 
-/// `values` as 16-bit codes, the scale and the code of zero ([`MarchVolume`]'s storage): the
-/// range from the least value (or 0) to the largest (or 0) in 65535 steps, rounded to the
-/// nearest; zero is a code of its own, so that the padding and the air are exactly zero.
-fn quantize(values: &[f32]) -> (Vec<u16>, f64, u16) {
-    // The least and largest are the same however rayon splits the work.
-    let (lo, hi) = values
-        .par_iter()
-        .fold(|| (0.0f32, 0.0f32), |(lo, hi), v| (lo.min(*v), hi.max(*v)))
-        .reduce(|| (0.0, 0.0), |a, b| (a.0.min(b.0), a.1.max(b.1)));
-    let (lo, hi) = (f64::from(lo), f64::from(hi));
-    if hi == lo {
-        return (vec![0; values.len()], 1.0, 0);
+/// [`MarchVolume`]'s coding of its voxels: a value is `scale * (code - zero)`, the range from
+/// the least value (or 0) to the largest (or 0) in 65535 steps, rounded to the nearest; zero is
+/// a code of its own, so that the padding and the air are exactly zero.
+#[derive(Debug, Clone, Copy)]
+struct Coding {
+    scale: f64,
+    zero: u16,
+}
+
+impl Coding {
+    /// The coding of values from `lo` to `hi` (`lo <= 0 <= hi`).
+    fn spanning(lo: f32, hi: f32) -> Self {
+        let (lo, hi) = (f64::from(lo), f64::from(hi));
+        if hi == lo {
+            return Self { scale: 1.0, zero: 0 };
+        }
+        let steps = f64::from(u16::MAX);
+        // Zero on a code, and the least scale that keeps the least and the largest value on codes.
+        let zero = (-lo / (hi - lo) * steps).round();
+        let mut scale = 0.0f64;
+        if zero > 0.0 {
+            scale = scale.max(-lo / zero);
+        }
+        if zero < steps {
+            scale = scale.max(hi / (steps - zero));
+        }
+        Self { scale, zero: zero as u16 }
     }
-    let steps = f64::from(u16::MAX);
-    // Zero on a code, and the least scale that keeps the least and the largest value on codes.
-    let zero = (-lo / (hi - lo) * steps).round();
-    let mut scale = 0.0f64;
-    if zero > 0.0 {
-        scale = scale.max(-lo / zero);
+
+    /// The code nearest `v`.
+    fn code(&self, v: f32) -> u16 {
+        (f64::from(v) / self.scale + f64::from(self.zero)).round().clamp(0.0, f64::from(u16::MAX)) as u16
     }
-    if zero < steps {
-        scale = scale.max(hi / (steps - zero));
-    }
-    let codes = values.par_iter().map(|v| (f64::from(*v) / scale + zero).round().clamp(0.0, steps) as u16).collect();
-    (codes, scale, zero as u16)
+}
+
+/// The least and the largest of `values` and 0, the same however rayon splits the work.
+fn span(values: impl ParallelIterator<Item = f32>) -> (f32, f32) {
+    values
+        .fold(|| (0.0f32, 0.0f32), |(lo, hi), v| (lo.min(v), hi.max(v)))
+        .reduce(|| (0.0, 0.0), |a, b| (a.0.min(b.0), a.1.max(b.1)))
 }
 
 /// The smallest box `(lo, hi)` (voxel indices, inclusive) holding every non-zero voxel; `None`
