@@ -9,8 +9,9 @@
 //! the exact derivative of this sum wherever the interpolant is differentiable (everywhere but
 //! on voxel-centre planes, a set of measure zero).
 //!
-//! The samples' positions and their interpolation are f32, their sums f32 over blocks of 16
-//! samples and f64 over the blocks; on a CPU with AVX2 eight neighbouring rays are marched at
+//! The voxels are 16-bit codes ([`MarchVolume`]); the samples' positions and the codes'
+//! interpolation are f32, their sums f32 over blocks of 16 samples and f64 over the blocks,
+//! scaled to values once per ray; on a CPU with AVX2 eight neighbouring rays are marched at
 //! once (chosen at run time; `RAYEMB_SIMD=baseline` turns it off), with the same operations in
 //! the same order as the one-ray loop, so the two give the same bits.
 //!
@@ -844,8 +845,8 @@ fn lerp(a: f32, b: f32, t: f32) -> f32 {
 }
 
 /// The marcher's loop eight rays at a time, on AVX2: the same f32 operations as
-/// [`Kernel::march_scalar`], lane by lane (no fused multiply-adds), the eight corners read by
-/// gathers.
+/// [`Kernel::march_scalar`], lane by lane (no fused multiply-adds), the eight corners' codes read
+/// by four gathers.
 #[cfg(target_arch = "x86_64")]
 #[allow(unsafe_code)]
 mod avx2 {
