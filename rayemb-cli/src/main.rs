@@ -44,16 +44,17 @@ use rayemb::{RayembError, Registration, RegistrationConfig, Xray};
 #[global_allocator]
 static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
-/// Tells the allocator never to hand freed memory back to the system while the command runs.
+/// Tells the allocator never to hand freed memory back to the system while `register` runs.
 /// By default mimalloc returns it soon after it is freed, and the next buffer of that size
 /// faults fresh pages in again, each zeroed by the kernel (in huge pages, with compaction
-/// stalls on a busy host): on a virtual machine that zeroing took more time than the rest of a
-/// `register --prepared` call's set-up (docs/speed.md). A command lives seconds to hours and its
-/// peak memory is what it holds anyway.
+/// stalls on a busy host): on a virtual machine such stalls added 0.3-0.5 s to some
+/// `register --prepared` calls (docs/speed.md). One registration lives a second or two and
+/// holds no more at its end than at its peak; the longer commands (`prepare` held a third more
+/// at its peak this way) keep the default.
 #[allow(unsafe_code)]
 fn keep_freed_memory() {
     // SAFETY: mi_option_set only stores an option's value (a delay of -1: never purge); it is
-    // called first in main, before any other thread exists.
+    // called in main before the command starts any other thread.
     unsafe { libmimalloc_sys::mi_option_set(MI_OPTION_PURGE_DELAY, -1) };
 }
 
@@ -304,8 +305,10 @@ fn input<E: std::fmt::Display>(context: impl std::fmt::Display) -> impl FnOnce(E
 }
 
 fn main() -> ExitCode {
-    keep_freed_memory();
     let cli = Cli::parse();
+    if matches!(cli.command, Command::Register(_)) {
+        keep_freed_memory();
+    }
     let result = match cli.command {
         Command::Register(args) => register(*args),
         Command::Prepare(args) => prepare(*args),

@@ -10,16 +10,20 @@
 
 use serde::{Deserialize, Serialize};
 
-/// A square grid of shifts: every `(dy, dx)` with `dy, dx` in
-/// `{-radius·step, …, 0, …, radius·step}` (pixels of the encoder's input image), so
-/// `(2·radius + 1)²` encoder passes per image. The default, radius 1 and step 4 (one stride-4
-/// cell), is a 3 x 3 grid; [`ShiftEnsemble::none`] is the encoder alone.
+/// A grid of shifts: every `(dy, dx)` with `dy, dx` in `{-radius·step, …, 0, …, radius·step}`
+/// (pixels of the encoder's input image), so `(2·radius + 1)²` encoder passes per image; or,
+/// with [`EnsembleShape::Plus`], only those on the two axes, `4·radius + 1` passes. The
+/// default, radius 1 and step 4 (one stride-4 cell), is a 3 x 3 grid; [`ShiftEnsemble::none`]
+/// is the encoder alone.
 ///
 /// ```
-/// use rayemb_embed::ShiftEnsemble;
+/// use rayemb_embed::{EnsembleShape, ShiftEnsemble};
 /// let e = ShiftEnsemble::default();
 /// assert_eq!((e.passes(), e.shifts()[0]), (9, (-4, -4)));
 /// assert_eq!(ShiftEnsemble::none().shifts(), vec![(0, 0)]);
+/// let plus = ShiftEnsemble::plus(4, 1);
+/// assert_eq!(plus.shifts(), vec![(-4, 0), (0, -4), (0, 0), (0, 4), (4, 0)]);
+/// assert_eq!(plus.shape, EnsembleShape::Plus);
 /// ```
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 pub struct ShiftEnsemble {
@@ -27,11 +31,25 @@ pub struct ShiftEnsemble {
     pub step: usize,
     /// Shifts on each side of zero, per axis.
     pub radius: usize,
+    /// Which shifts of the grid: all, or those on its axes.
+    #[serde(default)]
+    pub shape: EnsembleShape,
+}
+
+/// The shifts a [`ShiftEnsemble`] takes of its grid.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub enum EnsembleShape {
+    /// Every shift of the square grid.
+    #[default]
+    Square,
+    /// The shifts along either axis only (a plus sign): fewer passes, every phase of the
+    /// coarser strides along each axis still seen.
+    Plus,
 }
 
 impl Default for ShiftEnsemble {
     fn default() -> Self {
-        Self { step: 4, radius: 1 }
+        Self { step: 4, radius: 1, shape: EnsembleShape::Square }
     }
 }
 
@@ -42,7 +60,16 @@ impl ShiftEnsemble {
     /// assert_eq!(rayemb_embed::ShiftEnsemble::new(2, 2).passes(), 25);
     /// ```
     pub fn new(step: usize, radius: usize) -> Self {
-        Self { step, radius }
+        Self { step, radius, shape: EnsembleShape::Square }
+    }
+
+    /// The shifts of [`new`](Self::new)'s grid on its two axes only: `4·radius + 1` passes.
+    ///
+    /// ```
+    /// assert_eq!(rayemb_embed::ShiftEnsemble::plus(4, 2).passes(), 9);
+    /// ```
+    pub fn plus(step: usize, radius: usize) -> Self {
+        Self { step, radius, shape: EnsembleShape::Plus }
     }
 
     /// No ensemble: one pass of the encoder on the image as it is.
@@ -51,20 +78,24 @@ impl ShiftEnsemble {
     /// assert_eq!(rayemb_embed::ShiftEnsemble::none().passes(), 1);
     /// ```
     pub fn none() -> Self {
-        Self { step: 0, radius: 0 }
+        Self { step: 0, radius: 0, shape: EnsembleShape::Square }
     }
 
-    /// Encoder passes per image, `(2·radius + 1)²`.
+    /// Encoder passes per image: `(2·radius + 1)²`, or `4·radius + 1` for a plus.
     ///
     /// ```
     /// assert_eq!(rayemb_embed::ShiftEnsemble::new(4, 1).passes(), 9);
     /// ```
     pub fn passes(&self) -> usize {
-        (2 * self.radius + 1).pow(2)
+        match self.shape {
+            EnsembleShape::Square => (2 * self.radius + 1).pow(2),
+            EnsembleShape::Plus => 4 * self.radius + 1,
+        }
     }
 
-    /// The shifts `(dy, dx)` (pixels), row-major from `(-radius·step, -radius·step)`. A shifted
-    /// copy shows at its pixel `(r, c)` the image's pixel `(r + dy, c + dx)`.
+    /// The shifts `(dy, dx)` (pixels), row-major from `(-radius·step, -radius·step)` (a plus:
+    /// those with `dy` or `dx` zero, in the same order). A shifted copy shows at its pixel
+    /// `(r, c)` the image's pixel `(r + dy, c + dx)`.
     ///
     /// ```
     /// let s = rayemb_embed::ShiftEnsemble::new(3, 1).shifts();
@@ -73,7 +104,10 @@ impl ShiftEnsemble {
     pub fn shifts(&self) -> Vec<(isize, isize)> {
         let r = self.radius as isize;
         let step = self.step as isize;
-        (-r..=r).flat_map(|y| (-r..=r).map(move |x| (y * step, x * step))).collect()
+        let plus = self.shape == EnsembleShape::Plus;
+        (-r..=r)
+            .flat_map(|y| (-r..=r).filter(move |x| !plus || y == 0 || *x == 0).map(move |x| (y * step, x * step)))
+            .collect()
     }
 
     /// Whether every shift is a whole number of cells of `stride` pixels, so that the copies'
@@ -190,5 +224,26 @@ mod tests {
         assert_eq!(s.len(), 9);
         assert!(s.contains(&(0, 0)));
         assert!(s.iter().all(|&(y, x)| s.contains(&(-y, -x))));
+    }
+
+    #[test]
+    fn a_plus_takes_the_grids_axes_and_folds_their_mean() {
+        for r in 1..=3 {
+            let (grid, plus) = (ShiftEnsemble::new(4, r), ShiftEnsemble::plus(4, r));
+            let s = plus.shifts();
+            assert_eq!(s.len(), plus.passes());
+            assert!(s.iter().all(|sh| grid.shifts().contains(sh) && (sh.0 == 0 || sh.1 == 0)));
+            assert!(s.iter().all(|&(y, x)| s.contains(&(-y, -x))) && s.contains(&(0, 0)));
+        }
+        // Five copies of a 3 x 3 grid of cells (D = 1), copy k all k: the fold is their mean
+        // away from the edges, where each copy is moved back by its whole cells.
+        let plus = ShiftEnsemble::plus(4, 1);
+        let copies: Vec<f32> = (0..5).flat_map(|k| [k as f32; 9]).collect();
+        let folded = plus.fold_raw(&copies, (3, 3, 1), 4).unwrap();
+        assert_eq!(folded[4], 2.0);
+        assert!(plus.fold_raw(&copies[..36], (3, 3, 1), 4).is_none());
+        // Older files name no shape: a grid.
+        let old: ShiftEnsemble = serde_json::from_str(r#"{"step": 4, "radius": 1}"#).unwrap();
+        assert_eq!(old, ShiftEnsemble::default());
     }
 }

@@ -86,7 +86,7 @@ pub use augment::{Augmentation, Range};
 pub use candle_core::Device;
 pub use contrast::LocalContrast;
 pub use encoder::{Encoder, EncoderConfig};
-pub use ensemble::ShiftEnsemble;
+pub use ensemble::{EnsembleShape, ShiftEnsemble};
 pub use error::EmbedError;
 #[cfg(feature = "train")]
 pub use loss::{
