@@ -480,10 +480,13 @@ impl Registration {
                     run.run_levels(coarse)?;
                     Ok::<_, RayembError>(run)
                 };
-                let first = start(&pnp)?;
+                // The two starts side by side: the coarse levels' small DRRs keep two cores busy
+                // only when each has its own (each start computes as it would alone).
+                let (first, other) = rayon::join(|| start(&pnp), || start(second));
+                let first = first?;
                 // A second start the refinement cannot take (a pose far off, whose DRR misses the
                 // field of view) is dropped: the first hypothesis stands.
-                let other = start(second).ok();
+                let other = other.ok();
                 coarse_ms = ms_since(t);
                 match other {
                     // Two starts in one basin are a restart: both run the finest level, where
@@ -495,9 +498,10 @@ impl Registration {
                     {
                         let t = Instant::now();
                         let mut first = first;
-                        first.run_levels(levels)?;
+                        let (ran, other_ran) = rayon::join(|| first.run_levels(levels), || other.run_levels(levels));
+                        ran?;
                         // As above, a second start the finest level cannot take is dropped.
-                        let other_ran = other.run_levels(levels).is_ok();
+                        let other_ran = other_ran.is_ok();
                         coarse_ms += ms_since(t);
                         let won = other_ran && other.best_similarity() > first.best_similarity();
                         // A check the second start cannot take leaves the first, as before.
