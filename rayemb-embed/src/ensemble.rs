@@ -31,8 +31,9 @@ pub struct ShiftEnsemble {
     pub step: usize,
     /// Shifts on each side of zero, per axis.
     pub radius: usize,
-    /// Which shifts of the grid: all, or those on its axes.
-    #[serde(default)]
+    /// Which shifts of the grid: all, or those on its axes. Not written for a square grid, so
+    /// that weights and their fingerprints read as they did before shapes existed.
+    #[serde(default, skip_serializing_if = "EnsembleShape::is_square")]
     pub shape: EnsembleShape,
 }
 
@@ -45,6 +46,13 @@ pub enum EnsembleShape {
     /// The shifts along either axis only (a plus sign): fewer passes, every phase of the
     /// coarser strides along each axis still seen.
     Plus,
+}
+
+impl EnsembleShape {
+    /// Whether it is [`EnsembleShape::Square`].
+    pub fn is_square(&self) -> bool {
+        *self == EnsembleShape::Square
+    }
 }
 
 impl Default for ShiftEnsemble {
@@ -242,8 +250,12 @@ mod tests {
         let folded = plus.fold_raw(&copies, (3, 3, 1), 4).unwrap();
         assert_eq!(folded[4], 2.0);
         assert!(plus.fold_raw(&copies[..36], (3, 3, 1), 4).is_none());
-        // Older files name no shape: a grid.
+        // Older files name no shape: a grid; a grid is written as before (the weights'
+        // fingerprint hashes it), a plus with its shape.
         let old: ShiftEnsemble = serde_json::from_str(r#"{"step": 4, "radius": 1}"#).unwrap();
         assert_eq!(old, ShiftEnsemble::default());
+        assert_eq!(serde_json::to_string(&ShiftEnsemble::default()).unwrap(), r#"{"step":4,"radius":1}"#);
+        let written = serde_json::to_string(&plus).unwrap();
+        assert_eq!(serde_json::from_str::<ShiftEnsemble>(&written).unwrap(), plus);
     }
 }
