@@ -174,13 +174,16 @@ fn correspondences_from_two_poses_register_to_the_one_the_xray_shows() {
     // optimiser stops: 0.4, 1.2, 1.3 and 1.8 mm here with four roundings of the ray marcher's
     // sums, against the decoy's 31 degrees.
     assert!(err < 2.0, "mTRE {err:.2} mm");
+    // The same correspondences registered under another config.
+    let with = |config: RegistrationConfig, pixels: &[rayemb::geom::nalgebra::Point2<f64>]| {
+        Registration::from_prepared(w.clone(), prepared.clone(), &det, config)
+            .unwrap()
+            .register_correspondences(&xray, &points, pixels, &scores)
+            .unwrap()
+    };
     // Both starts refined through every level choose the same one, and its refinement is the
     // same computation as the pruned run's: the same bits.
-    let full =
-        Registration::from_prepared(w.clone(), prepared.clone(), &det, config.clone().with_prune_hypotheses(false))
-            .unwrap()
-            .register_correspondences(&xray, &points, &pixels, &scores)
-            .unwrap();
+    let full = with(config.clone().with_prune_hypotheses(false), &pixels);
     assert_eq!((full.hypothesis, full.pose), (found.hypothesis, found.pose));
     // Unpruned, both starts ran the finest level; pruned, one did unless both ended in one basin.
     assert_eq!(full.finest_level_starts, 2);
@@ -188,11 +191,7 @@ fn correspondences_from_two_poses_register_to_the_one_the_xray_shows() {
     // Without the restart, one start runs the finest level whatever the basins; with it, the
     // start not finished ran it all the same, so both runs agree with each other when the
     // starts parted.
-    let once =
-        Registration::from_prepared(w.clone(), prepared.clone(), &det, config.clone().with_restart_in_basin(false))
-            .unwrap()
-            .register_correspondences(&xray, &points, &pixels, &scores)
-            .unwrap();
+    let once = with(config.clone().with_restart_in_basin(false), &pixels);
     assert_eq!(once.finest_level_starts, 1);
     if found.finest_level_starts == 1 {
         assert_eq!((once.hypothesis, once.pose), (found.hypothesis, found.pose));
@@ -211,11 +210,7 @@ fn correspondences_from_two_poses_register_to_the_one_the_xray_shows() {
     assert!(both.second_pnp.is_some());
     assert_eq!(both.finest_level_starts, 2, "the starts should end the coarse levels in one basin");
     let restart = both.refinement.as_ref().map(|r| r.similarity);
-    let once =
-        Registration::from_prepared(w.clone(), prepared.clone(), &det, config.clone().with_restart_in_basin(false))
-            .unwrap()
-            .register_correspondences(&xray, &points, &near, &scores)
-            .unwrap();
+    let once = with(config.clone().with_restart_in_basin(false), &near);
     assert_eq!(once.finest_level_starts, 1);
     // The restart keeps the better of the two finest levels: never below the one run alone.
     let alone = once.refinement.as_ref().map(|r| r.similarity);

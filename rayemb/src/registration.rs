@@ -512,7 +512,7 @@ impl Registration {
                                 Some(b)
                             }
                             _ => {
-                                unfinished_starts = usize::from(other_ran && !won);
+                                unfinished_starts = usize::from(other_ran);
                                 Some(finish(&pnp, Some(first))?)
                             }
                         }
