@@ -58,7 +58,8 @@ fn keep_freed_memory() {
     unsafe { libmimalloc_sys::mi_option_set(MI_OPTION_PURGE_DELAY, -1) };
 }
 
-/// mimalloc.h's `mi_option_purge_delay` (`reset_delay` before), which the bindings do not name.
+/// mimalloc.h's `mi_option_purge_delay` (`reset_delay` before) in the pinned libmimalloc-sys
+/// 0.1.49, whose bindings do not name it; `strace` shows no `MADV_DONTNEED` once it is set.
 const MI_OPTION_PURGE_DELAY: libmimalloc_sys::mi_option_t = 15;
 
 /// 2D/3D registration of C-arm X-rays to a CT with ray embeddings (RayEmb, ACCV 2024).

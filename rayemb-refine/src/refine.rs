@@ -596,8 +596,9 @@ impl RefineRun<'_> {
     }
 
     /// Runs the remaining levels and the last one's depth search, then the confidence check of
-    /// the pose found (one DRR there and one at each of six small moves, compared by global
-    /// NCC on the last level's pixels): run every level first with
+    /// the pose found (one DRR there and one at each of six small moves, compared by the
+    /// default [`Similarity`], global and patch NCC, on the last level's pixels): run every
+    /// level first with
     /// [`run_levels`](Self::run_levels) to compare starts by [`best_similarity`](Self::best_similarity)
     /// and finish only the better, which gives the same refinement without the other's check.
     pub fn finish(mut self) -> Result<Refinement, RefineError> {

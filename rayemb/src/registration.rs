@@ -483,7 +483,7 @@ impl Registration {
                 // The two starts side by side: the coarse levels' small DRRs keep two cores busy
                 // only when each has its own (each start computes as it would alone).
                 let (first, other) = rayon::join(|| start(&pnp), || start(second));
-                let first = first?;
+                let mut first = first?;
                 // A second start the refinement cannot take (a pose far off, whose DRR misses the
                 // field of view) is dropped: the first hypothesis stands.
                 let other = other.ok();
@@ -497,7 +497,6 @@ impl Registration {
                             && same_basin(&first.best_pose(), &other.best_pose(), &self.attenuation.center()) =>
                     {
                         let t = Instant::now();
-                        let mut first = first;
                         let (ran, other_ran) = rayon::join(|| first.run_levels(levels), || other.run_levels(levels));
                         ran?;
                         // As above, a second start the finest level cannot take is dropped.
