@@ -342,28 +342,53 @@ impl Settle {
 /// A last search along the viewing direction: after the last level, the similarity at its best
 /// pose moved along the ray from the source through the CT's centre by every multiple of
 /// `step_mm` within `half_range_mm`, the vertex of the parabola through the best sample and
-/// its neighbours scored too, the best of them kept.
+/// its neighbours scored too, the best of them kept. It runs when a refinement is finished
+/// ([`RefineRun::finish`]), on the start that is kept, and compares the X-ray binned
+/// `image_binning` times (`None`: as the last level does) with DRRs of the last level's volume
+/// and ray step, its pixels left out as that level leaves them (outliers, the scan's coverage).
 ///
 /// A registration's remaining error is almost all depth: moving the CT along the beam changes
 /// the DRR only by a slight magnification (1 mm at 850 mm from the source scales it by 0.12 %),
 /// so the similarity is flat there and the optimiser's last iterates, steps of millimetres
-/// that keep the best-scoring one, end wherever along the valley the best sample fell.
+/// that keep the best-scoring one, end wherever along the valley the best sample fell. Twice the
+/// pixels across the image see a magnification twice as small, so the search can compare a
+/// finer image than the last level optimises on for the cost of a few DRRs. The joint refinement
+/// of several views ([`Refiner::refine_views`](crate::Refiner::refine_views)) needs none (the
+/// views fix each other's depth) and runs none.
 ///
 /// ```
 /// let d = rayemb_refine::DepthSearch::default();
-/// assert_eq!((d.half_range_mm, d.step_mm), (3.0, 0.5));
+/// assert_eq!((d.half_range_mm, d.step_mm, d.image_binning), (3.0, 0.5, None));
+/// let w = rayemb_refine::DepthSearch::at_working_resolution();
+/// assert_eq!((w.half_range_mm, w.step_mm, w.image_binning), (4.0, 1.0, Some(1)));
 /// ```
+///
+/// [`RefineRun::finish`]: crate::RefineRun::finish
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct DepthSearch {
     /// How far each way along the ray (mm).
     pub half_range_mm: f64,
     /// The spacing of the samples (mm).
     pub step_mm: f64,
+    /// The binning of the X-ray the search compares (at least 1); `None`: the last level's.
+    #[serde(default)]
+    pub image_binning: Option<usize>,
 }
 
 impl Default for DepthSearch {
     fn default() -> Self {
-        Self { half_range_mm: 3.0, step_mm: 0.5 }
+        Self { half_range_mm: 3.0, step_mm: 0.5, image_binning: None }
+    }
+}
+
+impl DepthSearch {
+    /// [`RefineConfig::precise`]'s search: 4 mm each way in 2 mm steps on the X-ray as given
+    /// (not binned), five DRRs and the vertex's. The 128 px level leaves depth errors of a few
+    /// tenths of a millimetre on DRR benchmarks and of 1-5 mm on X-rays made by physics, which
+    /// the working resolution's finer magnification resolves better; 1 mm steps registered no
+    /// better (docs/physics.md, "A depth search at the working resolution").
+    pub fn at_working_resolution() -> Self {
+        Self { half_range_mm: 4.0, step_mm: 2.0, image_binning: Some(1) }
     }
 }
 
@@ -383,8 +408,13 @@ impl RefineConfig {
     /// a polychromatic beam) the whole-image NCC with a DRR is biased by a smooth background
     /// the DRR lacks, which gradient NCC ignores; on DRR benchmarks it changes little.
     ///
+    /// It ends with a depth search on the X-ray at the working resolution
+    /// ([`DepthSearch::at_working_resolution`]): the 128 px level leaves most of a
+    /// registration's error along the beam, where one view's image barely changes.
+    ///
     /// ```
     /// let c = rayemb_refine::RefineConfig::precise();
+    /// assert_eq!(c.depth_search, Some(rayemb_refine::DepthSearch::at_working_resolution()));
     /// assert_eq!(c.levels.len(), 3);
     /// assert_eq!((c.levels[2].image_binning, c.levels[2].iterations), (2, 15));
     /// assert_eq!(&c.levels[..2], rayemb_refine::RefineConfig::default().levels);
@@ -396,6 +426,7 @@ impl RefineConfig {
         c.levels.push(level(2, [2, 2, 1], 1.25, 15));
         c.scan_coverage = Some(1.0);
         c.similarity = Similarity::with_gradient();
+        c.depth_search = Some(DepthSearch::at_working_resolution());
         c
     }
 
@@ -532,7 +563,7 @@ impl RefineConfig {
     /// assert!(RefineConfig::default().with_learning_rates(0.0, 1.0).validate().is_err());
     /// assert!(RefineConfig::default().with_schedule(StepLr { step_size: 10, gamma: -1.0 }).validate().is_err());
     /// assert!(RefineConfig::default().with_sparse(Some(Sparse { fraction: 0.0, seed: 1 })).validate().is_err());
-    /// let flat = DepthSearch { half_range_mm: 3.0, step_mm: 0.0 };
+    /// let flat = DepthSearch { half_range_mm: 3.0, step_mm: 0.0, image_binning: None };
     /// assert!(RefineConfig::default().with_depth_search(Some(flat)).validate().is_err());
     /// assert!(RefineConfig::default().with_scan_coverage(Some(1.5)).validate().is_err());
     /// let one = RefineConfig::default().with_levels(vec![Level::new(1, [1, 1, 1], 1.0, 100)?]);
@@ -567,7 +598,7 @@ impl RefineConfig {
                 && d.half_range_mm.is_finite()
                 && d.half_range_mm > 0.0
                 && d.half_range_mm / d.step_mm <= 50.0;
-            if !ok {
+            if !ok || d.image_binning == Some(0) {
                 return bad("depth search", format!("{d:?}"));
             }
         }

@@ -39,9 +39,11 @@ use crate::ray_march::{MarchVolume, RayMarcher, perturb};
 /// ```
 #[derive(Debug, Clone, PartialEq)]
 pub struct Refinement {
-    /// The best-scoring pose of the last level (CT world -> camera).
+    /// The best-scoring pose of the last level, moved by the [`DepthSearch`](crate::DepthSearch) when there is one
+    /// (CT world -> camera).
     pub pose: Pose,
-    /// Its similarity at the last level's resolution.
+    /// Its similarity at the last level's resolution, or with a [`DepthSearch`](crate::DepthSearch) at
+    /// the search's (refinements of one configuration compare by it).
     pub similarity: f64,
     /// The default [`Similarity`] (global and patch NCC, 0.5 each) at [`pose`](Self::pose), at
     /// the last level's resolution and mask, whatever the objective: one scale to judge a pose
@@ -377,7 +379,9 @@ pub struct RefineRun<'r> {
     best: (f64, Vector6<f64>),
     rng: Option<ChaCha8Rng>,
     contrast: Option<FittedContrast>,
-    searched: Option<(Pose, f64, f64)>,
+    /// The X-ray as the depth search compares it, when it bins the X-ray otherwise than the
+    /// last level.
+    depth_image: Option<LevelImage>,
     /// What the confidence check of [`finish`](RefineRun::finish) reuses of the last level,
     /// once it has run.
     last: Option<LastLevel>,
@@ -441,6 +445,16 @@ impl Refiner {
     /// ```
     pub fn start(&self, xray: &Image, fov: Option<&Image>, initial: &Camera) -> Result<RefineRun<'_>, RefineError> {
         let images = self.level_images(xray, fov, initial.detector())?;
+        let depth_image = match self.config.depth_search.and_then(|d| d.image_binning) {
+            Some(b) if Some(b) != self.config.levels.last().map(|l| l.image_binning) => {
+                let li = bin(xray, fov, initial.detector(), b)?;
+                if let Some(m) = &li.mask {
+                    check_inside_weight(m, b)?;
+                }
+                Some(li)
+            }
+            _ => None,
+        };
         let p0 = *initial.world_to_camera();
         let pivot = p0.apply(&self.center);
         Ok(RefineRun {
@@ -454,7 +468,7 @@ impl Refiner {
             best: (f64::NEG_INFINITY, Vector6::zeros()),
             rng: self.config.sparse.map(|s| ChaCha8Rng::seed_from_u64(s.seed)),
             contrast: None,
-            searched: None,
+            depth_image,
             last: None,
             done: 0,
         })
@@ -571,12 +585,10 @@ impl RefineRun<'_> {
     }
 
     /// The best similarity of the last level run (`-inf` before any): starts compare by it at
-    /// the same level (the scores of different levels do not compare). After the schedule's
-    /// last level with a depth search, the searched pose's score, which
-    /// [`Refinement::similarity`] reports: starts that ran every level compare by it before
-    /// any is finished.
+    /// the same level (the scores of different levels do not compare), also after every level,
+    /// before any is finished; the depth search runs in [`finish`](Self::finish).
     pub fn best_similarity(&self) -> f64 {
-        self.searched.as_ref().map_or(self.best.0, |s| s.1)
+        self.best.0
     }
 
     /// The best pose of the last level run (CT world -> camera; the start before any).
@@ -595,24 +607,64 @@ impl RefineRun<'_> {
         Ok(())
     }
 
-    /// Runs the remaining levels and the last one's depth search, then the confidence check of
-    /// the pose found (one DRR there and one at each of six small moves, compared by the
-    /// default [`Similarity`], global and patch NCC, on the last level's pixels): run every
-    /// level first with
-    /// [`run_levels`](Self::run_levels) to compare starts by [`best_similarity`](Self::best_similarity)
-    /// and finish only the better, which gives the same refinement without the other's check.
+    /// Runs the remaining levels, the depth search ([`RefineConfig::depth_search`]), then the
+    /// confidence check of the pose found (one DRR there and one at each of six small moves,
+    /// compared by the default [`Similarity`], global and patch NCC, on the last level's
+    /// pixels): run every level first with [`run_levels`](Self::run_levels) to compare starts by
+    /// [`best_similarity`](Self::best_similarity) and finish only the better, which gives the
+    /// same refinement without the other's search and check.
     pub fn finish(mut self) -> Result<Refinement, RefineError> {
         let n = self.refiner.config.levels.len();
         self.run_levels(n)?;
-        let RefineRun { refiner, p0, pivot, best, searched, history, contrast, last, .. } = self;
-        let (pose, similarity, depth_shift_mm) = match searched {
-            Some((pose, score, shift)) => (pose, score, Some(shift)),
-            None => (perturb(&p0, &pivot, &best.1), best.0, None),
-        };
+        let RefineRun { refiner, p0, pivot, best, history, contrast, depth_image, mut rng, last, .. } = self;
         let LastLevel { image, mask, mixed, marcher, detector, workspace: mut ws } =
             last.ok_or(RefineError::InvalidParameter { what: "levels", reason: "no level was run".into() })?;
         let volume = mixed.as_ref().unwrap_or(&refiner.volumes[refiner.level_volume[n - 1]]);
         let (image, mask) = (&image, mask.as_ref());
+        let found = perturb(&p0, &pivot, &best.1);
+        let (pose, similarity, depth_shift_mm) = match refiner.config.depth_search {
+            None => (found, best.0, None),
+            Some(search) => {
+                let similarity = &refiner.config.similarity;
+                let (pose, score, shift) = match &depth_image {
+                    // The last level's inputs, as it compared them.
+                    None => {
+                        if let Some(rng) = rng.as_mut() {
+                            // One draw for every sample of the search, so that their scores compare.
+                            ws.draw(rng, image, mask);
+                        }
+                        search_depth(&search, &found, &refiner.center, |pose| {
+                            let camera = Camera::new(detector, *pose);
+                            ws.evaluate(&marcher, volume, &camera, &pivot, image, mask, similarity, false)
+                        })?
+                    }
+                    // The X-ray binned as the search asks, set up as the last level sets up its own.
+                    Some(level_image) => {
+                        let start = Camera::new(level_image.detector, found);
+                        let inputs = refiner.level_inputs(n - 1, level_image, &start, &pivot)?;
+                        let (d_image, d_volume, d_mask) = (&*inputs.image, &*inputs.volume, inputs.mask.as_deref());
+                        let mut d_ws = LevelWorkspace::new(d_image, d_mask, refiner.config.sparse);
+                        if let Some(rng) = rng.as_mut() {
+                            d_ws.draw(rng, d_image, d_mask);
+                        }
+                        search_depth(&search, &found, &refiner.center, |pose| {
+                            let camera = Camera::new(level_image.detector, *pose);
+                            d_ws.evaluate(
+                                &inputs.marcher,
+                                d_volume,
+                                &camera,
+                                &pivot,
+                                d_image,
+                                d_mask,
+                                similarity,
+                                false,
+                            )
+                        })?
+                    }
+                };
+                (pose, score, Some(shift))
+            }
+        };
         let camera = Camera::new(detector, pose);
         let check_similarity =
             ws.evaluate(&marcher, volume, &camera, &pivot, image, mask, &Similarity::default(), false)?;
@@ -636,9 +688,7 @@ impl RefineRun<'_> {
     /// Runs level `li`. A run whose level returned an error is spent: it holds that level's
     /// partial state.
     fn run_level(&mut self, li: usize) -> Result<(), RefineError> {
-        let RefineRun {
-            refiner, images, p0, pivot, adam, history, iteration, best, rng, contrast, searched, last, ..
-        } = self;
+        let RefineRun { refiner, images, p0, pivot, adam, history, iteration, best, rng, contrast, last, .. } = self;
         let (refiner, p0, pivot): (&Refiner, Pose, Point3<f64>) = (refiner, *p0, *pivot);
         let config = &refiner.config;
         let level = &config.levels[li];
@@ -693,21 +743,6 @@ impl RefineRun<'_> {
             let factor = config.schedule.factor(*iteration);
             xi -= adam.step(&-grad_xi, &(lr * factor));
             *iteration += 1;
-        }
-        if li + 1 == config.levels.len()
-            && let Some(search) = config.depth_search
-        {
-            if let Some(rng) = rng.as_mut() {
-                // One draw for every sample of the search, so that their scores compare.
-                ws.draw(rng, image, mask);
-            }
-            let similarity = &config.similarity;
-            let base = perturb(&p0, &pivot, &best.1);
-            let (pose, score, shift) = search_depth(&search, &base, &refiner.center, |pose| {
-                let camera = Camera::new(detector, *pose);
-                ws.evaluate(&marcher, volume, &camera, &pivot, image, mask, similarity, false)
-            })?;
-            *searched = Some((pose, score, shift));
         }
         if li + 1 == config.levels.len() {
             let LevelInputs { image, volume, mask, marcher, .. } = inputs;
