@@ -360,7 +360,7 @@ impl Settle {
 /// let d = rayemb_refine::DepthSearch::default();
 /// assert_eq!((d.half_range_mm, d.step_mm, d.image_binning), (3.0, 0.5, None));
 /// let w = rayemb_refine::DepthSearch::at_working_resolution();
-/// assert_eq!((w.half_range_mm, w.step_mm, w.image_binning), (4.0, 1.0, Some(1)));
+/// assert_eq!((w.half_range_mm, w.step_mm, w.image_binning), (4.0, 2.0, Some(1)));
 /// ```
 ///
 /// [`RefineRun::finish`]: crate::RefineRun::finish

@@ -39,11 +39,12 @@ use crate::ray_march::{MarchVolume, RayMarcher, perturb};
 /// ```
 #[derive(Debug, Clone, PartialEq)]
 pub struct Refinement {
-    /// The best-scoring pose of the last level, moved by the [`DepthSearch`](crate::DepthSearch) when there is one
-    /// (CT world -> camera).
+    /// The best-scoring pose of the last level, moved by the
+    /// [`DepthSearch`](crate::DepthSearch) when there is one (CT world -> camera).
     pub pose: Pose,
-    /// Its similarity at the last level's resolution, or with a [`DepthSearch`](crate::DepthSearch) at
-    /// the search's (refinements of one configuration compare by it).
+    /// Its similarity at the last level's resolution, or with a
+    /// [`DepthSearch`](crate::DepthSearch) at the search's (refinements of one configuration
+    /// compare by it).
     pub similarity: f64,
     /// The default [`Similarity`] (global and patch NCC, 0.5 each) at [`pose`](Self::pose), at
     /// the last level's resolution and mask, whatever the objective: one scale to judge a pose
