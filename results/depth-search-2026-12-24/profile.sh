@@ -4,7 +4,8 @@
 # search on) and with no-depth-search.json (the registration before it), one binary, alternating
 # view by view on six eval-dev views (256 px, the default encoder), twice, nothing else running;
 # each line has the stage times the command prints (ms).
-# Usage: results/depth-search-2026-12-24/profile.sh > profile.txt   (BIN=... to time another build)
+# Usage: results/depth-search-2026-12-24/profile.sh > profile-N.txt   (BIN=... to time another build);
+# summarise_profile.py profile-N.txt
 set -euo pipefail
 here="$(cd "$(dirname "$0")" && pwd)"
 cd "$here/../.."
