@@ -340,9 +340,11 @@ impl Settle {
 }
 
 /// A last search along the viewing direction: after the last level, the similarity at its best
-/// pose moved along the ray from the source through the CT's centre by every multiple of
-/// `step_mm` within `half_range_mm`, the vertex of the parabola through the best sample and
-/// its neighbours scored too, the best of them kept. It runs when a refinement is finished
+/// pose moved along the ray from the source through the CT's centre by multiples of `step_mm`,
+/// climbing from no shift towards the better neighbour while the score rises (within
+/// `half_range_mm`), the vertex of the parabola through the best sample and its neighbours
+/// scored too, the best of them kept. Where the score along the range has one peak the climb
+/// keeps what scoring every multiple would, in fewer DRRs; of two peaks it keeps the nearer. It runs when a refinement is finished
 /// ([`RefineRun::finish`]), on the start that is kept, and compares the X-ray binned
 /// `image_binning` times (`None`: as the last level does) with DRRs of the last level's volume
 /// and ray step, its pixels left out as that level leaves them (outliers, the scan's coverage).
@@ -383,10 +385,10 @@ impl Default for DepthSearch {
 
 impl DepthSearch {
     /// [`RefineConfig::precise`]'s search: 4 mm each way in 2 mm steps on the X-ray as given
-    /// (not binned), five DRRs and the vertex's. The 128 px level leaves depth errors of a few
-    /// tenths of a millimetre on DRR benchmarks and of 1-5 mm on X-rays made by physics, which
-    /// the working resolution's finer magnification resolves better; 1 mm steps registered no
-    /// better (docs/physics.md, "A depth search at the working resolution").
+    /// (not binned), four or five DRRs with the vertex's. The 128 px level leaves depth errors
+    /// of a few tenths of a millimetre on DRR benchmarks and of 1-5 mm on X-rays made by
+    /// physics, which the working resolution's finer magnification resolves better; 1 mm steps
+    /// registered no better (docs/physics.md, "A depth search at the working resolution").
     pub fn at_working_resolution() -> Self {
         Self { half_range_mm: 4.0, step_mm: 2.0, image_binning: Some(1) }
     }

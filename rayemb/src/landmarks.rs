@@ -243,11 +243,11 @@ impl Templates {
     pub fn bank(&self, points: &[Point3<f64>]) -> Result<TemplateBank, RayembError> {
         let (k, d, n) = (self.cameras.len(), self.dim, self.cells);
         let hi = self.size as f64 - VISIBLE_MARGIN_PX;
-        let per_point: Vec<(Vec<f32>, Vec<bool>)> = points
-            .par_iter()
-            .map(|p| {
-                let mut data = vec![0f32; k * d];
-                let mut visible = vec![false; k];
+        // Written in place: the bank is the largest buffer of a registration (points x
+        // templates x D), and every fresh page of it costs a fault.
+        let (mut data, mut visible) = (vec![0f32; points.len() * k * d], vec![false; points.len() * k]);
+        data.par_chunks_mut(k * d).zip(visible.par_chunks_mut(k)).zip(points.par_iter()).for_each(
+            |((data, visible), p)| {
                 for (t, cam) in self.cameras.iter().enumerate() {
                     let seen = cam
                         .project(p)
@@ -260,11 +260,9 @@ impl Templates {
                         visible[t] = true;
                     }
                 }
-                (data, visible)
-            })
-            .collect();
-        let (data, visible): (Vec<Vec<f32>>, Vec<Vec<bool>>) = per_point.into_iter().unzip();
-        Ok(TemplateBank::new(d, k, points.len(), data.concat(), visible.concat())?)
+            },
+        );
+        Ok(TemplateBank::new(d, k, points.len(), data, visible)?)
     }
 }
 

@@ -39,7 +39,7 @@ use std::collections::HashMap;
 use std::path::Path;
 
 use nalgebra::{Matrix4, Point3};
-use safetensors::tensor::TensorView;
+use safetensors::tensor::{Metadata, TensorView};
 use safetensors::{Dtype, SafeTensors};
 use serde::{Deserialize, Serialize};
 use sha2::Digest;
@@ -279,18 +279,28 @@ impl PreparedCt {
     /// Reads a file [`save`](Self::save) wrote. A file that is not one (another format or
     /// version, a missing or misshapen tensor, bad metadata) is a
     /// [`RayembError::PreparedFile`] naming what is wrong.
+    ///
+    /// The tensors are read from the file straight into their arrays, a little at a time: the
+    /// file is never held in memory whole beside them (each fresh page a process touches costs a
+    /// fault, and the file is over 100 MB for a chest CT).
     pub fn load(path: impl AsRef<Path>) -> Result<Self, RayembError> {
         let path = path.as_ref();
-        let bytes = std::fs::read(path)
-            .map_err(|e| RayembError::PreparedFile { path: path.to_path_buf(), reason: e.to_string() })?;
-        Self::from_bytes(&bytes, path)
+        let bad = |reason: String| RayembError::PreparedFile { path: path.to_path_buf(), reason };
+        let file = std::fs::File::open(path).map_err(|e| bad(e.to_string()))?;
+        Self::parse(TensorSource::file(file).map_err(bad)?, path)
     }
 
     /// [`load`](Self::load) from bytes in memory; `path` names them in errors.
     pub fn from_bytes(bytes: &[u8], path: &Path) -> Result<Self, RayembError> {
         let bad = |reason: String| RayembError::PreparedFile { path: path.to_path_buf(), reason };
-        let (_, header) = SafeTensors::read_metadata(bytes).map_err(|e| bad(format!("not a safetensors file: {e}")))?;
-        let meta = header.metadata().clone().unwrap_or_default();
+        let (n, header) = SafeTensors::read_metadata(bytes).map_err(|e| bad(format!("not a safetensors file: {e}")))?;
+        Self::parse(TensorSource { header, data: TensorData::Memory(&bytes[8 + n..]) }, path)
+    }
+
+    /// The prepared CT in `source`, checked as [`load`](Self::load) says.
+    fn parse(mut source: TensorSource<'_>, path: &Path) -> Result<Self, RayembError> {
+        let bad = |reason: String| RayembError::PreparedFile { path: path.to_path_buf(), reason };
+        let meta = source.header.metadata().clone().unwrap_or_default();
         match meta.get("rayemb.format").map(String::as_str) {
             Some(PREPARED_FORMAT) => {}
             Some(other) => {
@@ -300,39 +310,24 @@ impl PreparedCt {
         }
         let info: PreparedInfo = serde_json::from_str(meta.get("rayemb.prepared").map_or("", String::as_str))
             .map_err(|e| bad(format!("rayemb.prepared metadata: {e}")))?;
-        let st = SafeTensors::deserialize(bytes).map_err(|e| bad(e.to_string()))?;
-        let tensor = |name: &str, dtype: Dtype, shape: &[usize]| -> Result<&[u8], RayembError> {
-            let t = st.tensor(name).map_err(|_| bad(format!("no tensor {name}")))?;
-            if t.dtype() != dtype || t.shape() != shape {
-                return Err(bad(format!(
-                    "tensor {name} is {:?} {:?}, expected {dtype:?} {shape:?}",
-                    t.dtype(),
-                    t.shape()
-                )));
-            }
-            Ok(t.data())
-        };
-        let f32s = |b: &[u8]| -> Vec<f32> {
-            b.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect()
-        };
-        let templates_shape = st.tensor("templates").map_err(|_| bad("no tensor templates".into()))?.shape().to_vec();
+        let templates_shape =
+            source.header.info("templates").ok_or_else(|| bad("no tensor templates".into()))?.shape.clone();
         if templates_shape.len() != 2 || templates_shape[0] != info.config.prepare.templates.len() {
             return Err(bad(format!(
                 "tensor templates is {templates_shape:?}, expected {} templates",
                 info.config.prepare.templates.len()
             )));
         }
-        let templates = f32s(tensor("templates", Dtype::F32, &templates_shape)?);
+        let templates = source.values("templates", Dtype::F32, &templates_shape, f32::from_le_bytes).map_err(bad)?;
         let n = info.config.prepare.points;
-        let points: Vec<Point3<f64>> = tensor("points", Dtype::F64, &[n, 3])?
-            .chunks_exact(24)
-            .map(|c| {
-                let f = |i: usize| f64::from_le_bytes(std::array::from_fn(|j| c[8 * i + j]));
-                Point3::new(f(0), f(1), f(2))
-            })
+        let points: Vec<Point3<f64>> = source
+            .values("points", Dtype::F64, &[n, 3], f64::from_le_bytes)
+            .map_err(bad)?
+            .chunks_exact(3)
+            .map(|c| Point3::new(c[0], c[1], c[2]))
             .collect();
-        let volume = |name: &str, grid: &VolumeGrid| -> Result<Volume<f32>, RayembError> {
-            let data = f32s(tensor(name, Dtype::F32, &grid.dims)?);
+        let mut volume = |name: &str, grid: &VolumeGrid| -> Result<Volume<f32>, RayembError> {
+            let data = source.values(name, Dtype::F32, &grid.dims, f32::from_le_bytes).map_err(bad)?;
             Volume::new(grid.dims, data, grid.affine()).map_err(|e| bad(format!("{name}: {e}")))
         };
         let attenuation = volume("attenuation", &info.template_grid)?;
@@ -501,6 +496,99 @@ fn hex(bytes: &[u8]) -> String {
     bytes.iter().map(|b| format!("{b:02x}")).collect()
 }
 
+/// A safetensors file's header and where its tensors' bytes are: in memory, or still in the
+/// file, read from it tensor by tensor.
+struct TensorSource<'a> {
+    header: Metadata,
+    data: TensorData<'a>,
+}
+
+enum TensorData<'a> {
+    /// The bytes after the header.
+    Memory(&'a [u8]),
+    /// The file, the offset of the bytes after its header, and how many there are.
+    File { file: std::fs::File, start: u64, len: usize },
+}
+
+/// The largest header read from a file (safetensors' own bound).
+const MAX_HEADER_BYTES: u64 = 100_000_000;
+
+/// Bytes read from a file at a time into the values' array.
+const READ_CHUNK: usize = 1 << 20;
+
+impl TensorSource<'static> {
+    /// The header of the safetensors file `file`, its tensors left in it; the reason it is not
+    /// one when it is not.
+    fn file(mut file: std::fs::File) -> Result<Self, String> {
+        use std::io::Read;
+        let size = file.metadata().map_err(|e| e.to_string())?.len();
+        let mut n = [0u8; 8];
+        file.read_exact(&mut n).map_err(|e| format!("not a safetensors file: {e}"))?;
+        let n = u64::from_le_bytes(n);
+        if n > MAX_HEADER_BYTES || 8 + n > size {
+            return Err(format!("not a safetensors file: a header of {n} bytes in a file of {size}"));
+        }
+        let mut text = vec![0u8; n as usize];
+        file.read_exact(&mut text).map_err(|e| format!("not a safetensors file: {e}"))?;
+        let header: Metadata =
+            serde_json::from_slice(&text).map_err(|e| format!("not a safetensors file: its header: {e}"))?;
+        let len = header.data_len();
+        if 8 + n + len as u64 != size {
+            return Err(format!(
+                "not a safetensors file: its header counts {len} bytes of tensors, the file has {}",
+                size - 8 - n
+            ));
+        }
+        Ok(Self { header, data: TensorData::File { file, start: 8 + n, len } })
+    }
+}
+
+impl TensorSource<'_> {
+    /// The tensor `name`, checked to be `dtype` of `shape`, converted value by value by `from_le`
+    /// (`N` bytes each).
+    fn values<T, const N: usize>(
+        &mut self,
+        name: &str,
+        dtype: Dtype,
+        shape: &[usize],
+        from_le: impl Fn([u8; N]) -> T,
+    ) -> Result<Vec<T>, String> {
+        let t = self.header.info(name).ok_or_else(|| format!("no tensor {name}"))?;
+        if t.dtype != dtype || t.shape != shape {
+            return Err(format!("tensor {name} is {:?} {:?}, expected {dtype:?} {shape:?}", t.dtype, t.shape));
+        }
+        let (begin, end) = t.data_offsets;
+        let count = shape.iter().try_fold(1usize, |a, &d| a.checked_mul(d));
+        let (data_len, bytes) = match &self.data {
+            TensorData::Memory(b) => (b.len(), end.checked_sub(begin)),
+            TensorData::File { len, .. } => (*len, end.checked_sub(begin)),
+        };
+        if end > data_len || bytes.is_none() || count.and_then(|c| c.checked_mul(N)) != bytes {
+            return Err(format!("tensor {name}: bytes {begin}..{end} do not hold {shape:?} values of {N} bytes"));
+        }
+        let convert = |chunk: &[u8], out: &mut Vec<T>| {
+            out.extend(chunk.chunks_exact(N).map(|c| from_le(c.try_into().unwrap_or([0; N]))));
+        };
+        let mut out = Vec::with_capacity(count.unwrap_or(0));
+        match &mut self.data {
+            TensorData::Memory(b) => convert(&b[begin..end], &mut out),
+            TensorData::File { file, start, .. } => {
+                use std::io::{Read, Seek, SeekFrom};
+                file.seek(SeekFrom::Start(*start + begin as u64)).map_err(|e| format!("tensor {name}: {e}"))?;
+                let mut buf = vec![0u8; READ_CHUNK.min(end - begin)];
+                let mut left = end - begin;
+                while left > 0 {
+                    let chunk = &mut buf[..left.min(READ_CHUNK)];
+                    file.read_exact(chunk).map_err(|e| format!("tensor {name}: {e}"))?;
+                    convert(chunk, &mut out);
+                    left -= chunk.len();
+                }
+            }
+        }
+        Ok(out)
+    }
+}
+
 #[cfg(test)]
 mod tests {
     #![allow(clippy::unwrap_used, clippy::expect_used)]
@@ -654,10 +742,25 @@ mod tests {
         let path = dir.path().join("p.safetensors");
         prepared.save(&path).unwrap();
         let bytes = std::fs::read(&path).unwrap();
-        let refused = |b: &[u8]| match PreparedCt::from_bytes(b, Path::new("x.safetensors")) {
-            Err(RayembError::PreparedFile { reason, .. }) => reason,
-            Err(other) => panic!("wrong error {other}"),
-            Ok(_) => panic!("accepted"),
+        // Refused from memory and from a file alike, for the same reason.
+        let bad = dir.path().join("bad.safetensors");
+        let refused = |b: &[u8]| {
+            let reason = |r: Result<PreparedCt, RayembError>| match r {
+                Err(RayembError::PreparedFile { reason, .. }) => reason,
+                Err(other) => panic!("wrong error {other}"),
+                Ok(_) => panic!("accepted"),
+            };
+            std::fs::write(&bad, b).unwrap();
+            let (memory, file) =
+                (reason(PreparedCt::from_bytes(b, Path::new("x.safetensors"))), reason(PreparedCt::load(&bad)));
+            assert!(!file.is_empty());
+            // Both name the file's format or its tensors; a cut header reads as no safetensors file.
+            assert_eq!(
+                memory.starts_with("not a safetensors file"),
+                file.starts_with("not a safetensors file"),
+                "{memory} / {file}"
+            );
+            memory
         };
         // Every cut of the file, a stride of prefixes.
         for n in (0..bytes.len()).step_by(bytes.len() / 97 + 1) {
@@ -670,6 +773,17 @@ mod tests {
         let mut older = bytes.clone();
         older[at + PREPARED_FORMAT.len() - 1] = b'0';
         assert!(refused(&older).contains("rayemb-prepared-ct-0"));
+        // A header claiming more bytes than the file has.
+        let mut huge = bytes.clone();
+        huge[..8].copy_from_slice(&(bytes.len() as u64).to_le_bytes());
+        assert!(refused(&huge).starts_with("not a safetensors file"));
+        // A tensor of another shape than the grid it should fill: the header rewritten.
+        let points = b"\"shape\":[8,3]";
+        let at = bytes.windows(points.len()).position(|w| w == points).unwrap();
+        let mut reshaped = bytes.clone();
+        reshaped[at..at + points.len()].copy_from_slice(b"\"shape\":[3,8]");
+        assert!(refused(&reshaped).contains("tensor points"));
+        std::fs::remove_file(&bad).unwrap();
         // A save that cannot write leaves nothing behind.
         let nowhere = dir.path().join("missing").join("p.safetensors");
         assert!(prepared.save(&nowhere).is_err());
