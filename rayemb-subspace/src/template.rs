@@ -13,6 +13,12 @@ use crate::error::{SubspaceError, check_len};
 /// Layout: `data[(i * K + k) * D + d]`, `visible[i * K + k]`. Entries of invisible templates are
 /// never read (they may hold anything, NaN included, and are zeroed on construction).
 ///
+/// A bank may keep only the embeddings one test-time augmentation can pick
+/// ([`TemplateBank::for_tta`]): its subsets depend on the visible templates and the config
+/// alone, so a few dozen of each point's hundreds of templates are ever read. Such a bank serves
+/// that config only ([`TtaConfig::validate`](crate::TtaConfig::validate) refuses another), and
+/// the embeddings it does not keep read as zeros.
+///
 /// ```
 /// use rayemb_subspace::TemplateBank;
 /// // 1 point, 3 templates, D = 2; the point is hidden in template 1.
@@ -29,6 +35,17 @@ pub struct TemplateBank {
     points: usize,
     data: Vec<f32>,
     visible: Vec<bool>,
+    kept: Option<Kept>,
+}
+
+/// The embeddings a pruned bank keeps.
+#[derive(Debug, Clone, PartialEq)]
+struct Kept {
+    /// Per `(point, template)`, its row of `data` (`point * K + template`); row 0 is zeros,
+    /// the row of every embedding not kept.
+    rows: Vec<u32>,
+    /// What picks the subsets it was kept for (the config's description, compared whole).
+    subsets: String,
 }
 
 impl TemplateBank {
@@ -63,7 +80,67 @@ impl TemplateBank {
                 });
             }
         }
-        Ok(Self { dim, templates, points, data, visible })
+        Ok(Self { dim, templates, points, data, visible, kept: None })
+    }
+
+    /// A bank keeping the embeddings of the `(point, template)` pairs `pairs` lists (each
+    /// visible, each once, in any order), `data` a row of zeros and then their embeddings in that
+    /// order (`(pairs.len() + 1) x D`), for the subsets `subsets` describes; the others read as
+    /// the zeros.
+    pub(crate) fn kept(
+        dim: usize,
+        (templates, points): (usize, usize),
+        pairs: &[(usize, usize)],
+        mut data: Vec<f32>,
+        visible: Vec<bool>,
+        subsets: String,
+    ) -> Result<Self, SubspaceError> {
+        if dim == 0 {
+            return Err(SubspaceError::Empty { what: "template bank (D = 0)" });
+        }
+        check_len("template bank visibility", points * templates, visible.len())?;
+        check_len("kept template embeddings", (pairs.len() + 1) * dim, data.len())?;
+        let too_many = || SubspaceError::InvalidConfig {
+            what: "template bank",
+            reason: format!("{} kept embeddings, more than a u32 indexes", pairs.len()),
+        };
+        u32::try_from(pairs.len() + 1).map_err(|_| too_many())?;
+        data[..dim].fill(0.0);
+        let mut rows = vec![0u32; points * templates];
+        for (row, (&(point, template), e)) in pairs.iter().zip(data[dim..].chunks_exact(dim)).enumerate() {
+            let j = point * templates + template;
+            if point >= points || template >= templates || !visible[j] || rows[j] != 0 {
+                return Err(SubspaceError::InvalidConfig {
+                    what: "kept template embeddings",
+                    reason: format!("pair ({point}, {template}) is out of range, invisible or listed twice"),
+                });
+            }
+            if let Some(d) = e.iter().position(|v| !v.is_finite()) {
+                return Err(SubspaceError::NonFiniteTemplate { point, template, channel: d, value: e[d] });
+            }
+            rows[j] = (row + 1) as u32;
+        }
+        Ok(Self { dim, templates, points, data, visible, kept: Some(Kept { rows, subsets }) })
+    }
+
+    /// What picks the subsets a bank made by [`for_tta`](Self::for_tta) serves; `None` for a
+    /// bank of every embedding.
+    pub(crate) fn kept_for(&self) -> Option<&str> {
+        self.kept.as_ref().map(|k| k.subsets.as_str())
+    }
+
+    /// How many embeddings the bank holds: `N x K`, or for a bank made by
+    /// [`for_tta`](Self::for_tta) those it keeps.
+    ///
+    /// ```
+    /// # let bank = rayemb_subspace::TemplateBank::new(2, 1, 1, vec![1.0, 0.0], vec![true]).unwrap();
+    /// assert_eq!(bank.held(), 1);
+    /// ```
+    pub fn held(&self) -> usize {
+        match &self.kept {
+            None => self.points * self.templates,
+            Some(_) => self.data.len() / self.dim - 1,
+        }
     }
 
     /// Embedding dimension `D`.
@@ -96,8 +173,8 @@ impl TemplateBank {
         self.points
     }
 
-    /// The embedding of `point` in `template` (zeros where invisible). Panics out of range, like
-    /// slice indexing.
+    /// The embedding of `point` in `template` (zeros where invisible, and where a bank made by
+    /// [`for_tta`](Self::for_tta) does not keep it). Panics out of range, like slice indexing.
     ///
     /// ```
     /// # let bank = rayemb_subspace::TemplateBank::new(2, 1, 1, vec![1.0, 0.0], vec![true]).unwrap();
@@ -105,7 +182,11 @@ impl TemplateBank {
     /// ```
     pub fn embedding(&self, point: usize, template: usize) -> &[f32] {
         let j = point * self.templates + template;
-        &self.data[j * self.dim..(j + 1) * self.dim]
+        let row = match &self.kept {
+            None => j,
+            Some(k) => k.rows[j] as usize,
+        };
+        &self.data[row * self.dim..(row + 1) * self.dim]
     }
 
     /// Whether `point` is visible in `template` (false out of range).

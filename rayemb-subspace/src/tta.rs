@@ -212,8 +212,13 @@ impl TtaConfig {
     /// # Ok::<(), rayemb_subspace::SubspaceError>(())
     /// ```
     pub fn validate(&self, bank: &TemplateBank) -> Result<(), SubspaceError> {
-        let t = self.templates_per_round;
-        config(t >= 1, "templates_per_round", || "must be >= 1".to_string())?;
+        if let Some(kept) = bank.kept_for() {
+            let mine = self.subsets_key();
+            config(kept == mine, "template subsets", || {
+                format!("the bank keeps only the embeddings of the subsets of {kept}, not of {mine}")
+            })?;
+        }
+        check_subset_settings(self, bank.templates())?;
         // The augmented rounds of every kept point are stacked at once.
         let stacked = self.rounds.saturating_mul(self.top_k.min(bank.points()));
         config(stacked <= MAX_STACKED_SUBSPACES, "rounds", || {
@@ -223,15 +228,108 @@ impl TtaConfig {
                 self.top_k.min(bank.points())
             )
         })?;
-        if let TemplateSelection::Nearest { distances, pool } = &self.selection {
-            check_len("template distances", bank.templates(), distances.len())?;
-            config(distances.iter().all(|d| d.is_finite()), "distances", || "must all be finite".to_string())?;
-            config(*pool >= t, "pool", || format!("must be >= templates_per_round {t}, got {pool}"))?;
-        }
         match &self.mode {
             SearchMode::Exhaustive => self.search.validate(),
             SearchMode::CoarseToFine(c) => c.validate(),
         }
+    }
+}
+
+/// The settings that pick the template subsets, checked for `templates` templates.
+fn check_subset_settings(c: &TtaConfig, templates: usize) -> Result<(), SubspaceError> {
+    let t = c.templates_per_round;
+    config(t >= 1, "templates_per_round", || "must be >= 1".to_string())?;
+    if let TemplateSelection::Nearest { distances, pool } = &c.selection {
+        check_len("template distances", templates, distances.len())?;
+        config(distances.iter().all(|d| d.is_finite()), "distances", || "must all be finite".to_string())?;
+        config(*pool >= t, "pool", || format!("must be >= templates_per_round {t}, got {pool}"))?;
+    }
+    Ok(())
+}
+
+impl TtaConfig {
+    /// What picks the template subsets (the rest of the config does not), as the text a bank
+    /// made by [`TemplateBank::for_tta`] records.
+    fn subsets_key(&self) -> String {
+        let selection = match &self.selection {
+            TemplateSelection::Random => "random".to_string(),
+            TemplateSelection::Nearest { distances, pool } => {
+                let bits: Vec<String> = distances.iter().map(|d| format!("{:x}", d.to_bits())).collect();
+                format!("the nearest {pool} by distances [{}]", bits.join(","))
+            }
+        };
+        format!(
+            "seed {}, {} templates per round, rounds 0..={}, selection {selection}",
+            self.seed, self.templates_per_round, self.rounds
+        )
+    }
+}
+
+impl TemplateBank {
+    /// A bank of `points` points in `templates` templates of `D = dim` that keeps only the
+    /// embeddings `config`'s rounds can pick, `fill(point, template, out)` writing the embedding
+    /// of each such visible pair into `out` (as [`TemplateBank::new`]'s data would hold it;
+    /// called in parallel). `visible` is laid out as for [`TemplateBank::new`]. The subsets depend
+    /// on the visible templates and on `config`'s seed, templates per round, rounds and selection
+    /// alone, so the bank gives every search with `config` what a bank of all the embeddings
+    /// gives, to the last bit, in a fraction of the memory (at most `(rounds + 1) x T` embeddings
+    /// per point); a config that picks other subsets is refused ([`TtaConfig::validate`]).
+    ///
+    /// ```
+    /// use rayemb_subspace::{TemplateBank, TtaConfig};
+    /// // 2 points in 50 templates, D = 3, each visible everywhere; its embeddings a function of both.
+    /// let e = |p: usize, t: usize, out: &mut [f32]| out.copy_from_slice(&[1.0, p as f32, t as f32]);
+    /// let config = TtaConfig::default().with_rounds(2);
+    /// let bank = TemplateBank::for_tta(3, 50, 2, vec![true; 100], &config, e)?;
+    /// assert!(bank.held() <= 2 * 3 * 4);
+    /// let mut full = vec![0f32; 2 * 50 * 3];
+    /// full.chunks_exact_mut(3).enumerate().for_each(|(j, out)| e(j / 50, j % 50, out));
+    /// let all = TemplateBank::new(3, 50, 2, full, vec![true; 100])?;
+    /// let (subsets, _) = rayemb_subspace::choose_subsets(&bank, &[0, 1], 0, 2, false, &config)?;
+    /// for i in 0..subsets.len() {
+    ///     let (point, templates) = subsets.get(i);
+    ///     for &t in templates {
+    ///         assert_eq!(bank.embedding(point, t), all.embedding(point, t));
+    ///     }
+    /// }
+    /// assert!(config.with_seed(1).validate(&bank).is_err());
+    /// # Ok::<(), rayemb_subspace::SubspaceError>(())
+    /// ```
+    pub fn for_tta(
+        dim: usize,
+        templates: usize,
+        points: usize,
+        visible: Vec<bool>,
+        config: &TtaConfig,
+        fill: impl Fn(usize, usize, &mut [f32]) + Sync,
+    ) -> Result<Self, SubspaceError> {
+        check_len("template bank visibility", points * templates, visible.len())?;
+        check_subset_settings(config, templates)?;
+        if config.rounds > MAX_STACKED_SUBSPACES {
+            return Err(SubspaceError::InvalidConfig {
+                what: "rounds",
+                reason: format!("{} rounds, more than {MAX_STACKED_SUBSPACES}", config.rounds),
+            });
+        }
+        let pairs: Vec<(usize, usize)> = (0..points)
+            .into_par_iter()
+            .flat_map_iter(|point| {
+                let row = &visible[point * templates..(point + 1) * templates];
+                let seen = row.iter().enumerate().filter(|(_, v)| **v).map(|(k, _)| k).collect();
+                let mut picked: Vec<usize> = rounds_of(seen, point, config.rounds, config).concat();
+                picked.sort_unstable();
+                picked.dedup();
+                picked.into_iter().map(move |t| (point, t))
+            })
+            .collect();
+        let mut data = vec![0f32; (pairs.len() + 1) * dim.max(1)];
+        if dim > 0 {
+            data[dim..]
+                .par_chunks_mut(dim)
+                .zip(&pairs)
+                .for_each(|(out, &(point, template))| fill(point, template, out));
+        }
+        Self::kept(dim, (templates, points), &pairs, data, visible, config.subsets_key())
     }
 }
 
@@ -298,9 +396,13 @@ pub fn choose_subsets(
 
 /// Subsets of rounds `0..=last` of one point (each sorted ascending).
 fn point_rounds(bank: &TemplateBank, point: usize, last: usize, config: &TtaConfig) -> Vec<Vec<usize>> {
+    rounds_of(bank.visible_templates(point).collect(), point, last, config)
+}
+
+/// Subsets of rounds `0..=last` of `point`, visible in the templates `visible` (ascending).
+fn rounds_of(mut visible: Vec<usize>, point: usize, last: usize, config: &TtaConfig) -> Vec<Vec<usize>> {
     let t = config.templates_per_round;
     let mut rng = ChaCha8Rng::seed_from_u64(splitmix(config.seed ^ splitmix(point as u64)));
-    let mut visible: Vec<usize> = bank.visible_templates(point).collect();
     let (first_pool, later_pool) = match &config.selection {
         TemplateSelection::Random => (visible.len(), visible.len()),
         TemplateSelection::Nearest { distances, pool } => {

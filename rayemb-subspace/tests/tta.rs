@@ -5,8 +5,8 @@ use std::collections::BTreeSet;
 
 use rayemb_subspace::{
     CoarseToFineConfig, Correspondence, Ranking, SearchConfig, SearchMode, SubspaceError, SubspaceSet, SyntheticConfig,
-    SyntheticWorkload, TemplateSelection, TemplateSubsets, TtaConfig, augment, choose_subsets, first_round, run_tta,
-    search, top_k,
+    SyntheticWorkload, TemplateBank, TemplateSelection, TemplateSubsets, TtaConfig, augment, choose_subsets,
+    first_round, run_tta, search, top_k,
 };
 
 fn workload(points: usize, seed: u64) -> SyntheticWorkload {
@@ -182,4 +182,44 @@ fn peak_ratio_ranking_keeps_and_orders_the_most_distinctive_points() {
     let a: BTreeSet<usize> = out.iter().map(|c| c.point).collect();
     let b: BTreeSet<usize> = by_value.iter().map(|c| c.point).collect();
     assert_ne!(a, b);
+}
+
+/// A bank keeping only what the rounds can pick gives every search what the whole bank gives,
+/// to the last bit, holds at most (rounds + 1) x T embeddings per point, and refuses another
+/// config's subsets.
+#[test]
+fn a_bank_kept_for_its_tta_searches_as_the_whole_bank() {
+    let w = SyntheticWorkload::generate(
+        &SyntheticConfig::default().with_size(40, 40).with_points(30).with_templates(60).with_visibility(0.7),
+    )
+    .unwrap();
+    let (k, n, d) = (w.bank.templates(), w.bank.points(), w.bank.dim());
+    let visible: Vec<bool> = (0..n * k).map(|j| w.bank.is_visible(j / k, j % k)).collect();
+    let fill = |p: usize, t: usize, out: &mut [f32]| out.copy_from_slice(w.bank.embedding(p, t));
+    for config in [
+        TtaConfig::default().with_top_k(12).with_rounds(3),
+        TtaConfig::default().with_top_k(12).with_rounds(5).with_seed(3).with_mode(SearchMode::Exhaustive),
+        TtaConfig::default().with_rounds(2).with_selection(TemplateSelection::Nearest {
+            distances: (0..k).map(|t| ((t * 37) % k) as f64).collect(),
+            pool: 9,
+        }),
+    ] {
+        let kept = TemplateBank::for_tta(d, k, n, visible.clone(), &config, fill).unwrap();
+        let per_point = (config.rounds + 1) * config.templates_per_round;
+        assert!(kept.held() <= n * per_point && kept.held() < n * k / 2, "{} of {}", kept.held(), n * k);
+        assert_eq!(run_tta(&w.map, &kept, &config).unwrap(), run_tta(&w.map, &w.bank, &config).unwrap());
+        // The same subsets from another seed, or more rounds, would read embeddings it lacks.
+        let other = config.clone().with_seed(config.seed + 1);
+        assert!(matches!(run_tta(&w.map, &kept, &other), Err(SubspaceError::InvalidConfig { .. })));
+        assert!(other.validate(&w.bank).is_ok());
+        assert!(config.clone().with_rounds(config.rounds + 1).validate(&kept).is_err());
+    }
+    // Bad input: visibility of the wrong length, embeddings that are not finite.
+    let config = TtaConfig::default().with_rounds(1);
+    assert!(TemplateBank::for_tta(d, k, n, vec![true; 3], &config, fill).is_err());
+    let nan = |_: usize, _: usize, out: &mut [f32]| out.fill(f32::NAN);
+    assert!(matches!(
+        TemplateBank::for_tta(d, k, n, visible, &config, nan),
+        Err(SubspaceError::NonFiniteTemplate { .. })
+    ));
 }

@@ -241,28 +241,76 @@ impl Templates {
     /// # Ok::<(), Box<dyn std::error::Error>>(())
     /// ```
     pub fn bank(&self, points: &[Point3<f64>]) -> Result<TemplateBank, RayembError> {
-        let (k, d, n) = (self.cameras.len(), self.dim, self.cells);
-        let hi = self.size as f64 - VISIBLE_MARGIN_PX;
+        let (k, d) = (self.cameras.len(), self.dim);
         // Written in place: the bank is the largest buffer of a registration (points x
         // templates x D), and every fresh page of it costs a fault.
         let (mut data, mut visible) = (vec![0f32; points.len() * k * d], vec![false; points.len() * k]);
         data.par_chunks_mut(k * d).zip(visible.par_chunks_mut(k)).zip(points.par_iter()).for_each(
             |((data, visible), p)| {
-                for (t, cam) in self.cameras.iter().enumerate() {
-                    let seen = cam
-                        .project(p)
-                        .filter(|uv| uv.x >= VISIBLE_MARGIN_PX && uv.y >= VISIBLE_MARGIN_PX && uv.x < hi && uv.y < hi);
-                    if let Some(uv) = seen {
-                        let copies = n * n * d * self.shifts.len();
-                        let raw = &self.raw[t * copies..(t + 1) * copies];
-                        let out = &mut data[t * d..(t + 1) * d];
-                        Encoder::sample_raw_ensemble(raw, (n, n, d), self.stride, &self.shifts, (uv.x, uv.y), out);
-                        visible[t] = true;
-                    }
+                for t in 0..k {
+                    visible[t] = self.sample(p, t, &mut data[t * d..(t + 1) * d]);
                 }
             },
         );
         Ok(TemplateBank::new(d, k, points.len(), data, visible)?)
+    }
+
+    /// [`bank`](Self::bank) keeping only the embeddings `tta`'s rounds can pick
+    /// ([`TemplateBank::for_tta`]): what every search with `tta` reads, to the last bit, in
+    /// about a tenth of the memory (the default's 11 rounds of 4 templates against the 324
+    /// templates of the grid); `Registration` uses it.
+    ///
+    /// ```
+    /// # use rayemb::drr::Phantom;
+    /// # use rayemb::embed::{Encoder, EncoderConfig, Preprocess, Weights};
+    /// # use rayemb::geom::{Detector, TemplateGrid};
+    /// # use rayemb::landmarks::{Templates, sample_points};
+    /// # use rayemb::subspace::TtaConfig;
+    /// # let p = Phantom::builder().dims([32, 32, 32]).build()?;
+    /// # let enc = Encoder::new(EncoderConfig::default().with_input_size(32), 0, &candle_core::Device::Cpu)?;
+    /// # let w = Weights { encoder: enc, preprocess: Preprocess::default(), training: serde_json::Value::Null };
+    /// let t = Templates::render(&w, &p.attenuation()?, &TemplateGrid::default().with_steps(6, 6),
+    ///                           &Detector::square(64, 300.0, 1020.0)?)?;
+    /// let points = sample_points(&p.bone_mask(), 10, 0)?;
+    /// let tta = TtaConfig::default().with_rounds(2);
+    /// let (all, kept) = (t.bank(&points)?, t.bank_for(&points, &tta)?);
+    /// assert!(kept.held() <= 10 * 3 * 4 && all.held() == 10 * 36);
+    /// # Ok::<(), Box<dyn std::error::Error>>(())
+    /// ```
+    pub fn bank_for(&self, points: &[Point3<f64>], tta: &TtaConfig) -> Result<TemplateBank, RayembError> {
+        let k = self.cameras.len();
+        let mut visible = vec![false; points.len() * k];
+        let hi = self.size as f64 - VISIBLE_MARGIN_PX;
+        visible.par_chunks_mut(k).zip(points.par_iter()).for_each(|(visible, p)| {
+            for (t, v) in visible.iter_mut().enumerate() {
+                *v = self.projection(p, t, hi).is_some();
+            }
+        });
+        let fill = |point: usize, t: usize, out: &mut [f32]| {
+            self.sample(&points[point], t, out);
+        };
+        Ok(TemplateBank::for_tta(self.dim, k, points.len(), visible, tta, fill)?)
+    }
+
+    /// Where template `t` sees `p` (its pixel frame), if at least [`VISIBLE_MARGIN_PX`] inside
+    /// its edges (`hi`: the side less that margin).
+    fn projection(&self, p: &Point3<f64>, t: usize, hi: f64) -> Option<Point2<f64>> {
+        self.cameras[t]
+            .project(p)
+            .filter(|uv| uv.x >= VISIBLE_MARGIN_PX && uv.y >= VISIBLE_MARGIN_PX && uv.x < hi && uv.y < hi)
+    }
+
+    /// Writes template `t`'s embedding at `p`'s projection into `out` (D values) and returns
+    /// true, or leaves `out` and returns false where the template does not see `p`.
+    fn sample(&self, p: &Point3<f64>, t: usize, out: &mut [f32]) -> bool {
+        let (d, n) = (self.dim, self.cells);
+        let Some(uv) = self.projection(p, t, self.size as f64 - VISIBLE_MARGIN_PX) else {
+            return false;
+        };
+        let copies = n * n * d * self.shifts.len();
+        let raw = &self.raw[t * copies..(t + 1) * copies];
+        Encoder::sample_raw_ensemble(raw, (n, n, d), self.stride, &self.shifts, (uv.x, uv.y), out);
+        true
     }
 }
 

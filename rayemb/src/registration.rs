@@ -274,7 +274,7 @@ impl Registration {
             config.prepare.template_ensemble_for(&weights),
             prepared.templates,
         )?;
-        let bank = templates.bank(&prepared.points)?;
+        let bank = templates.bank_for(&prepared.points, &tta)?;
         let refiner = match &config.refine {
             Some(rc) => Some(Refiner::from_pyramid(&prepared.refinement, rc.clone())?),
             None => None,

@@ -30,7 +30,7 @@ for round in 1 2; do
       /usr/bin/time -f "%M" -o "$tmp/rss" "$bin" register --prepared "$tmp/dev.prepared" --xray "$shared/eval-dev/$c/image.npy" \
         "${geom[@]}" "${extra[@]}" 2>/dev/null > "$tmp/$run.json"
       wall=$(echo "($(date +%s.%N) - $s) * 1000" | bc)
-      jq -c --arg c $c --arg r $run --arg w "$wall" --arg rss "$(tail -1 "$tmp/rss")" '{case: $c, run: $r, wall_ms: ($w | tonumber | round), peak_mb: ($rss | tonumber / 1024 | round), total: (.timings_ms.total | round), load: (.timings_ms.prepare | round), read: (.timings_ms.read | round), landmarks: (.timings_ms.register.landmarks_ms | round), refine: (.timings_ms.register.refine_ms | round), check: (.timings_ms.register.check_ms | round), pose: .pose}' "$tmp/$run.json"
+      jq -c --arg c $c --arg r $run --arg w "$wall" --arg rss "$(tail -1 "$tmp/rss")" '{case: $c, run: $r, wall_ms: ($w | tonumber | round), peak_mb: ($rss | tonumber / 1024 | round), total: (.timings_ms.total | round), load: (.timings_ms.prepare | round), read: (.timings_ms.read | round), landmarks: (.timings_ms.register.landmarks_ms | round), refine: (.timings_ms.register.refine_ms | round), check: (.timings_ms.register.check_ms | round), pose: .world_to_camera}' "$tmp/$run.json"
     done
   done
 done
