@@ -257,8 +257,8 @@ impl Templates {
 
     /// [`bank`](Self::bank) keeping only the embeddings `tta`'s rounds can pick
     /// ([`TemplateBank::for_tta`]): what every search with `tta` reads, to the last bit, in
-    /// about a tenth of the memory (the default's 11 rounds of 4 templates against the 324
-    /// templates of the grid); `Registration` uses it.
+    /// a fraction of the memory (at most the default's 11 rounds of 4 templates per point,
+    /// against the 324 templates of the grid); `Registration` uses it.
     ///
     /// ```
     /// # use rayemb::drr::Phantom;
