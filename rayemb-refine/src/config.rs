@@ -344,10 +344,11 @@ impl Settle {
 /// climbing from no shift towards the better neighbour while the score rises (within
 /// `half_range_mm`), the vertex of the parabola through the best sample and its neighbours
 /// scored too, the best of them kept. Where the score along the range has one peak the climb
-/// keeps what scoring every multiple would, in fewer DRRs; of two peaks it keeps the nearer. It runs when a refinement is finished
-/// ([`RefineRun::finish`]), on the start that is kept, and compares the X-ray binned
-/// `image_binning` times (`None`: as the last level does) with DRRs of the last level's volume
-/// and ray step, its pixels left out as that level leaves them (outliers, the scan's coverage).
+/// keeps what scoring every multiple would, in fewer DRRs; of two peaks it keeps the nearer.
+/// It runs when a refinement is finished ([`RefineRun::finish`]), on the start that is kept,
+/// and compares the X-ray binned `image_binning` times (`None`: as the last level does) with
+/// DRRs of the last level's volume and ray step, its pixels left out as that level leaves them
+/// (outliers, the scan's coverage).
 ///
 /// A registration's remaining error is almost all depth: moving the CT along the beam changes
 /// the DRR only by a slight magnification (1 mm at 850 mm from the source scales it by 0.12 %),

@@ -303,6 +303,9 @@ impl TemplateBank {
         config: &TtaConfig,
         fill: impl Fn(usize, usize, &mut [f32]) + Sync,
     ) -> Result<Self, SubspaceError> {
+        if dim == 0 {
+            return Err(SubspaceError::Empty { what: "template bank (D = 0)" });
+        }
         check_len("template bank visibility", points * templates, visible.len())?;
         check_subset_settings(config, templates)?;
         if config.rounds > MAX_STACKED_SUBSPACES {
@@ -322,13 +325,8 @@ impl TemplateBank {
                 picked.into_iter().map(move |t| (point, t))
             })
             .collect();
-        let mut data = vec![0f32; (pairs.len() + 1) * dim.max(1)];
-        if dim > 0 {
-            data[dim..]
-                .par_chunks_mut(dim)
-                .zip(&pairs)
-                .for_each(|(out, &(point, template))| fill(point, template, out));
-        }
+        let mut data = vec![0f32; (pairs.len() + 1) * dim];
+        data[dim..].par_chunks_mut(dim).zip(&pairs).for_each(|(out, &(point, template))| fill(point, template, out));
         Self::kept(dim, (templates, points), &pairs, data, visible, config.subsets_key())
     }
 }

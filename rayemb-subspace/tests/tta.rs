@@ -217,6 +217,7 @@ fn a_bank_kept_for_its_tta_searches_as_the_whole_bank() {
     // Bad input: visibility of the wrong length, embeddings that are not finite.
     let config = TtaConfig::default().with_rounds(1);
     assert!(TemplateBank::for_tta(d, k, n, vec![true; 3], &config, fill).is_err());
+    assert!(matches!(TemplateBank::for_tta(0, k, n, visible.clone(), &config, fill), Err(SubspaceError::Empty { .. })));
     let nan = |_: usize, _: usize, out: &mut [f32]| out.fill(f32::NAN);
     assert!(matches!(
         TemplateBank::for_tta(d, k, n, visible, &config, nan),
