@@ -78,6 +78,9 @@ struct Args {
     /// (`RefineConfig::contrast_matched`).
     #[arg(long, conflicts_with_all = ["no_refine", "full_resolution", "match_intensity"])]
     match_contrast: bool,
+    /// Newton steps at the finest level (`RefineConfig::newton_finish`).
+    #[arg(long, conflicts_with_all = ["no_refine", "full_resolution", "match_intensity", "match_contrast"])]
+    newton_finish: bool,
     /// PnP inlier threshold (px of the X-ray); default: the paper's 10.
     #[arg(long)]
     threshold_px: Option<f64>,
@@ -119,6 +122,9 @@ fn main() -> Result<(), rayemb_dev::DevError> {
     }
     if args.match_contrast {
         config = config.with_refine(Some(rayemb::refine::RefineConfig::contrast_matched()));
+    }
+    if args.newton_finish {
+        config = config.with_refine(Some(rayemb::refine::RefineConfig::newton_finish()));
     }
     if args.reject_outliers
         && let Some(r) = config.refine.clone()

@@ -220,6 +220,12 @@ struct SetupArgs {
     /// refinement; a prepared CT must have been prepared with it).
     #[arg(long, conflicts_with_all = ["full_resolution", "match_intensity"])]
     match_contrast: bool,
+    /// Newton steps at the finest refinement level (`RefineConfig::newton_finish`: 6 renders of
+    /// that level in place of 15; replaces the config's refinement; a prepared CT needs no
+    /// other volumes). As close or closer on DRR-like X-rays, more views a few mm off in depth
+    /// on C-arm images of a pelvis.
+    #[arg(long, conflicts_with_all = ["full_resolution", "match_intensity", "match_contrast"])]
+    newton_finish: bool,
     /// Leave the pixels the CT cannot explain (steel, cables) out of the refinement's
     /// similarity (`OutlierRejection` on every level), over whichever refinement is chosen.
     #[arg(long)]
@@ -464,6 +470,8 @@ fn config_for(setup: &SetupArgs, base: RegistrationConfig) -> Result<Registratio
         config.with_refine(Some(RefineConfig::intensity_matched()))
     } else if setup.match_contrast {
         config.with_refine(Some(RefineConfig::contrast_matched()))
+    } else if setup.newton_finish {
+        config.with_refine(Some(RefineConfig::newton_finish()))
     } else {
         config
     };

@@ -247,6 +247,17 @@ fn a_prepared_ct_registers_from_the_command_line_and_refuses_what_it_was_not_mad
     let c: serde_json::Value = serde_json::from_slice(&unsearched.stdout).unwrap();
     assert_eq!(c["world_to_camera"], b["world_to_camera"]);
     assert!(b["hypothesis"].as_u64().is_some_and(|h| h < 2), "{}", b["hypothesis"]);
+    // Newton steps at the finest level refine on the same prepared volumes, to about the same
+    // pose by other steps.
+    let newton = rayemb(&["register", "--prepared", &prepared, "--weights", &w, "--xray", &xray, "--newton-finish"]);
+    assert!(newton.status.success(), "{}", String::from_utf8_lossy(&newton.stderr));
+    let n: serde_json::Value = serde_json::from_slice(&newton.stdout).unwrap();
+    let apart = (0..3)
+        .map(|r| n["world_to_camera"][r][3].as_f64().unwrap() - b["world_to_camera"][r][3].as_f64().unwrap())
+        .map(|d| d * d)
+        .sum::<f64>()
+        .sqrt();
+    assert!(n["world_to_camera"] != b["world_to_camera"] && apart < 2.0, "{apart} mm apart");
 
     // Other weights (the embedded default), another CT, another mask, another seed, another
     // detector, a file that is not a prepared CT: each refused, named.

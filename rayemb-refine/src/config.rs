@@ -46,6 +46,35 @@ pub struct Level {
     /// [`ResponseCurve::fit_with_bone`]: crate::ResponseCurve::fit_with_bone
     #[serde(default)]
     pub match_bone: bool,
+    /// How the level's iterations step ([`LevelStep`]). Default [`LevelStep::Adam`].
+    #[serde(default)]
+    pub step: LevelStep,
+}
+
+/// How a level's iterations move the pose. Each iteration is one render of the DRR with its
+/// pose Jacobian either way.
+///
+/// ```
+/// use rayemb_refine::{Level, LevelStep};
+/// let l = Level::new(2, [2, 2, 1], 1.25, 6)?.with_step(LevelStep::Newton);
+/// assert_eq!(l.step, LevelStep::Newton);
+/// assert_eq!(Level::new(2, [2, 2, 1], 1.25, 15)?.step, LevelStep::Adam);
+/// # Ok::<(), rayemb_refine::RefineError>(())
+/// ```
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum LevelStep {
+    /// Adam (AMSGrad as [`RefineConfig::amsgrad`] says) at the configured learning rates and
+    /// schedule: the paper's optimiser, one state carried across the levels.
+    #[default]
+    Adam,
+    /// Levenberg-Marquardt on the similarity's curvature along the DRR's pose Jacobian (the
+    /// similarity's exact second derivatives in the DRR's pixels, the render's own dropped, as
+    /// Gauss-Newton drops them), a step that lowers the score retried shorter from the pose it
+    /// left. Near an optimum it takes steps of the right length in every direction, where
+    /// Adam's fixed learning rates need many small ones; the learning rates and schedule do not
+    /// apply.
+    Newton,
 }
 
 impl Level {
@@ -60,8 +89,15 @@ impl Level {
         step_mm: f64,
         iterations: usize,
     ) -> Result<Self, RefineError> {
-        let l =
-            Self { image_binning, volume_downsample, step_mm, iterations, match_intensity: false, match_bone: false };
+        let l = Self {
+            image_binning,
+            volume_downsample,
+            step_mm,
+            iterations,
+            match_intensity: false,
+            match_bone: false,
+            step: LevelStep::Adam,
+        };
         l.validate()?;
         Ok(l)
     }
@@ -108,6 +144,18 @@ impl Level {
         self
     }
 
+    /// Sets [`step`](Self::step).
+    ///
+    /// ```
+    /// use rayemb_refine::{Level, LevelStep};
+    /// assert_eq!(Level::new(4, [4, 4, 2], 2.5, 20)?.with_step(LevelStep::Newton).step, LevelStep::Newton);
+    /// # Ok::<(), rayemb_refine::RefineError>(())
+    /// ```
+    pub fn with_step(mut self, step: LevelStep) -> Self {
+        self.step = step;
+        self
+    }
+
     pub(crate) fn validate(&self) -> Result<(), RefineError> {
         if self.image_binning == 0 || self.volume_downsample.contains(&0) {
             return Err(RefineError::InvalidParameter {
@@ -129,7 +177,15 @@ impl Level {
 /// A level of the built-in schedules (valid by construction, so no [`Level::new`] check), without
 /// intensity matching.
 const fn level(image_binning: usize, volume_downsample: [usize; 3], step_mm: f64, iterations: usize) -> Level {
-    Level { image_binning, volume_downsample, step_mm, iterations, match_intensity: false, match_bone: false }
+    Level {
+        image_binning,
+        volume_downsample,
+        step_mm,
+        iterations,
+        match_intensity: false,
+        match_bone: false,
+        step: LevelStep::Adam,
+    }
 }
 
 /// When a level stops early: after `patience` iterations without the best score improving by
@@ -430,6 +486,28 @@ impl RefineConfig {
         c.scan_coverage = Some(1.0);
         c.similarity = Similarity::with_gradient();
         c.depth_search = Some(DepthSearch::at_working_resolution());
+        c
+    }
+
+    /// [`precise`](Self::precise) whose finest level takes 6 Newton steps ([`LevelStep::Newton`])
+    /// in place of 15 Adam steps: 6 renders of that level instead of 15, the rest the same. On
+    /// DRR-like X-rays it lands as close or closer; on C-arm images of a pelvis, whose
+    /// similarity at that level is flat along the rays over millimetres, more views end a few
+    /// millimetres off in depth than with Adam, whose normalised steps walk such a slope
+    /// further (docs/speed.md in the repository, "Session 31").
+    ///
+    /// ```
+    /// use rayemb_refine::{LevelStep, RefineConfig};
+    /// let c = RefineConfig::newton_finish();
+    /// let (fine, precise) = (c.levels[2], RefineConfig::precise().levels[2]);
+    /// assert_eq!((fine.step, fine.iterations), (LevelStep::Newton, 6));
+    /// assert_eq!((fine.image_binning, fine.volume_downsample), (precise.image_binning, precise.volume_downsample));
+    /// assert_eq!(&c.levels[..2], &RefineConfig::precise().levels[..2]);
+    /// ```
+    pub fn newton_finish() -> Self {
+        let mut c = Self::precise();
+        let last = c.levels.len() - 1;
+        c.levels[last] = Level { iterations: 6, ..c.levels[last] }.with_step(LevelStep::Newton);
         c
     }
 

@@ -5,7 +5,7 @@
 
 use std::borrow::Cow;
 
-use nalgebra::{Point3, Vector6};
+use nalgebra::{Matrix6, Point3, Vector6};
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 use rayemb_geom::{Camera, Detector};
@@ -98,6 +98,10 @@ pub(crate) struct LevelWorkspace {
     subset: Vec<usize>,
     fixed: Vec<f32>,
     fixed_weights: Vec<f32>,
+    /// A Newton level's buffers ([`curvature`](Self::curvature)): the DRR moved along one
+    /// column of its Jacobian and the similarity's gradient there; empty until first used.
+    moved: Vec<f32>,
+    moved_grad: Vec<f64>,
 }
 
 impl LevelWorkspace {
@@ -121,6 +125,8 @@ impl LevelWorkspace {
             subset: vec![0; sparse_len],
             fixed: vec![0.0; sparse_len],
             fixed_weights: vec![0.0; if mask.is_some() { sparse_len } else { 0 }],
+            moved: Vec::new(),
+            moved_grad: Vec::new(),
         }
     }
 
@@ -187,16 +193,85 @@ impl LevelWorkspace {
         let jacobian = gradient.then_some(self.jacobian.as_mut_slice());
         marcher.render_into(volume, camera, pivot, pixels, &mut self.values, jacobian)?;
         let grad = gradient.then_some(self.grad.as_mut_slice());
-        match (sparse, mask) {
-            (true, None) => global_ncc(&self.values, &self.fixed, grad),
-            (true, Some(_)) => global_ncc_drawn(&self.values, &self.fixed, &self.fixed_weights, grad),
+        let fixed = Fixed { image, mask, values: &self.fixed, weights: &self.fixed_weights, sparse };
+        fixed.score(similarity, &mut self.similarity, &self.values, grad)
+    }
+
+    /// The curvature (`-Hessian`) of the similarity in the pose perturbation at the pose last
+    /// evaluated with its gradient ([`evaluate`](Self::evaluate) with `gradient`): `-Jᵀ (∇²S) J`,
+    /// each column a forward difference of the similarity's pixel gradient along a column of
+    /// the pose Jacobian `J` ([`crate::newton`]). Six similarity evaluations, no render.
+    pub(crate) fn curvature(
+        &mut self,
+        image: &Image,
+        mask: Option<&Image>,
+        similarity: &Similarity,
+    ) -> Result<Matrix6<f64>, RefineError> {
+        let n = self.values.len();
+        if self.moved.len() != n {
+            self.moved = vec![0.0; n];
+            self.moved_grad = vec![0.0; n];
+        }
+        let mean = self.values.iter().map(|v| f64::from(*v)).sum::<f64>() / n as f64;
+        let var = self.values.iter().map(|v| (f64::from(*v) - mean).powi(2)).sum::<f64>() / n as f64;
+        let sparse = !self.subset.is_empty();
+        let fixed = Fixed { image, mask, values: &self.fixed, weights: &self.fixed_weights, sparse };
+        let mut h = Matrix6::zeros();
+        for a in 0..6 {
+            let rms = (self.jacobian.iter().map(|j| f64::from(j[a]).powi(2)).sum::<f64>() / n as f64).sqrt();
+            if rms == 0.0 || var == 0.0 {
+                continue;
+            }
+            // A move of the DRR by a small share of its spread: far above f32's resolution of
+            // its values, small enough that the gradient changes linearly.
+            let eps = CURVATURE_PROBE * var.sqrt() / rms;
+            for (m, (v, j)) in self.moved.iter_mut().zip(self.values.iter().zip(&self.jacobian)) {
+                *m = (f64::from(*v) + eps * f64::from(j[a])) as f32;
+            }
+            fixed.score(similarity, &mut self.similarity, &self.moved, Some(&mut self.moved_grad))?;
+            for (m, g) in self.moved_grad.iter_mut().zip(&self.grad) {
+                *m = (*m - g) / eps;
+            }
+            h.set_column(a, &pose_gradient(&self.moved_grad, &self.jacobian)?);
+        }
+        Ok(-(h + h.transpose()) * 0.5)
+    }
+}
+
+/// The move of the DRR along one column of its pose Jacobian that
+/// [`LevelWorkspace::curvature`] differences over, as a share of the DRR's standard deviation.
+const CURVATURE_PROBE: f64 = 1e-2;
+
+/// What a level's DRR is scored against: the X-ray (and mask) whole, or in sparse mode its
+/// values (and weights) at the pixels drawn.
+struct Fixed<'a> {
+    image: &'a Image,
+    mask: Option<&'a Image>,
+    values: &'a [f32],
+    weights: &'a [f32],
+    sparse: bool,
+}
+
+impl Fixed<'_> {
+    /// The similarity of the rendered `values` (in sparse mode global NCC), with its pixel
+    /// gradient into `grad`.
+    fn score(
+        &self,
+        similarity: &Similarity,
+        ws: &mut SimilarityWorkspace,
+        values: &[f32],
+        grad: Option<&mut [f64]>,
+    ) -> Result<f64, RefineError> {
+        match (self.sparse, self.mask) {
+            (true, None) => global_ncc(values, self.values, grad),
+            (true, Some(_)) => global_ncc_drawn(values, self.values, self.weights, grad),
             (false, _) => similarity.evaluate_masked_with(
-                &mut self.similarity,
-                &self.values,
-                image.data(),
-                mask.map(Image::data),
-                image.height(),
-                image.width(),
+                ws,
+                values,
+                self.image.data(),
+                self.mask.map(Image::data),
+                self.image.height(),
+                self.image.width(),
                 grad,
             ),
         }
@@ -261,5 +336,52 @@ mod tests {
         }
         // The draws vary and reach every inside pixel.
         assert_eq!(seen.iter().filter(|s| **s).count(), 40);
+    }
+
+    #[test]
+    fn the_curvature_is_the_scores_hessian_at_a_perfect_match() {
+        use crate::ncc::Similarity;
+        use rayemb_drr::Phantom;
+        use rayemb_geom::CArmPose;
+        // At a pose whose DRR is the X-ray, the similarity's pixel gradient is zero, so the
+        // term the curvature drops (that gradient times the render's second derivatives)
+        // vanishes: the curvature must be minus the Hessian of the score in the pose, here by
+        // central differences of the rendered gradient.
+        let mu = Phantom::builder().seed(3).dims([40, 40, 40]).build().unwrap().attenuation().unwrap();
+        let volume = MarchVolume::new(&mu).unwrap();
+        let marcher = RayMarcher::default().with_step_mm(1.0).unwrap();
+        let camera = Camera::new(
+            Detector::square(48, 300.0, 1020.0).unwrap(),
+            CArmPose::new(0.2, 0.1, 0.0, 850.0, mu.center()).world_to_camera(),
+        );
+        let pivot = camera.world_to_camera().apply(&mu.center());
+        let xray = marcher.render(&volume, &camera).unwrap();
+        let similarity = Similarity::with_gradient();
+        let mut ws = LevelWorkspace::new(&xray, None, None);
+        let gradient_at = |ws: &mut LevelWorkspace, d: &Vector6<f64>| {
+            let moved = Camera::new(*camera.detector(), crate::ray_march::perturb(camera.world_to_camera(), &pivot, d));
+            ws.evaluate(&marcher, &volume, &moved, &pivot, &xray, None, &similarity, true).unwrap();
+            pose_gradient(&ws.grad, &ws.jacobian).unwrap()
+        };
+        gradient_at(&mut ws, &Vector6::zeros());
+        let curvature = ws.curvature(&xray, None, &similarity).unwrap();
+        let steps = [0.05, 0.05, 0.2, 2e-4, 2e-4, 2e-4];
+        let mut hessian = Matrix6::zeros();
+        for a in 0..6 {
+            let mut d = Vector6::zeros();
+            d[a] = steps[a];
+            let column = (gradient_at(&mut ws, &d) - gradient_at(&mut ws, &-d)) / (2.0 * steps[a]);
+            hessian.set_column(a, &column);
+        }
+        let hessian = (hessian + hessian.transpose()) * 0.5;
+        for a in 0..6 {
+            let (c, h) = (curvature[(a, a)], -hessian[(a, a)]);
+            assert!(c > 0.0 && (c - h).abs() < 0.1 * h, "axis {a}: curvature {c} against {h}");
+        }
+        // The couplings too: the whole matrix within a tenth, in units where a milliradian
+        // counts as a tenth of a millimetre (so that no block swamps the others).
+        let s = Matrix6::from_diagonal(&Vector6::new(1.0, 1.0, 1.0, 0.01, 0.01, 0.01));
+        let (c, h) = (s * curvature * s, -(s * hessian * s));
+        assert!((c - h).norm() < 0.1 * h.norm(), "{c} against {h}");
     }
 }

@@ -12,6 +12,9 @@
 //! - [`Refiner`]: Adam (AMSGrad) on the se(3) log parameters of a perturbation of the pose, with
 //!   separate rotation and translation learning rates, StepLR, best-pose tracking, early
 //!   stopping, a coarse-to-fine schedule ([`Level`]) and optional sparse rendering ([`Sparse`]);
+//!   or, level by level, Newton steps ([`LevelStep::Newton`]: Levenberg-Marquardt on the
+//!   similarity's curvature along the DRR's pose Jacobian, six similarity evaluations and no
+//!   render more per iteration);
 //!   [`Refiner::refine_masked`] scores only the X-ray's field of view (a collimated or circular
 //!   C-arm image);
 //! - contrast matching ([`ResponseCurve`], [`Level::with_intensity_matching`],
@@ -59,6 +62,7 @@ mod level;
 mod level_setup;
 mod multi_view;
 mod ncc;
+mod newton;
 mod pyramid;
 mod ray_march;
 mod refine;
@@ -66,7 +70,7 @@ mod search;
 
 pub use adam::{Adam, StepLr};
 pub use alignment::{Alignment, TileAlignment, tile_alignment};
-pub use config::{DepthSearch, EarlyStop, Level, OutlierRejection, RefineConfig, Settle, Sparse};
+pub use config::{DepthSearch, EarlyStop, Level, LevelStep, OutlierRejection, RefineConfig, Settle, Sparse};
 pub use error::RefineError;
 pub use intensity::{FittedContrast, ResponseCurve};
 pub use multi_view::{JointRefinement, RefineView, ViewRefinement};

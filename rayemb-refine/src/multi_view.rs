@@ -11,17 +11,18 @@
 //! (`C_v exp(δ) C_v⁻¹ = exp((R_v ρ, R_v φ))` about the pivot), so each view's gradient with
 //! respect to its own perturbation is turned back by `R_vᵀ`.
 
-use nalgebra::{Matrix3, Point3, Vector3, Vector6};
+use nalgebra::{Matrix3, Matrix6, Point3, Vector3, Vector6};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rayemb_geom::{Camera, Detector, Pose};
 use rayemb_image::Image;
 
 use crate::adam::Adam;
-use crate::config::Settle;
+use crate::config::{LevelStep, Settle};
 use crate::error::RefineError;
 use crate::level::{LevelImage, LevelInputs, LevelWorkspace};
 use crate::ncc::Similarity;
+use crate::newton::Newton;
 use crate::ray_march::perturb;
 use crate::refine::{CHECK_MOVES, Refiner, left_jacobian};
 
@@ -93,6 +94,27 @@ impl ViewState {
         let w = self.rig_from_camera * Vector3::new(g[3], g[4], g[5]);
         Vector6::new(v.x, v.y, v.z, w.x, w.y, w.z)
     }
+}
+
+/// The curvature of the views' mean similarity with respect to a perturbation of the rig
+/// (as [`joint_score_and_gradient`]'s gradient), at the pose each view last rendered with its
+/// gradient: each view's [`LevelWorkspace::curvature`] turned into the rig's frame.
+fn joint_curvature(
+    similarity: &Similarity,
+    states: &[ViewState],
+    inputs: &[LevelInputs<'_>],
+    workspaces: &mut [LevelWorkspace],
+) -> Result<Matrix6<f64>, RefineError> {
+    let n = states.len() as f64;
+    let mut total = Matrix6::zeros();
+    for ((s, i), ws) in states.iter().zip(inputs).zip(workspaces) {
+        let c = ws.curvature(&i.image, i.mask.as_deref(), similarity)?;
+        let mut r = Matrix6::zeros();
+        r.fixed_view_mut::<3, 3>(0, 0).copy_from(&s.rig_from_camera);
+        r.fixed_view_mut::<3, 3>(3, 3).copy_from(&s.rig_from_camera);
+        total += r * c * r.transpose() / n;
+    }
+    Ok(total)
 }
 
 /// The views' mean similarity at the rig pose `rig` (level `li`) and its gradient with respect
@@ -214,22 +236,16 @@ impl Refiner {
             let mut workspaces: Vec<LevelWorkspace> =
                 inputs.iter().map(|i| LevelWorkspace::new(&i.image, i.mask.as_deref(), config.sparse)).collect();
             // The objective at `xi` and its gradient with respect to `xi` itself.
-            let mut objective = |xi: &Vector6<f64>| {
+            let objective = |xi: &Vector6<f64>, workspaces: &mut [LevelWorkspace], rng: Option<&mut ChaCha8Rng>| {
                 let rig = perturb(initial, &pivot, xi);
-                let (score, grad) = joint_score_and_gradient(
-                    &config.similarity,
-                    &states,
-                    &inputs,
-                    &mut workspaces,
-                    li,
-                    &rig,
-                    rng.as_mut(),
-                )?;
+                let (score, grad) =
+                    joint_score_and_gradient(&config.similarity, &states, &inputs, workspaces, li, &rig, rng)?;
                 Ok::<_, RefineError>((score, left_jacobian(xi).transpose() * grad))
             };
             let mut since_best = 0usize;
-            for _ in 0..level.iterations {
-                let (score, grad_xi) = objective(&xi)?;
+            let mut newton = Newton::new();
+            for n in 0..level.iterations {
+                let (score, grad_xi) = objective(&xi, &mut workspaces, rng.as_mut())?;
                 history.push(score);
                 if score > best.0 + config.early_stop.map_or(0.0, |e| e.min_improvement) {
                     since_best = 0;
@@ -245,8 +261,19 @@ impl Refiner {
                     iteration += 1;
                     break;
                 }
-                let factor = config.schedule.factor(iteration);
-                xi -= adam.step(&-grad_xi, &(lr * factor));
+                match level.step {
+                    LevelStep::Adam => {
+                        let factor = config.schedule.factor(iteration);
+                        xi -= adam.step(&-grad_xi, &(lr * factor));
+                    }
+                    LevelStep::Newton if n + 1 == level.iterations => {}
+                    LevelStep::Newton if newton.keeps(score) => {
+                        let l = left_jacobian(&xi);
+                        let curvature = joint_curvature(&config.similarity, &states, &inputs, &mut workspaces)?;
+                        xi = newton.step_from(xi, score, l.transpose() * curvature * l, grad_xi);
+                    }
+                    LevelStep::Newton => xi = newton.retry(),
+                }
                 iteration += 1;
             }
             if li + 1 == config.levels.len()
@@ -254,7 +281,7 @@ impl Refiner {
             {
                 xi = best.1;
                 for i in 0..settle.iterations {
-                    let (score, grad_xi) = objective(&xi)?;
+                    let (score, grad_xi) = objective(&xi, &mut workspaces, rng.as_mut())?;
                     history.push(score);
                     if score > best.0 {
                         best = (score, xi);
@@ -366,5 +393,73 @@ mod tests {
             worst = worst.max((fd - grad[k]).abs() / part);
         }
         assert!(worst < 2e-2, "worst relative gap {worst}, gradient {grad:?}");
+    }
+
+    /// The joint curvature is the joint objective's Hessian in the rig's coordinates where the
+    /// views' DRRs are their X-rays (so the term it drops vanishes): central differences of the
+    /// chained gradient, for two views turned in the rig.
+    #[test]
+    fn the_joint_curvature_is_the_objectives_hessian_at_a_perfect_match() {
+        let mu = Phantom::builder().seed(3).dims([40, 40, 40]).build().and_then(|p| p.attenuation()).unwrap();
+        let det = Detector::square(40, 300.0, 1020.0).unwrap();
+        let a = CArmPose::new(0.2, 0.1, 0.0, 850.0, mu.center()).world_to_camera();
+        let b = CArmPose::new(1.4, -0.2, 0.1, 850.0, mu.center()).world_to_camera();
+        let rig_to_world = RigidTransform::new(
+            nalgebra::Rotation3::from_euler_angles(0.4, -0.7, 1.1),
+            Vector3::new(30.0, -20.0, 10.0),
+        );
+        let from_rig = [rig_to_world.then(&a), rig_to_world.then(&b)];
+        let config = RefineConfig::default().with_levels(vec![Level::new(1, [1, 1, 1], 1.0, 1).unwrap()]);
+        let refiner = Refiner::new(&mu, config).unwrap();
+        let rig = rig_to_world.inverse();
+        let pivot = rig.apply(&mu.center());
+        let states_of = |xrays: &[Image]| -> Vec<ViewState> {
+            xrays
+                .iter()
+                .zip(&from_rig)
+                .map(|(x, c)| ViewState {
+                    images: refiner.level_images(x, None, &det).unwrap(),
+                    camera_from_rig: *c,
+                    rig_from_camera: c.rotation().matrix().transpose(),
+                    pivot: c.apply(&pivot),
+                })
+                .collect()
+        };
+        // The X-rays: the level's own DRRs at the true pose.
+        let siddon: Vec<Image> =
+            [a, b].iter().map(|p| Siddon::default().render(&mu, &Camera::new(det, *p)).unwrap()).collect();
+        let first = states_of(&siddon);
+        let xrays: Vec<Image> = first
+            .iter()
+            .map(|s| {
+                let camera = s.camera(det, &rig);
+                let i = refiner.level_inputs(0, &s.images[0], &camera, &s.pivot).unwrap();
+                i.marcher.render(&i.volume, &camera).unwrap()
+            })
+            .collect();
+        let states = states_of(&xrays);
+        let inputs: Vec<LevelInputs<'_>> = states
+            .iter()
+            .map(|s| refiner.level_inputs(0, &s.images[0], &s.camera(det, &rig), &s.pivot).unwrap())
+            .collect();
+        let mut ws: Vec<LevelWorkspace> =
+            inputs.iter().map(|i| LevelWorkspace::new(&i.image, i.mask.as_deref(), None)).collect();
+        let sim = Similarity::with_gradient();
+        let gradient_at = |ws: &mut [LevelWorkspace], d: &Vector6<f64>| {
+            joint_score_and_gradient(&sim, &states, &inputs, ws, 0, &perturb(&rig, &pivot, d), None).unwrap().1
+        };
+        gradient_at(&mut ws, &Vector6::zeros());
+        let curvature = joint_curvature(&sim, &states, &inputs, &mut ws).unwrap();
+        let mut hessian = Matrix6::zeros();
+        for k in 0..6 {
+            let h = if k < 3 { 0.05 } else { 2e-4 };
+            let mut d = Vector6::zeros();
+            d[k] = h;
+            let column = (gradient_at(&mut ws, &d) - gradient_at(&mut ws, &-d)) / (2.0 * h);
+            hessian.set_column(k, &column);
+        }
+        let s = Matrix6::from_diagonal(&Vector6::new(1.0, 1.0, 1.0, 0.01, 0.01, 0.01));
+        let (c, h) = (s * curvature * s, -(s * (hessian + hessian.transpose()) * 0.5 * s));
+        assert!((c - h).norm() < 0.1 * h.norm(), "{c} against {h}");
     }
 }

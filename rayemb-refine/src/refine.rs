@@ -13,13 +13,14 @@ use rayemb_geom::{Camera, Detector, Pose, RigidTransform};
 use rayemb_image::Image;
 
 use crate::adam::Adam;
-use crate::config::RefineConfig;
+use crate::config::{LevelStep, RefineConfig};
 use crate::depth::search_depth;
 use crate::error::{RefineError, check_finite, check_weights};
 use crate::intensity::FittedContrast;
 use crate::level::{LevelImage, LevelInputs, LevelWorkspace, bin, check_inside_weight};
 use crate::level_setup::{match_contrast, reject_outliers, within_scan};
 use crate::ncc::{Similarity, std_of};
+use crate::newton::Newton;
 use crate::pyramid::{RefinePyramid, derive};
 use crate::ray_march::{MarchVolume, RayMarcher, perturb};
 
@@ -711,7 +712,8 @@ impl RefineRun<'_> {
         // After the matching and the rejection: the workspace follows the level's mask.
         let mut ws = LevelWorkspace::new(image, mask, config.sparse);
         let mut since_best = 0usize;
-        for _ in 0..level.iterations {
+        let mut newton = Newton::new();
+        for n in 0..level.iterations {
             let pose = perturb(&p0, &pivot, &xi);
             let camera = Camera::new(detector, pose);
             let (score, grad_delta) = ws.score_and_gradient(
@@ -739,10 +741,23 @@ impl RefineRun<'_> {
                 *iteration += 1;
                 break;
             }
-            // Minimise -similarity; chain the perturbation gradient to the log parameters.
-            let grad_xi = left_jacobian(&xi).transpose() * grad_delta;
-            let factor = config.schedule.factor(*iteration);
-            xi -= adam.step(&-grad_xi, &(lr * factor));
+            // Chain the perturbation's derivatives to the log parameters.
+            let l = left_jacobian(&xi);
+            let grad_xi = l.transpose() * grad_delta;
+            match level.step {
+                LevelStep::Adam => {
+                    // Minimise -similarity.
+                    let factor = config.schedule.factor(*iteration);
+                    xi -= adam.step(&-grad_xi, &(lr * factor));
+                }
+                // The last iteration's step would not be scored: its curvature is not needed.
+                LevelStep::Newton if n + 1 == level.iterations => {}
+                LevelStep::Newton if newton.keeps(score) => {
+                    let curvature = ws.curvature(image, mask, &config.similarity)?;
+                    xi = newton.step_from(xi, score, l.transpose() * curvature * l, grad_xi);
+                }
+                LevelStep::Newton => xi = newton.retry(),
+            }
             *iteration += 1;
         }
         if li + 1 == config.levels.len() {

@@ -118,3 +118,30 @@ fn bad_views_are_refused() {
     let err = refiner.refine_views(&views, truth.world_to_camera(), None).unwrap_err();
     assert!(matches!(err, RefineError::SizeMismatch { .. }), "{err}");
 }
+
+#[test]
+fn two_views_fix_the_depth_in_newton_steps_too() {
+    use rayemb_refine::LevelStep;
+    let mu = phantom();
+    let a = truth(&mu, 48);
+    let b =
+        a.with_pose(CArmPose::new(0.2 + std::f64::consts::FRAC_PI_2, 0.1, 0.0, 850.0, mu.center()).world_to_camera());
+    let (xa, xb) = (noisy(&render(&mu, &a), 0.1, 1), noisy(&render(&mu, &b), 0.1, 2));
+    let start = start(&a, &mu, &Vector6::new(1.5, -1.0, 15.0, 0.01, -0.01, 0.0));
+    // The rig frame is view b's camera, turned 90 degrees from a's: the views' curvatures must
+    // be carried into it as their gradients are.
+    let a_from_b = b.world_to_camera().inverse().then(a.world_to_camera());
+    let views = [
+        RefineView { xray: &xa, fov: None, detector: *a.detector(), camera_from_rig: a_from_b },
+        RefineView { xray: &xb, fov: None, detector: *b.detector(), camera_from_rig: Pose::identity() },
+    ];
+    let rig_start = start.world_to_camera().then(&a_from_b.inverse());
+    let levels = vec![
+        Level::new(2, [2, 2, 2], 2.0, 40).unwrap_or_else(|e| panic!("{e}")),
+        Level::new(1, [1, 1, 1], 1.0, 8).unwrap_or_else(|e| panic!("{e}")).with_step(LevelStep::Newton),
+    ];
+    let refiner = Refiner::new(&mu, config(levels)).unwrap_or_else(|e| panic!("{e}"));
+    let joint = refiner.refine_views(&views, &rig_start, None).unwrap_or_else(|e| panic!("{e}"));
+    let (depth, lateral) = depth_and_lateral(&mu, &a, &joint.views[0].pose);
+    assert!(depth < 1.0 && lateral < 1.0, "depth {depth} mm, lateral {lateral} mm (from 15 mm deep)");
+}
