@@ -115,6 +115,12 @@ fn refine(c: &mut Criterion) {
         Err(e) => panic!("{e}"),
     };
     group.bench_function("precise_256px_case000", |b| b.iter(|| precise.refine(&case.image, &start).ok()));
+    // The same with 6 Newton steps at the finest level in place of 15 Adam steps.
+    let newton = match Refiner::new(&density, RefineConfig::newton_finish()) {
+        Ok(r) => r,
+        Err(e) => panic!("{e}"),
+    };
+    group.bench_function("newton_finish_256px_case000", |b| b.iter(|| newton.refine(&case.image, &start).ok()));
     group.finish();
 
     // The search over poses of `RegistrationConfig::search_starts`' default: the paper's 18 x 18

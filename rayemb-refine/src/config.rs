@@ -73,7 +73,8 @@ pub enum LevelStep {
     /// Gauss-Newton drops them), a step that lowers the score retried shorter from the pose it
     /// left. Near an optimum it takes steps of the right length in every direction, where
     /// Adam's fixed learning rates need many small ones; the learning rates and schedule do not
-    /// apply.
+    /// apply. With [`Sparse`] rendering each iteration scores other pixels, so whether a step is
+    /// kept compares two draws (not measured on the benchmarks).
     Newton,
 }
 
