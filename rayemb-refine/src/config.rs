@@ -90,15 +90,7 @@ impl Level {
         step_mm: f64,
         iterations: usize,
     ) -> Result<Self, RefineError> {
-        let l = Self {
-            image_binning,
-            volume_downsample,
-            step_mm,
-            iterations,
-            match_intensity: false,
-            match_bone: false,
-            step: LevelStep::Adam,
-        };
+        let l = level(image_binning, volume_downsample, step_mm, iterations);
         l.validate()?;
         Ok(l)
     }

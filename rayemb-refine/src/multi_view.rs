@@ -336,27 +336,34 @@ impl Refiner {
 mod tests {
     use super::*;
     use crate::config::{Level, RefineConfig};
-    use rayemb_drr::{Phantom, Renderer, Siddon};
+    use rayemb_drr::{Phantom, Renderer, Siddon, Volume};
     use rayemb_geom::{CArmPose, RigidTransform};
+
+    /// The scene of the joint tests: phantom seed 3 on a 40^3 grid, a 40 px detector, two views
+    /// (LAO 0.2, CRA 0.1 and LAO 1.4, CAU 0.2) and the rig frame neither camera's, turned and
+    /// shifted (its transform to world); a refiner of one 1 mm level.
+    fn two_view_scene() -> (Volume<f32>, Detector, [Pose; 2], RigidTransform, Refiner) {
+        let mu = Phantom::builder().seed(3).dims([40, 40, 40]).build().and_then(|p| p.attenuation()).unwrap();
+        let det = Detector::square(40, 300.0, 1020.0).unwrap();
+        let a = CArmPose::new(0.2, 0.1, 0.0, 850.0, mu.center()).world_to_camera();
+        let b = CArmPose::new(1.4, -0.2, 0.1, 850.0, mu.center()).world_to_camera();
+        let rig_to_world = RigidTransform::new(
+            nalgebra::Rotation3::from_euler_angles(0.4, -0.7, 1.1),
+            Vector3::new(30.0, -20.0, 10.0),
+        );
+        let config = RefineConfig::default().with_levels(vec![Level::new(1, [1, 1, 1], 1.0, 1).unwrap()]);
+        let refiner = Refiner::new(&mu, config).unwrap();
+        (mu, det, [a, b], rig_to_world, refiner)
+    }
 
     /// The chained gradient is the joint objective's: central differences of the mean
     /// similarity along each rig coordinate, for two views whose cameras are turned in the rig.
     #[test]
     fn the_joint_gradient_is_the_objectives() {
-        let mu = Phantom::builder().seed(3).dims([40, 40, 40]).build().and_then(|p| p.attenuation()).unwrap();
-        let det = Detector::square(40, 300.0, 1020.0).unwrap();
-        let a = CArmPose::new(0.2, 0.1, 0.0, 850.0, mu.center()).world_to_camera();
-        let b = CArmPose::new(1.4, -0.2, 0.1, 850.0, mu.center()).world_to_camera();
-        // The rig frame: neither camera's, turned and shifted.
-        let rig_to_world = RigidTransform::new(
-            nalgebra::Rotation3::from_euler_angles(0.4, -0.7, 1.1),
-            Vector3::new(30.0, -20.0, 10.0),
-        );
+        let (mu, det, [a, b], rig_to_world, refiner) = two_view_scene();
         let (a_from_rig, b_from_rig) = (rig_to_world.then(&a), rig_to_world.then(&b));
         let xa = Siddon::default().render(&mu, &Camera::new(det, a)).unwrap();
         let xb = Siddon::default().render(&mu, &Camera::new(det, b)).unwrap();
-        let config = RefineConfig::default().with_levels(vec![Level::new(1, [1, 1, 1], 1.0, 1).unwrap()]);
-        let refiner = Refiner::new(&mu, config).unwrap();
         // Away from the optimum, where the gradient is large.
         let truth_rig = rig_to_world.inverse();
         let pivot0 = truth_rig.apply(&mu.center());
@@ -400,17 +407,8 @@ mod tests {
     /// chained gradient, for two views turned in the rig.
     #[test]
     fn the_joint_curvature_is_the_objectives_hessian_at_a_perfect_match() {
-        let mu = Phantom::builder().seed(3).dims([40, 40, 40]).build().and_then(|p| p.attenuation()).unwrap();
-        let det = Detector::square(40, 300.0, 1020.0).unwrap();
-        let a = CArmPose::new(0.2, 0.1, 0.0, 850.0, mu.center()).world_to_camera();
-        let b = CArmPose::new(1.4, -0.2, 0.1, 850.0, mu.center()).world_to_camera();
-        let rig_to_world = RigidTransform::new(
-            nalgebra::Rotation3::from_euler_angles(0.4, -0.7, 1.1),
-            Vector3::new(30.0, -20.0, 10.0),
-        );
+        let (mu, det, [a, b], rig_to_world, refiner) = two_view_scene();
         let from_rig = [rig_to_world.then(&a), rig_to_world.then(&b)];
-        let config = RefineConfig::default().with_levels(vec![Level::new(1, [1, 1, 1], 1.0, 1).unwrap()]);
-        let refiner = Refiner::new(&mu, config).unwrap();
         let rig = rig_to_world.inverse();
         let pivot = rig.apply(&mu.center());
         let states_of = |xrays: &[Image]| -> Vec<ViewState> {

@@ -33,6 +33,19 @@ fn noisy(image: &Image, fraction: f32, seed: u64) -> Image {
     Image::new(image.height(), image.width(), data).unwrap_or_else(|e| panic!("{e}"))
 }
 
+/// Two views 90 degrees apart (the true view and one turned a quarter about the patient), their
+/// X-rays with a tenth of their range in noise, and a start mostly along view a's axis, where one
+/// view sees little: 15 mm deeper, 1.5 mm across. (Without the noise one view gets there too, to
+/// 0.3 mm.)
+fn two_noisy_views(mu: &Volume<f32>) -> (Camera, Camera, Image, Image, Camera) {
+    let a = truth(mu, 48);
+    let b =
+        a.with_pose(CArmPose::new(0.2 + std::f64::consts::FRAC_PI_2, 0.1, 0.0, 850.0, mu.center()).world_to_camera());
+    let (xa, xb) = (noisy(&render(mu, &a), 0.1, 1), noisy(&render(mu, &b), 0.1, 2));
+    let from = start(&a, mu, &Vector6::new(1.5, -1.0, 15.0, 0.01, -0.01, 0.0));
+    (a, b, xa, xb, from)
+}
+
 fn refiner(mu: &Volume<f32>) -> Refiner {
     let levels = vec![
         Level::new(2, [2, 2, 2], 2.0, 40).unwrap_or_else(|e| panic!("{e}")),
@@ -72,13 +85,7 @@ fn one_view_in_a_shifted_rig_refines_as_alone() {
 #[test]
 fn two_views_fix_the_depth_one_leaves_open() {
     let mu = phantom();
-    let a = truth(&mu, 48);
-    let b =
-        a.with_pose(CArmPose::new(0.2 + std::f64::consts::FRAC_PI_2, 0.1, 0.0, 850.0, mu.center()).world_to_camera());
-    let (xa, xb) = (noisy(&render(&mu, &a), 0.1, 1), noisy(&render(&mu, &b), 0.1, 2));
-    // Mostly along view a's axis, where one view sees little: 15 mm deeper, 1.5 mm across. (Without
-    // the noise one view gets there too, to 0.3 mm.)
-    let start = start(&a, &mu, &Vector6::new(1.5, -1.0, 15.0, 0.01, -0.01, 0.0));
+    let (a, b, xa, xb, start) = two_noisy_views(&mu);
     let refiner = refiner(&mu);
     let alone = refiner.refine(&xa, &start).unwrap_or_else(|e| panic!("{e}"));
     let b_from_a = a.world_to_camera().inverse().then(b.world_to_camera());
@@ -123,11 +130,7 @@ fn bad_views_are_refused() {
 fn two_views_fix_the_depth_in_newton_steps_too() {
     use rayemb_refine::LevelStep;
     let mu = phantom();
-    let a = truth(&mu, 48);
-    let b =
-        a.with_pose(CArmPose::new(0.2 + std::f64::consts::FRAC_PI_2, 0.1, 0.0, 850.0, mu.center()).world_to_camera());
-    let (xa, xb) = (noisy(&render(&mu, &a), 0.1, 1), noisy(&render(&mu, &b), 0.1, 2));
-    let start = start(&a, &mu, &Vector6::new(1.5, -1.0, 15.0, 0.01, -0.01, 0.0));
+    let (a, b, xa, xb, start) = two_noisy_views(&mu);
     // The rig frame is view b's camera, turned 90 degrees from a's: the views' curvatures must
     // be carried into it as their gradients are.
     let a_from_b = b.world_to_camera().inverse().then(a.world_to_camera());
