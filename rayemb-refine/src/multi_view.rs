@@ -356,6 +356,42 @@ mod tests {
         (mu, det, [a, b], rig_to_world, refiner)
     }
 
+    /// The views' states for X-rays seen through cameras `from_rig` (rig to camera), the pivot
+    /// in the rig's frame.
+    fn view_states(
+        refiner: &Refiner,
+        xrays: &[Image],
+        from_rig: &[Pose],
+        det: &Detector,
+        pivot: &Point3<f64>,
+    ) -> Vec<ViewState> {
+        xrays
+            .iter()
+            .zip(from_rig)
+            .map(|(x, c)| ViewState {
+                images: refiner.level_images(x, None, det).unwrap(),
+                camera_from_rig: *c,
+                rig_from_camera: c.rotation().matrix().transpose(),
+                pivot: c.apply(pivot),
+            })
+            .collect()
+    }
+
+    /// Level 0's inputs for each view at the rig pose `rig`, and a workspace for each.
+    fn level_zero<'a>(
+        refiner: &'a Refiner,
+        states: &'a [ViewState],
+        det: &Detector,
+        rig: &Pose,
+    ) -> (Vec<LevelInputs<'a>>, Vec<LevelWorkspace>) {
+        let inputs: Vec<LevelInputs<'a>> = states
+            .iter()
+            .map(|s| refiner.level_inputs(0, &s.images[0], &s.camera(*det, rig), &s.pivot).unwrap())
+            .collect();
+        let ws = inputs.iter().map(|i| LevelWorkspace::new(&i.image, i.mask.as_deref(), None)).collect();
+        (inputs, ws)
+    }
+
     /// The chained gradient is the joint objective's: central differences of the mean
     /// similarity along each rig coordinate, for two views whose cameras are turned in the rig.
     #[test]
@@ -369,21 +405,8 @@ mod tests {
         let pivot0 = truth_rig.apply(&mu.center());
         let rig = perturb(&truth_rig, &pivot0, &Vector6::new(2.0, -1.5, 3.0, 0.03, -0.02, 0.04));
         let pivot = rig.apply(&mu.center());
-        let states: Vec<ViewState> = [(xa, a_from_rig), (xb, b_from_rig)]
-            .iter()
-            .map(|(x, c)| ViewState {
-                images: refiner.level_images(x, None, &det).unwrap(),
-                camera_from_rig: *c,
-                rig_from_camera: c.rotation().matrix().transpose(),
-                pivot: c.apply(&pivot),
-            })
-            .collect();
-        let inputs: Vec<LevelInputs<'_>> = states
-            .iter()
-            .map(|s| refiner.level_inputs(0, &s.images[0], &s.camera(det, &rig), &s.pivot).unwrap())
-            .collect();
-        let mut ws: Vec<LevelWorkspace> =
-            inputs.iter().map(|i| LevelWorkspace::new(&i.image, i.mask.as_deref(), None)).collect();
+        let states = view_states(&refiner, &[xa, xb], &[a_from_rig, b_from_rig], &det, &pivot);
+        let (inputs, mut ws) = level_zero(&refiner, &states, &det, &rig);
         let sim = Similarity::default();
         let (_, grad) = joint_score_and_gradient(&sim, &states, &inputs, &mut ws, 0, &rig, None).unwrap();
         let mut worst: f64 = 0.0;
@@ -411,22 +434,10 @@ mod tests {
         let from_rig = [rig_to_world.then(&a), rig_to_world.then(&b)];
         let rig = rig_to_world.inverse();
         let pivot = rig.apply(&mu.center());
-        let states_of = |xrays: &[Image]| -> Vec<ViewState> {
-            xrays
-                .iter()
-                .zip(&from_rig)
-                .map(|(x, c)| ViewState {
-                    images: refiner.level_images(x, None, &det).unwrap(),
-                    camera_from_rig: *c,
-                    rig_from_camera: c.rotation().matrix().transpose(),
-                    pivot: c.apply(&pivot),
-                })
-                .collect()
-        };
         // The X-rays: the level's own DRRs at the true pose.
         let siddon: Vec<Image> =
             [a, b].iter().map(|p| Siddon::default().render(&mu, &Camera::new(det, *p)).unwrap()).collect();
-        let first = states_of(&siddon);
+        let first = view_states(&refiner, &siddon, &from_rig, &det, &pivot);
         let xrays: Vec<Image> = first
             .iter()
             .map(|s| {
@@ -435,13 +446,8 @@ mod tests {
                 i.marcher.render(&i.volume, &camera).unwrap()
             })
             .collect();
-        let states = states_of(&xrays);
-        let inputs: Vec<LevelInputs<'_>> = states
-            .iter()
-            .map(|s| refiner.level_inputs(0, &s.images[0], &s.camera(det, &rig), &s.pivot).unwrap())
-            .collect();
-        let mut ws: Vec<LevelWorkspace> =
-            inputs.iter().map(|i| LevelWorkspace::new(&i.image, i.mask.as_deref(), None)).collect();
+        let states = view_states(&refiner, &xrays, &from_rig, &det, &pivot);
+        let (inputs, mut ws) = level_zero(&refiner, &states, &det, &rig);
         let sim = Similarity::with_gradient();
         let gradient_at = |ws: &mut [LevelWorkspace], d: &Vector6<f64>| {
             joint_score_and_gradient(&sim, &states, &inputs, ws, 0, &perturb(&rig, &pivot, d), None).unwrap().1

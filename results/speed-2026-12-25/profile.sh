@@ -4,7 +4,9 @@
 # views (256 px, the default encoder), twice, nothing else running. Each line: the stage times the
 # command prints (ms), the wall time and the peak resident memory (MB, /usr/bin/time).
 # Usage: OLD=... NEW=... results/speed-2026-12-25/profile.sh > profile-N.txt   (NEW defaults to
-# target/release/rayemb; CONFIG=file.json adds --config to the new binary's calls);
+# target/release/rayemb; CONFIG=file.json adds --config to the new binary's calls, FLAGS=... other
+# flags to them, e.g. FLAGS=--newton-finish; PREPARER=old has the old binary make the prepared CT,
+# for a new binary whose prepared files the old one cannot read; by default the new one makes it);
 # summarise.py profile-N.txt
 set -euo pipefail
 here="$(cd "$(dirname "$0")" && pwd)"
@@ -19,13 +21,15 @@ lscpu | grep -m1 "Model name"
 grep -m1 "cpu family" /proc/cpuinfo
 grep -m1 "^model[[:space:]]" /proc/cpuinfo
 echo "avx512 flags: $(grep -m1 flags /proc/cpuinfo | tr ' ' '\n' | grep -c avx512), cores: $(nproc)"
-"$new" prepare --ct "$shared/data/cxr.nii.gz" --mask "$shared/data/mask.nii.gz" --xray "$shared/eval-dev/case000/image.npy" \
+preparer=$new
+[ "${PREPARER:-new}" = old ] && preparer=$old
+"$preparer" prepare --ct "$shared/data/cxr.nii.gz" --mask "$shared/data/mask.nii.gz" --xray "$shared/eval-dev/case000/image.npy" \
   "${geom[@]}" --out "$tmp/dev.prepared" > /dev/null 2>&1
 for round in 1 2; do
   for c in case000 case001 case002 case003 case004 case005; do
     for run in old new; do
       bin=$old; extra=()
-      if [ $run = new ]; then bin=$new; [ -n "${CONFIG:-}" ] && extra=(--config "$CONFIG"); fi
+      if [ $run = new ]; then bin=$new; [ -n "${CONFIG:-}" ] && extra=(--config "$CONFIG"); extra+=(${FLAGS:-}); fi
       s=$(date +%s.%N)
       /usr/bin/time -f "%M" -o "$tmp/rss" "$bin" register --prepared "$tmp/dev.prepared" --xray "$shared/eval-dev/$c/image.npy" \
         "${geom[@]}" "${extra[@]}" 2>/dev/null > "$tmp/$run.json"
