@@ -24,10 +24,19 @@ fn main() -> Result<(), rayemb_dev::DevError> {
         let eval = EvalDev::open(set)?;
         let (mut circles, mut circles_found, mut circle_ok, mut false_circles) = (0, 0, 0, 0);
         let (mut rects, mut rect_ok, mut lost) = (0, 0, Vec::new());
+        let (mut open, mut false_blades) = (0, 0);
         for case in eval.cases() {
             let case = case?;
             let (h, w) = (case.image.height(), case.image.width());
-            let found = case.xray(false)?.with_detected_fov()?;
+            let given = case.xray(false)?;
+            let found = given.clone().with_detected_fov()?;
+            // Blades found where none were recorded (edges of the anatomy taken for a blade).
+            let lines = given.intensity().to_line_integrals(given.image(), None)?;
+            let (detected, _) = rayemb::image::detect_fov(given.image(), &lines)?;
+            if case.meta.fov_rect.is_none() {
+                open += 1;
+                false_blades += usize::from(detected.blades != [0, h, 0, w]);
+            }
             let truth = case.xray(true)?;
             let (wf, wt) = (found.fov().weights(h, w)?, truth.fov().weights(h, w)?);
             // The share of the recorded field that the found one leaves out.
@@ -83,7 +92,8 @@ fn main() -> Result<(), rayemb_dev::DevError> {
             serde_json::json!({
                 "set": set, "views": eval.len(), "circles": circles, "circles_found": circles_found,
                 "circles_within_2px": circle_ok, "false_circles": false_circles, "collimated": rects,
-                "blades_covered_within_2px": rect_ok, "median_field_lost": lost[lost.len() / 2], "max_field_lost": lost[lost.len() - 1],
+                "blades_covered_within_2px": rect_ok, "uncollimated": open, "false_blades": false_blades,
+                "median_field_lost": lost[lost.len() / 2], "max_field_lost": lost[lost.len() - 1],
             })
         );
     }

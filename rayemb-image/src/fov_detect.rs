@@ -337,11 +337,17 @@ fn find_blades(li: &[f32], h: usize, w: usize, usable: &dyn Fn(usize) -> bool) -
 }
 
 /// From one end of a profile (`from_end`: the far end), the index (counted from that end) of the
-/// first position inside a blade edge: where the mean over the 3 values before minus the 3 after
-/// is largest, when it is at least `min_step` and 8 times the median such step.
+/// first position inside a blade edge, or `None` where no blade is.
+///
+/// A blade's edge is a penumbra a few pixels wide (the focal spot, the detector's blur), so the
+/// step is measured across a gap of [`penumbra`] values: the mean over the 3 values before it
+/// minus the 3 after it, largest where the gap spans the penumbra. That step must be at least
+/// `min_step` and 8 times the median such step along the profile; the edge is then the
+/// steepest single drop inside the gap (the penumbra's middle).
 fn edge(profile: &[Option<f32>], from_end: bool, min_step: f32) -> Option<usize> {
     let p: Vec<Option<f32>> = if from_end { profile.iter().rev().copied().collect() } else { profile.to_vec() };
     let n = p.len();
+    let gap = penumbra(n);
     let limit = (0.45 * n as f64) as usize;
     let mean = |a: usize, b: usize| -> Option<f32> {
         let v: Vec<f32> = p[a..b].iter().flatten().copied().collect();
@@ -349,8 +355,8 @@ fn edge(profile: &[Option<f32>], from_end: bool, min_step: f32) -> Option<usize>
     };
     let mut steps = Vec::new();
     let mut best: Option<(usize, f32)> = None;
-    for k in 3..limit.min(n.saturating_sub(3)) {
-        let (Some(before), Some(after)) = (mean(k - 3, k), mean(k, k + 3)) else { continue };
+    for k in 3..limit.min(n.saturating_sub(3 + gap)) {
+        let (Some(before), Some(after)) = (mean(k - 3, k), mean(k + gap, k + gap + 3)) else { continue };
         let step = before - after;
         steps.push(step.abs());
         if best.is_none_or(|(_, s)| step > s) {
@@ -363,5 +369,68 @@ fn edge(profile: &[Option<f32>], from_end: bool, min_step: f32) -> Option<usize>
     steps.sort_by(f32::total_cmp);
     let median = steps[steps.len() / 2];
     let (k, s) = best?;
-    (s >= min_step && s > 0.0 && s >= 8.0 * median).then_some(k)
+    if std::env::var("FOV_DEBUG").is_ok() {
+        eprintln!("edge from_end={from_end} best k={k} step={s} min_step={min_step} median={median} n={n}");
+    }
+    if !(s >= min_step && s > 0.0 && s >= 8.0 * median) {
+        return None;
+    }
+    // The steepest drop from one value to the next between the two windows; `k + j` is then the
+    // first value past it.
+    let drop = |j: usize| match (p[k + j - 1], p[k + j]) {
+        (Some(a), Some(b)) => a - b,
+        _ => f32::NEG_INFINITY,
+    };
+    (0..=gap).max_by(|a, b| drop(*a).total_cmp(&drop(*b))).map(|j| k + j)
+}
+
+/// The values between the two windows of a blade's step along a profile of `n` values: the
+/// penumbra of a blade is about a pixel at 256 px and grows with the detector's pixel count.
+fn penumbra(n: usize) -> usize {
+    (n / 128).max(2)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A 512 px view: open field on the left, the body on the right, and a bottom blade whose
+    /// edge is a 5 px penumbra, its step a third of the image's range; a small deterministic
+    /// noise keeps the extremes from forming plateaus.
+    fn blurred_blade(blade_step: f32) -> (Image, Image) {
+        let (h, w) = (512, 512);
+        let noise = |i: usize| ((i.wrapping_mul(2_654_435_761) >> 7) % 1000) as f32 * 1e-5;
+        let li: Vec<f32> = (0..h * w)
+            .map(|i| {
+                let (r, c) = (i / w, i % w);
+                let body = if c < 100 { 0.2 } else { 3.0 + 0.001 * c as f32 };
+                // The penumbra: rows 438-442 climb linearly to the blade's full step.
+                let blade = blade_step * ((r as f32 - 437.0) / 5.0).clamp(0.0, 1.0);
+                body + blade + noise(i)
+            })
+            .collect();
+        let stored = li.iter().map(|l| 60000.0 * (-l).exp()).collect();
+        (Image::new(h, w, stored).unwrap(), Image::new(h, w, li).unwrap())
+    }
+
+    #[test]
+    fn a_blade_with_a_penumbra_is_found_at_its_middle() {
+        let (stored, li) = blurred_blade(1.1);
+        let (found, mask) = detect_fov(&stored, &li).unwrap();
+        let [top, bottom, left, right] = found.blades;
+        assert_eq!((top, left, right), (0, 0, 512), "{found:?}");
+        // The penumbra's middle is row 440: one past the last inside row is within 2 px of it.
+        assert!(bottom.abs_diff(440) <= 2, "{found:?}");
+        let mask = mask.expect("the blade is masked");
+        assert_eq!((mask.get(300, 300), mask.get(480, 300)), (1.0, 0.0));
+    }
+
+    #[test]
+    fn a_step_below_a_quarter_of_the_range_is_no_blade() {
+        // The same penumbra with a step too small for a blade (a tenth of the range): an edge of
+        // the anatomy, not a collimator.
+        let (stored, li) = blurred_blade(0.35);
+        let (found, _) = detect_fov(&stored, &li).unwrap();
+        assert_eq!(found.blades, [0, 512, 0, 512], "{found:?}");
+    }
 }

@@ -79,7 +79,7 @@ pub enum PnpError {
     MissingScores,
     /// The correspondences are explained by a pose that puts the points behind the camera (the 2D
     /// points are a mirror image of the 3D points, e.g. a wrong x-flip of the detector), better
-    /// than by any pose in front.
+    /// than by any pose in front: more correspondences, at a lower loss.
     #[error(
         "the points can only be explained behind the camera: {behind} correspondences fit a pose \
          with every point behind the source, {in_front} the best pose in front (is the detector's \

@@ -147,8 +147,9 @@ impl PnpSolver {
     /// The pose (object / CT world to camera) best explaining the correspondences.
     ///
     /// Errors: too few correspondences, coincident or collinear 3D points, PROSAC without scores,
-    /// points that only a camera looking backwards would see ([`PnpError::BehindCamera`]), and no
-    /// pose with at least `sample_size` inliers ([`PnpError::NoConsensus`]).
+    /// points that only a camera looking backwards would see ([`PnpError::BehindCamera`]: a
+    /// mirror pose that explains more correspondences than any pose in front, at a lower loss),
+    /// and no pose with at least `sample_size` inliers ([`PnpError::NoConsensus`]).
     ///
     /// ```
     /// use rayemb_pnp::{Correspondences, Intrinsics, PnpConfig, PnpError, PnpSolver};
@@ -256,7 +257,10 @@ impl PnpSolver {
         let front = [best, outside].into_iter().flatten().min_by(|a, b| a.loss.total_cmp(&b.loss));
         let in_front = front.map_or(0, |b| b.inliers);
         let front_loss = front.map_or(f64::INFINITY, |f| f.loss);
-        if let Some(b) = behind.filter(|b| b.inliers >= m && b.loss < front_loss) {
+        // Mirrored input is told by a mirror that explains the points better on both counts:
+        // poor correspondences fit a mirror about as well as the pose in front, and only the pose
+        // in front can be a camera's.
+        if let Some(b) = behind.filter(|b| b.inliers >= m && b.loss < front_loss && b.inliers > in_front) {
             return Err(PnpError::BehindCamera { behind: b.inliers, in_front });
         }
         let found = consensus(best, outside, cfg.depth_range_mm, m, out_of_range, iterations)?;
@@ -869,6 +873,28 @@ mod tests {
             let err = PnpSolver::new(cfg)?.solve(&Correspondences::new(&behind, &px)?, &intr).unwrap_err();
             assert!(matches!(err, PnpError::BehindCamera { behind: 200, .. }), "{err:?}");
         }
+        Ok(())
+    }
+
+    #[test]
+    fn a_mirror_explaining_fewer_points_than_the_pose_in_front_is_not_reported() -> Result<(), PnpError> {
+        // 200 correspondences of a pose in front with 7 px of noise and 100 exact ones of a
+        // mirror (points behind the source, as above), the mirror's scored higher so that PROSAC
+        // samples them first: the mirror's MAGSAC loss is the lower (the rule before reported
+        // it: 90 behind, 130 in front), but it explains fewer points.
+        let (front, intr, truth, _) = scene(200, 1.0, 7.0, false, 12);
+        let (mirror, ..) = scene(100, 1.0, 0.0, false, 13);
+        let behind: Vec<_> = mirror.points().iter().map(|p| Point3::new(p.x, p.y, p.z - 900.0)).collect();
+        let mut points = front.points().to_vec();
+        let mut pixels = front.pixels().to_vec();
+        points.extend(&behind);
+        pixels.extend(behind.iter().map(|p| Point2::new(intr.fx * p.x / p.z + intr.cx, intr.fy * p.y / p.z + intr.cy)));
+        let scores: Vec<f64> = (0..points.len()).map(|i| if i < 200 { 0.8 } else { 0.95 }).collect();
+        let c = Correspondences::new(&points, &pixels)?.with_scores(&scores)?;
+        let r = PnpSolver::new(PnpConfig::default().with_threshold_px(10.0))?.solve(&c, &intr)?;
+        let (rotation, translation) = r.pose.distance(&truth);
+        assert!(rotation < 0.02 && translation < 10.0, "{rotation} rad, {translation} mm");
+        assert!(r.num_inliers >= 110, "{}", r.num_inliers);
         Ok(())
     }
 

@@ -780,6 +780,14 @@ impl Registration {
     pub fn config(&self) -> &RegistrationConfig {
         &self.config
     }
+
+    /// The refinement registration runs (`None` when [`RegistrationConfig::refine`] is off):
+    /// its volumes and config, for refining or searching from poses of one's own.
+    ///
+    /// See [`Registration`] for an example.
+    pub fn refiner(&self) -> Option<&Refiner> {
+        self.refiner.as_ref()
+    }
 }
 
 fn ms_since(t: Instant) -> f64 {
