@@ -464,3 +464,48 @@ fn a_pose_search_rescues_a_start_that_correspondences_put_far_off() {
     assert_eq!(rescued.hypothesis, Hypothesis::Search, "mTRE {err:.2} mm");
     assert!(err < 2.0 && !check.flags(&rescued.alignment.unwrap()), "mTRE {err:.2} mm, {:?}", rescued.alignment);
 }
+
+#[test]
+fn mirrored_correspondences_register_where_the_x_ray_can_judge_the_pose() {
+    // Correspondences mirrored left to right (what a wrong x-flip gives, or landmarks that fit
+    // a mirror by chance): PnP explains them better behind the source than in front. Without
+    // the pose search that is an error naming the mirror; with it (the default) registration
+    // goes on from the best pose in front, and the search finds the X-ray's pose, which the tile
+    // check passes.
+    use rayemb::drr::{HuConversion, Renderer, Siddon};
+    use rayemb::geom::{CArmPose, Camera};
+    use rayemb::pnp::PnpError;
+    let phantom = Phantom::builder().build().unwrap();
+    let density = HuConversion::diffdrr().with_bone_multiplier(2.0).apply(phantom.hu()).unwrap();
+    let det = Detector::square(128, 300.0, 1020.0).unwrap();
+    let truth = CArmPose::new(0.37, 0.03, 0.09, 880.0, density.center() + nalgebra::Vector3::new(20.0, 0.0, 0.0))
+        .world_to_camera();
+    let xray = rayemb::Xray::new(Siddon::default().render(&density, &Camera::new(det, truth)).unwrap());
+    let config = RegistrationConfig::default().with_templates(TemplateGrid::default().with_steps(5, 3)).with_points(60);
+    let w = weights("phantoms.safetensors");
+    let prepared = rayemb::prepared::PreparedCt::new(&w, phantom.hu(), &phantom.bone_mask(), &det, &config).unwrap();
+    let points: Vec<_> = prepared.points()[..40].to_vec();
+    let width = det.width() as f64;
+    let pixels: Vec<_> = points
+        .iter()
+        .map(|p| {
+            let px = Camera::new(det, truth).project(p).unwrap();
+            nalgebra::Point2::new(width - px.x, px.y)
+        })
+        .collect();
+    let register = |config: RegistrationConfig| {
+        let reg = Registration::from_prepared(w.clone(), prepared.clone(), &det, config).unwrap();
+        reg.register_correspondences(&xray, &points, &pixels, &[1.0; 40])
+    };
+    let without_search = register(config.clone().with_search_starts(None));
+    assert!(
+        matches!(without_search, Err(rayemb::RayembError::Pnp(PnpError::BehindCamera { .. }))),
+        "{without_search:?}"
+    );
+    let found = register(config.clone()).unwrap();
+    let check = rayemb::landmarks::sample_points(&phantom.bone_mask(), 100, 7).unwrap();
+    let err = mtre(&check, &truth, &found.pose).unwrap();
+    assert_eq!(found.hypothesis, Hypothesis::Search, "mTRE {err:.2} mm");
+    assert!(err < 2.0, "mTRE {err:.2} mm");
+    assert!(!config.alignment_check.unwrap().flags(&found.alignment.unwrap()), "{:?}", found.alignment);
+}

@@ -51,6 +51,10 @@ struct Args {
     /// How many of the best-ranked hits to refine.
     #[arg(long, default_value_t = 3)]
     refine_top: usize,
+    /// Source-to-isocentre distances (mm) of the search's candidates, comma-separated, instead of
+    /// the template grid's one.
+    #[arg(long, value_delimiter = ',')]
+    distances: Vec<f64>,
     /// Write each view's working X-ray, its field of view and DRRs at the true pose and where
     /// the refinement from it ends into this folder (8-bit PNGs, 1-99 % windows).
     #[arg(long)]
@@ -77,7 +81,13 @@ fn main() -> Result<(), rayemb_dev::DevError> {
     let search = registration.config().search_starts.clone().unwrap_or_else(SearchStarts::default);
     let check = registration.config().alignment_check.unwrap_or_default();
     let center = registration.attenuation().center();
-    let candidates = search.candidates(&registration.config().prepare.templates, center)?;
+    let grid = registration.config().prepare.templates;
+    let distances = if args.distances.is_empty() { vec![grid.source_to_isocenter] } else { args.distances.clone() };
+    let mut candidates = Vec::new();
+    for d in distances {
+        let at = rayemb::geom::TemplateGrid { source_to_isocenter: d, ..grid };
+        candidates.extend(search.candidates(&at, center)?);
+    }
     for i in 0..set.len() {
         let case = set.load(i)?;
         if !args.cases.is_empty() && !args.cases.contains(&case.name) {

@@ -161,6 +161,44 @@ impl PnpSolver {
     /// # Ok::<(), PnpError>(())
     /// ```
     pub fn solve(&self, correspondences: &Correspondences, intrinsics: &Intrinsics) -> Result<PnpResult, PnpError> {
+        self.solve_checked(correspondences, intrinsics, true)
+    }
+
+    /// [`solve`](Self::solve) without the mirror check: the pose in front that best explains the
+    /// correspondences, even where a pose behind the camera explains them better (which
+    /// [`solve`](Self::solve) reports as [`PnpError::BehindCamera`]). For a caller that can
+    /// judge the pose by other means: a registration checks it against the X-ray's pixels.
+    /// Where no mirror explains the points better, it is [`solve`](Self::solve).
+    ///
+    /// ```
+    /// use rayemb_pnp::{Correspondences, Intrinsics, PnpConfig, PnpSolver, Pose};
+    /// use rayemb_pnp::nalgebra::{Point3, Vector3};
+    /// let truth = Pose::from_axis_angle(Vector3::new(0.1, -0.2, 0.05), Vector3::new(5.0, -8.0, 900.0));
+    /// let intr = Intrinsics::new(800.0, 800.0, 128.0, 128.0)?;
+    /// let spread = |i: usize, k: usize| ((i * k) % 97) as f64 / 96.0 - 0.5;
+    /// let points: Vec<_> = (0..60).map(|i| Point3::new(200.0 * spread(i, 31), 160.0 * spread(i, 57), 150.0 * spread(i, 71))).collect();
+    /// let pixels: Vec<_> = points.iter().map(|p| intr.project(&truth.apply(p)).unwrap()).collect();
+    /// let c = Correspondences::new(&points, &pixels)?;
+    /// let solver = PnpSolver::new(PnpConfig::default())?;
+    /// let (a, b) = (solver.solve(&c, &intr)?, solver.solve_in_front(&c, &intr)?);
+    /// assert_eq!(a.pose, b.pose);
+    /// assert!(b.pose.distance(&truth).1 < 1.0);
+    /// # Ok::<(), rayemb_pnp::PnpError>(())
+    /// ```
+    pub fn solve_in_front(
+        &self,
+        correspondences: &Correspondences,
+        intrinsics: &Intrinsics,
+    ) -> Result<PnpResult, PnpError> {
+        self.solve_checked(correspondences, intrinsics, false)
+    }
+
+    fn solve_checked(
+        &self,
+        correspondences: &Correspondences,
+        intrinsics: &Intrinsics,
+        mirror_check: bool,
+    ) -> Result<PnpResult, PnpError> {
         let cfg = &self.config;
         let problem = Problem::new(correspondences, intrinsics, cfg.sample_size)?;
         let sampler = match cfg.sampling {
@@ -169,10 +207,15 @@ impl PnpSolver {
                 Sampler::Prosac(Prosac::new(correspondences.scores().ok_or(PnpError::MissingScores)?, cfg.sample_size))
             }
         };
-        self.solve_problem(&problem, sampler)
+        self.solve_problem(&problem, sampler, mirror_check)
     }
 
-    fn solve_problem(&self, problem: &Problem, mut sampler: Sampler) -> Result<PnpResult, PnpError> {
+    fn solve_problem(
+        &self,
+        problem: &Problem,
+        mut sampler: Sampler,
+        mirror_check: bool,
+    ) -> Result<PnpResult, PnpError> {
         let cfg = &self.config;
         let n = problem.len();
         let m = cfg.sample_size;
@@ -260,7 +303,9 @@ impl PnpSolver {
         // Mirrored input is told by a mirror that explains the points better on both counts:
         // poor correspondences fit a mirror about as well as the pose in front, and only the pose
         // in front can be a camera's.
-        if let Some(b) = behind.filter(|b| b.inliers >= m && b.loss < front_loss && b.inliers > in_front) {
+        if let Some(b) =
+            behind.filter(|b| mirror_check && b.inliers >= m && b.loss < front_loss && b.inliers > in_front)
+        {
             return Err(PnpError::BehindCamera { behind: b.inliers, in_front });
         }
         let found = consensus(best, outside, cfg.depth_range_mm, m, out_of_range, iterations)?;
@@ -873,6 +918,22 @@ mod tests {
             let err = PnpSolver::new(cfg)?.solve(&Correspondences::new(&behind, &px)?, &intr).unwrap_err();
             assert!(matches!(err, PnpError::BehindCamera { behind: 200, .. }), "{err:?}");
         }
+        Ok(())
+    }
+
+    #[test]
+    fn solving_in_front_returns_the_best_pose_in_front_of_mirrored_input() -> Result<(), PnpError> {
+        // The mirrored input above: `solve` reports it, `solve_in_front` returns a pose that puts
+        // every point in front of the source.
+        let (c, intr, _, _) = scene(200, 1.0, 0.0, false, 8);
+        let behind: Vec<_> = c.points().iter().map(|p| Point3::new(p.x, p.y, p.z - 900.0)).collect();
+        let px: Vec<_> =
+            behind.iter().map(|p| Point2::new(intr.fx * p.x / p.z + intr.cx, intr.fy * p.y / p.z + intr.cy)).collect();
+        let c = Correspondences::new(&behind, &px)?;
+        let solver = PnpSolver::new(PnpConfig::default().with_threshold_px(1.0))?;
+        assert!(matches!(solver.solve(&c, &intr), Err(PnpError::BehindCamera { .. })));
+        let front = solver.solve_in_front(&c, &intr)?;
+        assert!(behind.iter().all(|p| front.pose.apply(p).z > 0.0));
         Ok(())
     }
 

@@ -16,7 +16,7 @@ use crate::error::RayembError;
 use crate::geom::{Camera, Detector, Pose};
 use crate::image::Image;
 use crate::landmarks::{SimilarityMap, Templates, detect, similarity_maps};
-use crate::pnp::{Correspondences, Intrinsics, PnpResult, PnpSolver};
+use crate::pnp::{Correspondences, Intrinsics, PnpError, PnpResult, PnpSolver};
 use crate::prepared::PreparedCt;
 use crate::refine::{Alignment, RefineRun, Refinement, Refiner, global_ncc};
 use crate::subspace::{TemplateBank, TtaConfig};
@@ -418,7 +418,19 @@ impl Registration {
         let t = Instant::now();
         let intrinsics = Intrinsics::from_detector(&working.detector);
         let correspondences = Correspondences::new(points, pixels)?.with_scores(scores)?;
-        let pnp = self.solver.solve(&correspondences, &intrinsics)?;
+        // Poor correspondences can fit a mirror pose behind the source better than any pose in
+        // front (what a wrong x-flip of the detector looks like). Where the X-ray can judge a
+        // pose (refinement, the pose search and the tile check), registration goes on from the
+        // best pose in front, and the mirror is reported only if no pose it reaches lines up.
+        let judged =
+            self.refiner.is_some() && self.config.search_starts.is_some() && self.config.alignment_check.is_some();
+        let (pnp, mirrored) = match self.solver.solve(&correspondences, &intrinsics) {
+            Ok(pnp) => (pnp, None),
+            Err(e @ PnpError::BehindCamera { .. }) if judged => {
+                (self.solver.solve_in_front(&correspondences, &intrinsics)?, Some(e))
+            }
+            Err(e) => return Err(e.into()),
+        };
         // The second consensus: PnP again on the correspondences the first pose leaves out.
         let second_pnp = if self.config.second_hypothesis {
             let rest: Vec<usize> = (0..points.len()).filter(|&i| !pnp.is_inlier(i)).collect();
@@ -560,6 +572,11 @@ impl Registration {
             None => (chosen, alignment),
         };
         refine_ms += ms_since(t);
+        if let (Some(e), Some(check), Some(a)) = (mirrored, self.config.alignment_check, alignment.as_ref())
+            && check.flags(a)
+        {
+            return Err(e.into());
+        }
         let Finished { refinement, pose, agreement } = chosen;
         let agreement = match agreement {
             Some(a) => a,
