@@ -21,3 +21,11 @@ python3 results/speed-2026-12-25/compare.py results/speed-2026-12-25/kept $out/g
 target/release/examples/search_probe data/physics/eval-vhf ../shared/data/vhf.nii.gz ../shared/data/vhf_bone.nii.gz \
   --weights weights/patient-wide.safetensors --auto-fov --reject-outliers --cases case006,case008 \
   --refine-top 8 > $out/probe.jsonl
+# The search's 40 best hits of three views (probe-top40.jsonl), and the candidates at each view's own
+# depth (probe-distances.jsonl: 850 mm plus the depth offset probe-top40 shows for its hits).
+p=(data/physics/eval-vhf ../shared/data/vhf.nii.gz ../shared/data/vhf_bone.nii.gz --weights weights/patient-wide.safetensors --auto-fov --reject-outliers)
+target/release/examples/search_probe "${p[@]}" --cases case005,case006,case022 --refine-top 0 --top 40 > $out/probe-top40.jsonl
+for c in "case005 896" "case006 889" "case022 867"; do
+  set -- $c
+  target/release/examples/search_probe "${p[@]}" --cases $1 --refine-top 3 --top 8 --distances $2
+done > $out/probe-distances.jsonl
