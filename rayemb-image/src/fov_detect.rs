@@ -369,9 +369,6 @@ fn edge(profile: &[Option<f32>], from_end: bool, min_step: f32) -> Option<usize>
     steps.sort_by(f32::total_cmp);
     let median = steps[steps.len() / 2];
     let (k, s) = best?;
-    if std::env::var("FOV_DEBUG").is_ok() {
-        eprintln!("edge from_end={from_end} best k={k} step={s} min_step={min_step} median={median} n={n}");
-    }
     if !(s >= min_step && s > 0.0 && s >= 8.0 * median) {
         return None;
     }
