@@ -394,26 +394,48 @@ fn a_preparation_reports_its_progress_to_the_end() {
     assert_eq!(seen.iter().filter(|p| p.stage == PrepareStage::RenderingTemplates).count(), 9);
 }
 
+/// The phantom seen near the grid's view at LAO 22.5 degrees, rolled 5 degrees, 20 mm across the
+/// beam, on a 128 px detector, and the phantom prepared on a 5 x 3 template grid with 60 points:
+/// the scene of the tests of the pose search.
+struct SearchScene {
+    phantom: Phantom,
+    density: Volume<f32>,
+    det: Detector,
+    truth: rayemb::geom::Pose,
+    xray: rayemb::Xray,
+    config: RegistrationConfig,
+    weights: Weights,
+    prepared: PreparedCt,
+}
+
+fn search_scene() -> SearchScene {
+    use rayemb::drr::{HuConversion, Renderer, Siddon};
+    use rayemb::geom::{CArmPose, Camera};
+    fn ok<T, E: std::fmt::Display>(r: Result<T, E>) -> T {
+        r.unwrap_or_else(|e| panic!("the search scene: {e}"))
+    }
+    let phantom = ok(Phantom::builder().build());
+    let density = ok(HuConversion::diffdrr().with_bone_multiplier(2.0).apply(phantom.hu()));
+    let det = ok(Detector::square(128, 300.0, 1020.0));
+    let truth = CArmPose::new(0.37, 0.03, 0.09, 880.0, density.center() + nalgebra::Vector3::new(20.0, 0.0, 0.0))
+        .world_to_camera();
+    let xray = rayemb::Xray::new(ok(Siddon::default().render(&density, &Camera::new(det, truth))));
+    let config = RegistrationConfig::default().with_templates(TemplateGrid::default().with_steps(5, 3)).with_points(60);
+    let weights = weights("phantoms.safetensors");
+    let prepared = ok(PreparedCt::new(&weights, phantom.hu(), &phantom.bone_mask(), &det, &config));
+    SearchScene { phantom, density, det, truth, xray, config, weights, prepared }
+}
+
 #[test]
 fn a_pose_search_rescues_a_start_that_correspondences_put_far_off() {
     // Every correspondence is consistent with a decoy 50 degrees off the X-ray's view (lost
     // landmarks that agree with each other): PnP, and both of its hypotheses, start there. The
     // search over the template grid's poses (`search_starts`) finds the X-ray's.
     use rayemb::SearchStarts;
-    use rayemb::drr::{HuConversion, Renderer, Siddon};
     use rayemb::geom::{CArmPose, Camera};
-    let phantom = Phantom::builder().build().unwrap();
-    let density = HuConversion::diffdrr().with_bone_multiplier(2.0).apply(phantom.hu()).unwrap();
-    let det = Detector::square(128, 300.0, 1020.0).unwrap();
-    // Near the grid's view at LAO 22.5 degrees, rolled 5 degrees, 20 mm across the beam.
-    let truth = CArmPose::new(0.37, 0.03, 0.09, 880.0, density.center() + nalgebra::Vector3::new(20.0, 0.0, 0.0))
-        .world_to_camera();
+    let SearchScene { phantom, density, det, truth, xray, config, weights: w, prepared } = search_scene();
     let decoy = CArmPose::new(-0.5, 0.38, -0.25, 760.0, density.center() + nalgebra::Vector3::new(-40.0, 30.0, 0.0))
         .world_to_camera();
-    let xray = rayemb::Xray::new(Siddon::default().render(&density, &Camera::new(det, truth)).unwrap());
-    let config = RegistrationConfig::default().with_templates(TemplateGrid::default().with_steps(5, 3)).with_points(60);
-    let w = weights("phantoms.safetensors");
-    let prepared = rayemb::prepared::PreparedCt::new(&w, phantom.hu(), &phantom.bone_mask(), &det, &config).unwrap();
     let points: Vec<_> = prepared.points()[..20].to_vec();
     let pixels: Vec<_> = points.iter().map(|p| Camera::new(det, decoy).project(p).unwrap()).collect();
     let check = rayemb::landmarks::sample_points(&phantom.bone_mask(), 100, 7).unwrap();
@@ -472,18 +494,9 @@ fn mirrored_correspondences_register_where_the_x_ray_can_judge_the_pose() {
     // the pose search that is an error naming the mirror; with it (the default) registration
     // goes on from the best pose in front, and the search finds the X-ray's pose, which the tile
     // check passes.
-    use rayemb::drr::{HuConversion, Renderer, Siddon};
-    use rayemb::geom::{CArmPose, Camera};
+    use rayemb::geom::Camera;
     use rayemb::pnp::PnpError;
-    let phantom = Phantom::builder().build().unwrap();
-    let density = HuConversion::diffdrr().with_bone_multiplier(2.0).apply(phantom.hu()).unwrap();
-    let det = Detector::square(128, 300.0, 1020.0).unwrap();
-    let truth = CArmPose::new(0.37, 0.03, 0.09, 880.0, density.center() + nalgebra::Vector3::new(20.0, 0.0, 0.0))
-        .world_to_camera();
-    let xray = rayemb::Xray::new(Siddon::default().render(&density, &Camera::new(det, truth)).unwrap());
-    let config = RegistrationConfig::default().with_templates(TemplateGrid::default().with_steps(5, 3)).with_points(60);
-    let w = weights("phantoms.safetensors");
-    let prepared = rayemb::prepared::PreparedCt::new(&w, phantom.hu(), &phantom.bone_mask(), &det, &config).unwrap();
+    let SearchScene { phantom, det, truth, xray, config, weights: w, prepared, .. } = search_scene();
     let points: Vec<_> = prepared.points()[..40].to_vec();
     let width = det.width() as f64;
     let pixels: Vec<_> = points

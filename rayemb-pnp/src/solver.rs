@@ -905,14 +905,21 @@ mod tests {
         Ok(())
     }
 
+    /// `c`'s points moved 900 mm behind the source (object frame = camera frame) and their pixels
+    /// there: the mirror image, which no rotation in front produces exactly (from far away one
+    /// nearly does).
+    fn mirrored(c: &Correspondences, intr: &Intrinsics) -> (Vec<Point3<f64>>, Vec<Point2<f64>>) {
+        let behind: Vec<_> = c.points().iter().map(|p| Point3::new(p.x, p.y, p.z - 900.0)).collect();
+        let px =
+            behind.iter().map(|p| Point2::new(intr.fx * p.x / p.z + intr.cx, intr.fy * p.y / p.z + intr.cy)).collect();
+        (behind, px)
+    }
+
     #[test]
     fn points_behind_the_camera_are_reported() -> Result<(), PnpError> {
-        // Object frame = camera frame, every point behind the source: the pixels are the mirror
-        // image's, which no rotation produces exactly (from far away one nearly does).
+        // Every point behind the source (`mirrored`).
         let (c, intr, _, _) = scene(200, 1.0, 0.0, false, 8);
-        let behind: Vec<_> = c.points().iter().map(|p| Point3::new(p.x, p.y, p.z - 900.0)).collect();
-        let px: Vec<_> =
-            behind.iter().map(|p| Point2::new(intr.fx * p.x / p.z + intr.cx, intr.fy * p.y / p.z + intr.cy)).collect();
+        let (behind, px) = mirrored(&c, &intr);
         for threshold in [1.0, 10.0] {
             let cfg = PnpConfig::default().with_threshold_px(threshold);
             let err = PnpSolver::new(cfg)?.solve(&Correspondences::new(&behind, &px)?, &intr).unwrap_err();
@@ -926,9 +933,7 @@ mod tests {
         // The mirrored input above: `solve` reports it, `solve_in_front` returns a pose that puts
         // every point in front of the source.
         let (c, intr, _, _) = scene(200, 1.0, 0.0, false, 8);
-        let behind: Vec<_> = c.points().iter().map(|p| Point3::new(p.x, p.y, p.z - 900.0)).collect();
-        let px: Vec<_> =
-            behind.iter().map(|p| Point2::new(intr.fx * p.x / p.z + intr.cx, intr.fy * p.y / p.z + intr.cy)).collect();
+        let (behind, px) = mirrored(&c, &intr);
         let c = Correspondences::new(&behind, &px)?;
         let solver = PnpSolver::new(PnpConfig::default().with_threshold_px(1.0))?;
         assert!(matches!(solver.solve(&c, &intr), Err(PnpError::BehindCamera { .. })));
@@ -945,11 +950,11 @@ mod tests {
         // it: 90 behind, 130 in front), but it explains fewer points.
         let (front, intr, truth, _) = scene(200, 1.0, 7.0, false, 12);
         let (mirror, ..) = scene(100, 1.0, 0.0, false, 13);
-        let behind: Vec<_> = mirror.points().iter().map(|p| Point3::new(p.x, p.y, p.z - 900.0)).collect();
+        let (behind, seen) = mirrored(&mirror, &intr);
         let mut points = front.points().to_vec();
         let mut pixels = front.pixels().to_vec();
         points.extend(&behind);
-        pixels.extend(behind.iter().map(|p| Point2::new(intr.fx * p.x / p.z + intr.cx, intr.fy * p.y / p.z + intr.cy)));
+        pixels.extend(&seen);
         let scores: Vec<f64> = (0..points.len()).map(|i| if i < 200 { 0.8 } else { 0.95 }).collect();
         let c = Correspondences::new(&points, &pixels)?.with_scores(&scores)?;
         let r = PnpSolver::new(PnpConfig::default().with_threshold_px(10.0))?.solve(&c, &intr)?;
