@@ -21,6 +21,7 @@ use rayemb::embed::Weights;
 use rayemb::geom::{Camera, Pose, mtre};
 use rayemb::image::{Image, PngOptions, Window};
 use rayemb::refine::OutlierRejection;
+use rayemb::registration::same_basin;
 use rayemb::{Registration, RegistrationConfig, SearchStarts};
 use rayemb_dev::eval_dev::EvalDev;
 
@@ -100,22 +101,23 @@ fn main() -> Result<(), rayemb_dev::DevError> {
         }
         let working = registration.working_xray(&xray)?;
         let err = |p: &Pose| mtre(&landmarks, &truth, p);
-        // A refinement from `pose` and the tile check of where it ends.
-        let refined = |pose: Pose| -> Result<serde_json::Value, rayemb_dev::DevError> {
+        // A refinement from `pose`, the tile check of where it ends, and that pose.
+        let refined = |pose: Pose| -> Result<(serde_json::Value, Option<Pose>), rayemb_dev::DevError> {
             let camera = Camera::new(working.detector, pose);
             let r = match refiner.refine_masked(&working.image, working.fov.as_ref(), &camera) {
                 Ok(r) => r,
-                Err(e) => return Ok(serde_json::json!({"start_mm": err(&pose)?, "error": e.to_string()})),
+                Err(e) => return Ok((serde_json::json!({"start_mm": err(&pose)?, "error": e.to_string()}), None)),
             };
-            let end = Camera::new(working.detector, r.pose);
-            let drr = Siddon::default().render(registration.attenuation(), &end)?;
-            let mask = refiner.comparison_mask(&end, working.fov.as_ref())?;
-            let a = rayemb::refine::tile_alignment(&drr, &working.image, mask.as_ref(), &check.tiles)?;
-            Ok(serde_json::json!({
-                "start_mm": err(&pose)?, "mtre_mm": err(&r.pose)?, "similarity": r.similarity,
-                "check_drop": r.check_drop, "aligned": a.aligned, "tiles": a.tiles, "flagged": check.flags(&a),
-            }))
+            let a = registration.alignment(&working, &r.pose, &check.tiles)?;
+            Ok((
+                serde_json::json!({
+                    "start_mm": err(&pose)?, "mtre_mm": err(&r.pose)?, "similarity": r.similarity,
+                    "check_drop": r.check_drop, "aligned": a.aligned, "tiles": a.tiles, "flagged": check.flags(&a),
+                }),
+                Some(r.pose),
+            ))
         };
+        let from_truth = refined(truth)?;
         if let Some(dir) = &args.png {
             std::fs::create_dir_all(dir).map_err(|e| format!("{}: {e}", dir.display()))?;
             let window = PngOptions::default().with_window(Window::Percentile { lo: 1.0, hi: 99.0 });
@@ -128,10 +130,8 @@ fn main() -> Result<(), rayemb_dev::DevError> {
             let drr =
                 |pose: Pose| Siddon::default().render(registration.attenuation(), &Camera::new(working.detector, pose));
             png("drr-truth", &drr(truth)?)?;
-            if let Ok(r) =
-                refiner.refine_masked(&working.image, working.fov.as_ref(), &Camera::new(working.detector, truth))
-            {
-                png("drr-from-truth", &drr(r.pose)?)?;
+            if let Some(end) = from_truth.1 {
+                png("drr-from-truth", &drr(end)?)?;
             }
         }
         let hits =
@@ -163,15 +163,18 @@ fn main() -> Result<(), rayemb_dev::DevError> {
             }
         }
         let basin_rank = basins.iter().filter(|&&b| b <= nearest).count();
-        let from_top: Vec<serde_json::Value> =
-            basins.iter().take(args.refine_top).map(|&b| refined(hits[b].pose)).collect::<Result<_, _>>()?;
+        let from_top: Vec<serde_json::Value> = basins
+            .iter()
+            .take(args.refine_top)
+            .map(|&b| Ok(refined(hits[b].pose)?.0))
+            .collect::<Result<_, rayemb_dev::DevError>>()?;
         println!(
             "{}",
             serde_json::json!({
                 "case": case.name,
-                "truth": refined(truth)?,
+                "truth": from_truth.0,
                 "nearest_hit": {"rank": nearest, "basin_rank": basin_rank, "mtre_mm": errs[nearest], "evidence": hits[nearest].evidence(),
-                    "refined": refined(hits[nearest].pose)?},
+                    "refined": refined(hits[nearest].pose)?.0},
                 "nearest_candidate": {"mtre_mm": raw[nearest_candidate], "rank": candidate_rank,
                     "hit_mtre_mm": candidate_rank.map(|r| errs[r])},
                 "top": top,
@@ -180,11 +183,4 @@ fn main() -> Result<(), rayemb_dev::DevError> {
         );
     }
     Ok(())
-}
-
-/// Whether two poses are one optimum, as the registration counts its search's starts: their
-/// images of the CT's centre within 10 mm and their rotations within 2 degrees.
-fn same_basin(a: &Pose, b: &Pose, center: &nalgebra::Point3<f64>) -> bool {
-    let (rotation, _) = a.distance(b);
-    (a.apply(center) - b.apply(center)).norm() < 10.0 && rotation < 2f64.to_radians()
 }

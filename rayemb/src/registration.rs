@@ -109,8 +109,20 @@ const SAME_BASIN_MM: f64 = 10.0;
 /// See [`SAME_BASIN_MM`]: 2 degrees.
 const SAME_BASIN_RAD: f64 = 2.0 * std::f64::consts::PI / 180.0;
 
-/// Whether poses `a` and `b` (CT world -> camera) are one optimum ([`SAME_BASIN_MM`]).
-fn same_basin(a: &Pose, b: &Pose, center: &Point3<f64>) -> bool {
+/// Whether poses `a` and `b` (CT world -> camera) are one optimum, as registration counts its
+/// refinement starts and the pose search's: they put `center` (CT world, mm; registration uses
+/// the CT's centre) within 10 mm of each other in the camera frame and differ by less than 2
+/// degrees in rotation.
+///
+/// ```
+/// use rayemb::geom::{Pose, nalgebra::{Point3, Vector3}};
+/// let a = Pose::from_axis_angle(Vector3::zeros(), Vector3::new(0.0, 0.0, 850.0));
+/// let b = Pose::from_axis_angle(Vector3::new(0.0, 0.01, 0.0), Vector3::new(4.0, 0.0, 850.0));
+/// assert!(rayemb::registration::same_basin(&a, &b, &Point3::origin()));
+/// let far = Pose::from_axis_angle(Vector3::zeros(), Vector3::new(0.0, 0.0, 870.0));
+/// assert!(!rayemb::registration::same_basin(&a, &far, &Point3::origin()));
+/// ```
+pub fn same_basin(a: &Pose, b: &Pose, center: &Point3<f64>) -> bool {
     let (rotation, _) = a.distance(b);
     (a.apply(center) - b.apply(center)).norm() < SAME_BASIN_MM && rotation < SAME_BASIN_RAD
 }
@@ -712,10 +724,12 @@ impl Registration {
         Ok(global_ncc(&a, &b, None)?)
     }
 
-    /// The tile check at `pose` ([`RegistrationConfig::alignment_check`]): a DRR of the
-    /// templates' attenuation at the working resolution against the working X-ray, inside the
-    /// pixels the refinement compares (the field of view and the scan's coverage).
-    pub(crate) fn alignment(
+    /// The tile check at `pose` (CT world -> camera) with `tiles`, as
+    /// [`RegistrationConfig::alignment_check`] runs it on a found pose: a DRR of the templates'
+    /// attenuation at the working resolution against `working` ([`working_xray`](Self::working_xray)),
+    /// inside the pixels the refinement compares (the field of view and the scan's coverage).
+    /// [`AlignmentCheck::flags`](crate::AlignmentCheck::flags) says whether a pose fails it.
+    pub fn alignment(
         &self,
         working: &WorkingXray,
         pose: &crate::geom::Pose,
