@@ -11,9 +11,10 @@
 //!
 //! The voxels are 16-bit codes ([`MarchVolume`]); the samples' positions and the codes'
 //! interpolation are f32, their sums f32 over blocks of 16 samples and f64 over the blocks,
-//! scaled to values once per ray; on a CPU with AVX2 eight neighbouring rays are marched at
-//! once (chosen at run time; `RAYEMB_SIMD=baseline` turns it off), with the same operations in
-//! the same order as the one-ray loop, so the two give the same bits.
+//! scaled to values once per ray; sixteen neighbouring rays are marched at once, on AVX-512 in
+//! one register and on AVX2 in two halves (chosen at run time; `RAYEMB_SIMD=avx2` or `baseline`
+//! caps it), with the same operations in the same order as the one-ray loop, so all give the
+//! same bits.
 //!
 //! The perturbation is about a pivot `c` (camera frame, mm; the refiner uses the CT's centre at
 //! the starting pose) with camera-frame axes: `delta = (v, w)` in se(3) (translation first, as
@@ -505,7 +506,7 @@ impl RayMarcher {
             None => (width * BAND, Groups::Tiles { width }),
             Some(p) => (CHUNK, Groups::Listed(p)),
         };
-        let groups = |len: usize| group_at.offsets(len);
+        let groups = |len: usize| group_at.offsets(len, simd.lanes());
         match jacobian {
             Some(jac) => {
                 values.par_chunks_mut(chunk).zip(jac.par_chunks_mut(chunk)).enumerate().for_each(|(ci, (v, j))| {
@@ -541,9 +542,10 @@ const BAND: usize = 8;
 #[derive(Clone, Copy)]
 enum Groups<'a> {
     /// Every pixel, row-major, `width` to a row: chunks of [`BAND`] rows, each marched in
-    /// tiles of [`LANES`] columns.
+    /// tiles as many columns wide as the loop has lanes.
     Tiles { width: usize },
-    /// The pixels listed (flat indices): [`LANES`] consecutive entries to a group.
+    /// The pixels listed (flat indices): as many consecutive entries to a group as the loop has
+    /// lanes.
     Listed(&'a [usize]),
 }
 
@@ -556,18 +558,19 @@ impl Groups<'_> {
         }
     }
 
-    /// The groups (offset into the chunk, length) of a chunk of `len` outputs, in marching order.
-    fn offsets(&self, len: usize) -> impl Iterator<Item = (usize, usize)> {
+    /// The groups of at most `lanes` rays (offset into the chunk, length) of a chunk of `len`
+    /// outputs, in marching order.
+    fn offsets(&self, len: usize, lanes: usize) -> impl Iterator<Item = (usize, usize)> {
         let (rows, width) = match *self {
             Groups::Tiles { width } => (len / width.max(1), width),
             Groups::Listed(_) => (1, len),
         };
-        (0..width).step_by(LANES).flat_map(move |c0| (0..rows).map(move |r| (r * width + c0, LANES.min(width - c0))))
+        (0..width).step_by(lanes).flat_map(move |c0| (0..rows).map(move |r| (r * width + c0, lanes.min(width - c0))))
     }
 }
 
-/// Rays marched together: one per lane of an AVX2 register.
-const LANES: usize = 8;
+/// The most rays marched together: one per lane of an AVX-512 register ([`Simd::lanes`]).
+const LANES: usize = 16;
 
 /// One ray's samples: `n` of them, the `k`-th at `p0 + k * dp` (padded voxels), `t_ref` (mm)
 /// from the source along the unit direction `dir` (camera frame) for the first.
@@ -630,13 +633,16 @@ impl Sums {
     }
 }
 
-/// How the samples are marched: one lane at a time, or eight with AVX2 (decided once per render,
-/// for this CPU). Both do the same f32 operations in the same order, so they give the same bits.
-#[derive(Clone, Copy)]
+/// How the samples are marched: one lane at a time, eight with AVX2 (the group in two halves) or
+/// sixteen with AVX-512, decided once per render for this CPU. All do the same f32 operations in
+/// the same order, so they give the same bits.
+#[derive(Clone, Copy, Debug, PartialEq)]
 enum Simd {
     Scalar,
     #[cfg(target_arch = "x86_64")]
     Avx2,
+    #[cfg(target_arch = "x86_64")]
+    Avx512,
 }
 
 impl Simd {
@@ -645,7 +651,11 @@ impl Simd {
         {
             // The gathers take 32-bit offsets.
             let fits = kernel.data.len() < i32::MAX as usize;
-            if fits && simd_enabled() && std::is_x86_feature_detected!("avx2") {
+            let cap = simd_cap();
+            if fits && cap >= SimdCap::Avx512 && std::is_x86_feature_detected!("avx512f") {
+                return Simd::Avx512;
+            }
+            if fits && cap >= SimdCap::Avx2 && std::is_x86_feature_detected!("avx2") {
                 return Simd::Avx2;
             }
         }
@@ -653,31 +663,65 @@ impl Simd {
         Simd::Scalar
     }
 
-    // The crate's one `unsafe`: calling the AVX2 loop on a CPU just checked to have AVX2.
+    /// Rays per group: sixteen for AVX-512; eight for AVX2 and the scalar loop, whose tiles stay
+    /// as they were before the AVX-512 loop (sixteen-column tiles were not measured for them).
+    fn lanes(self) -> usize {
+        match self {
+            #[cfg(target_arch = "x86_64")]
+            Simd::Avx512 => LANES,
+            _ => LANES / 2,
+        }
+    }
+
+    // The crate's one `unsafe`: calling the AVX2 and AVX-512 loops on a CPU just checked to
+    // have them.
     #[allow(unsafe_code)]
     #[inline(always)]
     fn march<const JAC: bool>(self, kernel: &Kernel<'_>, rays: &RayGroup) -> Sums {
+        let mut sums = Sums::default();
         match self {
             Simd::Scalar => {
-                let mut sums = Sums::default();
                 for (l, ray) in rays.rays.iter().enumerate() {
                     kernel.march_scalar::<JAC>(ray, &mut sums, l);
                 }
-                sums
             }
-            // SAFETY: `detect` chose `Avx2` only on a CPU with AVX2 and a volume whose offsets
-            // fit the gathers' i32.
             #[cfg(target_arch = "x86_64")]
-            Simd::Avx2 => unsafe { avx2::march::<JAC>(kernel, rays) },
+            Simd::Avx2 => {
+                // Groups of eight (`lanes`) march in the first half alone.
+                for first in (0..LANES).step_by(avx2::WIDTH) {
+                    if rays.rays[first..first + avx2::WIDTH].iter().any(|r| r.n > 0) {
+                        // SAFETY: `detect` chose `Avx2` only on a CPU with AVX2 and a volume
+                        // whose offsets fit the gathers' i32.
+                        unsafe { avx2::march::<JAC>(kernel, rays, first, &mut sums) }
+                    }
+                }
+            }
+            // SAFETY: `detect` chose `Avx512` only on a CPU with AVX-512F and a volume whose
+            // offsets fit the gathers' i32.
+            #[cfg(target_arch = "x86_64")]
+            Simd::Avx512 => unsafe { avx512::march::<JAC>(kernel, rays, &mut sums) },
         }
+        sums
     }
 }
 
-/// Whether the environment lets the marcher use SIMD: `RAYEMB_SIMD=baseline` turns it off (to
-/// measure what a CPU without AVX2 would do), as it does the encoder's kernels.
-fn simd_enabled() -> bool {
-    static ENABLED: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
-    *ENABLED.get_or_init(|| std::env::var("RAYEMB_SIMD").as_deref() != Ok("baseline"))
+/// The widest instruction set the environment lets the marcher use.
+#[derive(Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
+enum SimdCap {
+    Baseline,
+    Avx2,
+    Avx512,
+}
+
+/// `RAYEMB_SIMD=baseline` or `avx2` caps the instruction set (to measure what a CPU without the
+/// wider ones would do), as it does the encoder's kernels; unset, the CPU's widest is used.
+fn simd_cap() -> SimdCap {
+    static CAP: std::sync::OnceLock<SimdCap> = std::sync::OnceLock::new();
+    *CAP.get_or_init(|| match std::env::var("RAYEMB_SIMD").as_deref() {
+        Ok("baseline") => SimdCap::Baseline,
+        Ok("avx2") => SimdCap::Avx2,
+        _ => SimdCap::Avx512,
+    })
 }
 
 /// Everything a ray needs, computed once per render.
@@ -850,22 +894,27 @@ fn lerp(a: f32, b: f32, t: f32) -> f32 {
 #[cfg(target_arch = "x86_64")]
 #[allow(unsafe_code)]
 mod avx2 {
-    use super::{BLOCK, Kernel, LANES, RayGroup, Sums};
+    use super::{BLOCK, Kernel, RayGroup, Sums};
     use std::arch::x86_64::*;
 
+    /// Lanes of a register.
+    pub(super) const WIDTH: usize = 8;
+
+    /// Marches the group's lanes `first..first + WIDTH` into `sums`.
+    ///
     /// # Safety
     /// The CPU must have AVX2, and `kernel`'s volume fewer than `i32::MAX` voxels.
     #[target_feature(enable = "avx2")]
-    pub(super) unsafe fn march<const JAC: bool>(kernel: &Kernel<'_>, rays: &RayGroup) -> Sums {
+    pub(super) unsafe fn march<const JAC: bool>(kernel: &Kernel<'_>, rays: &RayGroup, first: usize, sums: &mut Sums) {
         let lane = |f: &dyn Fn(usize) -> f32| -> __m256 {
-            let v: [f32; LANES] = std::array::from_fn(f);
+            let v: [f32; WIDTH] = std::array::from_fn(f);
             // SAFETY: an unaligned load of eight f32 from an array of eight.
             unsafe { _mm256_loadu_ps(v.as_ptr()) }
         };
-        let r = &rays.rays;
+        let r = &rays.rays[first..first + WIDTH];
         let (p0x, p0y, p0z) = (lane(&|l| r[l].p0[0]), lane(&|l| r[l].p0[1]), lane(&|l| r[l].p0[2]));
         let (dpx, dpy, dpz) = (lane(&|l| r[l].dp[0]), lane(&|l| r[l].dp[1]), lane(&|l| r[l].dp[2]));
-        let n: [i32; LANES] = std::array::from_fn(|l| r[l].n as i32);
+        let n: [i32; WIDTH] = std::array::from_fn(|l| r[l].n as i32);
         // SAFETY (all intrinsics below): register arithmetic, which AVX2 provides; the gathers
         // read `data` at offsets clamped into the volume (see `offsets`).
         let n = unsafe { _mm256_loadu_si256(n.as_ptr().cast()) };
@@ -878,8 +927,7 @@ mod avx2 {
         let codes = data.cast::<i32>();
         let low_half = _mm256_set1_epi32(0xFFFF);
         let vnx_nxy = _mm256_set1_epi32((nx + nxy) as i32);
-        let mut sums = Sums::default();
-        let most = rays.most_samples();
+        let most = r.iter().map(|r| r.n).max().unwrap_or(0);
         let mut k0 = 0;
         while k0 < most {
             let mut sum = _mm256_setzero_ps();
@@ -939,22 +987,126 @@ mod avx2 {
                     }
                 }
             }
-            let lanes = |v: __m256| -> [f32; LANES] {
-                let mut out = [0f32; LANES];
+            let lanes = |v: __m256| -> [f32; WIDTH] {
+                let mut out = [0f32; WIDTH];
                 // SAFETY: an unaligned store of eight f32 into an array of eight.
                 unsafe { _mm256_storeu_ps(out.as_mut_ptr(), v) };
                 out
             };
             let (sum, g, gj) = (lanes(sum), g.map(lanes), gj.map(lanes));
-            for l in 0..LANES {
+            for l in 0..WIDTH {
                 // A lane past its ray's end adds zeros, as the scalar loop adds no block.
-                if k0 < rays.rays[l].n {
+                if k0 < r[l].n {
+                    sums.flush(first + l, k0, sum[l], [g[0][l], g[1][l], g[2][l]], [gj[0][l], gj[1][l], gj[2][l]]);
+                }
+            }
+            k0 += BLOCK;
+        }
+    }
+}
+
+/// The marcher's loop sixteen rays at a time, on AVX-512: the AVX2 loop's operations on registers
+/// twice as wide, lanes past their ray's end masked.
+#[cfg(target_arch = "x86_64")]
+#[allow(unsafe_code)]
+mod avx512 {
+    use super::{BLOCK, Kernel, LANES, RayGroup, Sums};
+    use std::arch::x86_64::*;
+
+    /// Marches the group's sixteen lanes into `sums`.
+    ///
+    /// # Safety
+    /// The CPU must have AVX-512F, and `kernel`'s volume fewer than `i32::MAX` voxels.
+    #[target_feature(enable = "avx512f")]
+    pub(super) unsafe fn march<const JAC: bool>(kernel: &Kernel<'_>, rays: &RayGroup, sums: &mut Sums) {
+        let lane = |f: &dyn Fn(usize) -> f32| -> __m512 {
+            let v: [f32; LANES] = std::array::from_fn(f);
+            // SAFETY: an unaligned load of sixteen f32 from an array of sixteen.
+            unsafe { _mm512_loadu_ps(v.as_ptr()) }
+        };
+        let r = &rays.rays;
+        let (p0x, p0y, p0z) = (lane(&|l| r[l].p0[0]), lane(&|l| r[l].p0[1]), lane(&|l| r[l].p0[2]));
+        let (dpx, dpy, dpz) = (lane(&|l| r[l].dp[0]), lane(&|l| r[l].dp[1]), lane(&|l| r[l].dp[2]));
+        let n: [i32; LANES] = std::array::from_fn(|l| r[l].n as i32);
+        // SAFETY (all intrinsics below): register arithmetic, which AVX-512F provides; the
+        // gathers read `data` at offsets clamped into the volume, as the AVX2 loop's.
+        let n = unsafe { _mm512_loadu_epi32(n.as_ptr()) };
+        let [mx, my, mz] = kernel.max_index().map(|m| _mm512_set1_epi32(m as i32));
+        let nx = kernel.padded[0];
+        let nxy = nx * kernel.padded[1];
+        let (vnx, vnxy) = (_mm512_set1_epi32(nx as i32), _mm512_set1_epi32(nxy as i32));
+        let zero_i = _mm512_setzero_si512();
+        let codes = kernel.data.as_ptr().cast::<i32>();
+        let low_half = _mm512_set1_epi32(0xFFFF);
+        let vnx_nxy = _mm512_set1_epi32((nx + nxy) as i32);
+        let most = rays.most_samples();
+        let mut k0 = 0;
+        while k0 < most {
+            let mut sum = _mm512_setzero_ps();
+            let mut g = [_mm512_setzero_ps(); 3];
+            let mut gj = [_mm512_setzero_ps(); 3];
+            for k in k0..most.min(k0 + BLOCK) {
+                let kf = _mm512_set1_ps(k as f32);
+                let jf = _mm512_set1_ps((k - k0) as f32);
+                let active = _mm512_cmpgt_epi32_mask(n, _mm512_set1_epi32(k as i32));
+                let px = _mm512_add_ps(p0x, _mm512_mul_ps(dpx, kf));
+                let py = _mm512_add_ps(p0y, _mm512_mul_ps(dpy, kf));
+                let pz = _mm512_add_ps(p0z, _mm512_mul_ps(dpz, kf));
+                let clamp =
+                    |p: __m512, m: __m512i| _mm512_min_epi32(_mm512_max_epi32(_mm512_cvttps_epi32(p), zero_i), m);
+                let (ix, iy, iz) = (clamp(px, mx), clamp(py, my), clamp(pz, mz));
+                let fx = _mm512_sub_ps(px, _mm512_cvtepi32_ps(ix));
+                let fy = _mm512_sub_ps(py, _mm512_cvtepi32_ps(iy));
+                let fz = _mm512_sub_ps(pz, _mm512_cvtepi32_ps(iz));
+                let b =
+                    _mm512_add_epi32(ix, _mm512_add_epi32(_mm512_mullo_epi32(iy, vnx), _mm512_mullo_epi32(iz, vnxy)));
+                let at = |o: __m512i| unsafe { _mm512_i32gather_epi32::<2>(o, codes) };
+                let split = |pair: __m512i| {
+                    let low = _mm512_and_si512(pair, low_half);
+                    (_mm512_cvtepi32_ps(low), _mm512_cvtepi32_ps(_mm512_srli_epi32::<16>(pair)))
+                };
+                let (c000, c100) = split(at(b));
+                let (c010, c110) = split(at(_mm512_add_epi32(b, vnx)));
+                let (c001, c101) = split(at(_mm512_add_epi32(b, vnxy)));
+                let (c011, c111) = split(at(_mm512_add_epi32(b, vnx_nxy)));
+                let lerp = |a: __m512, b: __m512, t: __m512| _mm512_add_ps(a, _mm512_mul_ps(_mm512_sub_ps(b, a), t));
+                let c00 = lerp(c000, c100, fx);
+                let c10 = lerp(c010, c110, fx);
+                let c01 = lerp(c001, c101, fx);
+                let c11 = lerp(c011, c111, fx);
+                let c0 = lerp(c00, c10, fy);
+                let c1 = lerp(c01, c11, fy);
+                sum = _mm512_add_ps(sum, _mm512_maskz_mov_ps(active, lerp(c0, c1, fz)));
+                if JAC {
+                    let sub = _mm512_sub_ps;
+                    let dx = lerp(
+                        lerp(sub(c100, c000), sub(c110, c010), fy),
+                        lerp(sub(c101, c001), sub(c111, c011), fy),
+                        fz,
+                    );
+                    let dy = lerp(sub(c10, c00), sub(c11, c01), fz);
+                    let dz = sub(c1, c0);
+                    for (a, d) in [dx, dy, dz].into_iter().enumerate() {
+                        let d = _mm512_maskz_mov_ps(active, d);
+                        g[a] = _mm512_add_ps(g[a], d);
+                        gj[a] = _mm512_add_ps(gj[a], _mm512_mul_ps(d, jf));
+                    }
+                }
+            }
+            let lanes = |v: __m512| -> [f32; LANES] {
+                let mut out = [0f32; LANES];
+                // SAFETY: an unaligned store of sixteen f32 into an array of sixteen.
+                unsafe { _mm512_storeu_ps(out.as_mut_ptr(), v) };
+                out
+            };
+            let (sum, g, gj) = (lanes(sum), g.map(lanes), gj.map(lanes));
+            for l in 0..LANES {
+                if k0 < r[l].n {
                     sums.flush(l, k0, sum[l], [g[0][l], g[1][l], g[2][l]], [gj[0][l], gj[1][l], gj[2][l]]);
                 }
             }
             k0 += BLOCK;
         }
-        sums
     }
 }
 
@@ -1110,13 +1262,21 @@ mod tests {
         assert!(checked > 200);
     }
 
-    /// The AVX2 loop does the scalar loop's f32 operations lane by lane, so both give the same
-    /// bits: for full groups and a partial one, rays of different lengths and rays that miss.
+    /// The AVX2 and AVX-512 loops do the scalar loop's f32 operations lane by lane, so all give
+    /// the same bits: for full groups and a partial one, rays of different lengths and rays that
+    /// miss.
     #[cfg(target_arch = "x86_64")]
     #[test]
-    fn the_avx2_loop_gives_the_scalar_loops_bits() {
-        if !std::is_x86_feature_detected!("avx2") {
-            eprintln!("no AVX2 on this CPU: nothing to compare");
+    fn the_simd_loops_give_the_scalar_loops_bits() {
+        let mut wide_loops = Vec::new();
+        if std::is_x86_feature_detected!("avx2") {
+            wide_loops.push(Simd::Avx2);
+        }
+        if std::is_x86_feature_detected!("avx512f") {
+            wide_loops.push(Simd::Avx512);
+        }
+        if wide_loops.is_empty() {
+            eprintln!("neither AVX2 nor AVX-512 on this CPU: nothing to compare");
             return;
         }
         let (vol, cam, pivot, _) = setup();
@@ -1126,15 +1286,13 @@ mod tests {
         for cam in [cam, wide] {
             let kernel = Kernel::new(0.7, &vol, &cam, &pivot);
             let n = cam.detector().num_pixels();
-            for first in (0..n).step_by(LANES).chain([n - 3]) {
+            for first in (0..n).step_by(LANES).chain([n - 3, n - 11]) {
                 let len = LANES.min(n - first);
                 let rays = RayGroup::new(&kernel, &cam, |l| first + l, len);
                 misses += rays.rays[..len].iter().filter(|r| r.n == 0).count();
                 for jac in [false, true] {
-                    let (a, b) = if jac {
-                        (Simd::Scalar.march::<true>(&kernel, &rays), Simd::Avx2.march::<true>(&kernel, &rays))
-                    } else {
-                        (Simd::Scalar.march::<false>(&kernel, &rays), Simd::Avx2.march::<false>(&kernel, &rays))
+                    let sums = |simd: Simd| {
+                        if jac { simd.march::<true>(&kernel, &rays) } else { simd.march::<false>(&kernel, &rays) }
                     };
                     let bits = |s: &Sums| {
                         let mut v: Vec<u64> = s.value.iter().map(|x| x.to_bits()).collect();
@@ -1143,7 +1301,10 @@ mod tests {
                         }
                         v
                     };
-                    assert_eq!(bits(&a), bits(&b), "pixels {first}.. (Jacobian: {jac})");
+                    let reference = bits(&sums(Simd::Scalar));
+                    for &simd in &wide_loops {
+                        assert_eq!(bits(&sums(simd)), reference, "{simd:?}, pixels {first}.. (Jacobian: {jac})");
+                    }
                 }
             }
         }
