@@ -11,10 +11,10 @@
 //!
 //! The voxels are 16-bit codes ([`MarchVolume`]); the samples' positions and the codes'
 //! interpolation are f32, their sums f32 over blocks of 16 samples and f64 over the blocks,
-//! scaled to values once per ray; sixteen neighbouring rays are marched at once, on AVX-512 in
-//! one register and on AVX2 in two halves (chosen at run time; `RAYEMB_SIMD=avx2` or `baseline`
-//! caps it), with the same operations in the same order as the one-ray loop, so all give the
-//! same bits.
+//! scaled to values once per ray; neighbouring rays are marched together, sixteen in one
+//! AVX-512 register or eight in an AVX2 one (chosen at run time; `RAYEMB_SIMD=avx2` or
+//! `baseline` caps it), with the same operations in the same order as the one-ray loop, so all
+//! give the same bits.
 //!
 //! The perturbation is about a pivot `c` (camera frame, mm; the refiner uses the CT's centre at
 //! the starting pose) with camera-frame axes: `delta = (v, w)` in se(3) (translation first, as
@@ -633,8 +633,8 @@ impl Sums {
     }
 }
 
-/// How the samples are marched: one lane at a time, eight with AVX2 (the group in two halves) or
-/// sixteen with AVX-512, decided once per render for this CPU. All do the same f32 operations in
+/// How the samples are marched: one lane at a time, eight with AVX2 (a group of sixteen in two
+/// halves) or sixteen with AVX-512, decided once per render for this CPU. All do the same f32 operations in
 /// the same order, so they give the same bits.
 #[derive(Clone, Copy, Debug, PartialEq)]
 enum Simd {
