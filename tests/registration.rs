@@ -283,6 +283,18 @@ fn a_c_arm_style_xray_registers_like_its_line_integrals() {
     // Landmarks come back in the 1024 px frame, inside the collimator.
     assert!(r.landmarks.iter().all(|l| (l.pixel.x - 512.0).hypot(l.pixel.y - 512.0) < 470.0 + 4.0));
 
+    // Weights trained with the nearest pixel inside outside the collimator
+    // (`EncoderConfig::outside_fov`) are shown the X-ray filled so: other landmarks, still
+    // inside the collimator.
+    let mut nearest = weights("phantoms.safetensors");
+    nearest.encoder = nearest.encoder.with_outside_fov(rayemb::image::OutsideFov::Nearest);
+    let reg_nearest = Registration::new(nearest, phantom.hu(), &phantom.bone_mask(), &large, config.clone()).unwrap();
+    let n = reg_nearest.register_xray(&xray).unwrap();
+    let pixels =
+        |r: &rayemb::RegistrationResult| r.landmarks.iter().map(|l| (l.pixel.x, l.pixel.y)).collect::<Vec<_>>();
+    assert_ne!(pixels(&n), pixels(&r));
+    assert!(n.landmarks.iter().all(|l| (l.pixel.x - 512.0).hypot(l.pixel.y - 512.0) < 470.0 + 4.0));
+
     // The same raw image given as line integrals: bone dark, and the result says so. (The
     // refinement maximises NCC and can find a wrong pose that correlates, 0.82 here, so the
     // landmarks' disagreement is what gives it away.)

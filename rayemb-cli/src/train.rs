@@ -15,7 +15,27 @@ use rayemb::embed::{
     StepRecord, TrainConfig, Trainer, TrainingScene, Weights,
 };
 
+use rayemb::image::OutsideFov;
+
 use crate::{CliError, CtArgs, input, load_bone, load_volume};
+
+/// `--outside-fov`'s values ([`OutsideFov`]).
+#[derive(Debug, Clone, Copy, clap::ValueEnum)]
+enum OutsideFovArg {
+    /// A flat plateau at the lowest value inside.
+    Lowest,
+    /// The value of the nearest pixel inside.
+    Nearest,
+}
+
+impl From<OutsideFovArg> for OutsideFov {
+    fn from(arg: OutsideFovArg) -> Self {
+        match arg {
+            OutsideFovArg::Lowest => OutsideFov::Lowest,
+            OutsideFovArg::Nearest => OutsideFov::Nearest,
+        }
+    }
+}
 
 /// The arguments of `rayemb train`; the defaults are the paper's where it gives one.
 #[derive(clap::Args)]
@@ -79,6 +99,12 @@ pub(crate) struct TrainArgs {
     /// the scan change little. With --init the channel starts unused (zero weights).
     #[arg(long, conflicts_with_all = ["resume", "fixed_landmarks"])]
     local_contrast: bool,
+    /// What the encoder is shown outside a physical view's field of view: `lowest`, a flat
+    /// plateau at the lowest value inside (every encoder trained before), or `nearest`, each pixel
+    /// the value of the nearest pixel inside. Kept in the weights, so registration fills
+    /// collimated X-rays alike. Unset: a fresh encoder's `lowest`, or what --init's encoder has.
+    #[arg(long, value_enum, conflicts_with_all = ["resume", "fixed_landmarks"])]
+    outside_fov: Option<OutsideFovArg>,
     /// Pixels per embedding cell of the encoder's raw output: 4 or 2 (one more pyramid level).
     #[arg(long, default_value_t = 4)]
     output_stride: usize,
@@ -226,7 +252,11 @@ pub(crate) fn train(args: TrainArgs) -> Result<(), CliError> {
     };
     let failed = |e: EmbedError| CliError::Failed(format!("training: {e}"));
     let contrast = args.local_contrast.then(LocalContrast::default);
-    let encoder = EncoderConfig::default().with_output_stride(args.output_stride).with_local_contrast(contrast);
+    let outside = args.outside_fov.map(OutsideFov::from);
+    let encoder = EncoderConfig::default()
+        .with_output_stride(args.output_stride)
+        .with_local_contrast(contrast)
+        .with_outside_fov(outside.unwrap_or_default());
     let mut trainer = if let Some(path) = &args.fixed_landmarks {
         let list = read_landmarks(path).map_err(input("--fixed-landmarks"))?;
         let landmarks = list.into_iter().map(|l| (l.name, nalgebra::Point3::from(l.world_mm))).collect();
@@ -244,6 +274,10 @@ pub(crate) fn train(args: TrainArgs) -> Result<(), CliError> {
                         start.encoder.with_local_contrast(lc).map_err(failed)?
                     }
                     _ => start.encoder.clone(),
+                };
+                let encoder = match outside {
+                    Some(fill) => encoder.with_outside_fov(fill),
+                    None => encoder,
                 };
                 Trainer::with_encoder(encoder, config, scenes).map_err(failed)?
             }

@@ -506,6 +506,32 @@ fn training_with_local_contrast_writes_an_encoder_that_reads_it() {
     assert!(train(&path("again.safetensors"), &["--init", &tuned, "--local-contrast"]).is_some());
 }
 
+/// `rayemb train --outside-fov`: the fill is kept in the weights written, from scratch and with
+/// --init; without the flag a fresh encoder has `Lowest` and a fine-tune keeps its start's.
+#[test]
+fn training_with_outside_fov_writes_it_into_the_weights() {
+    use rayemb::image::OutsideFov;
+    let dir = tempfile::tempdir().unwrap();
+    let path = |name: &str| dir.path().join(name).display().to_string();
+    let train = |out: &str, extra: &[&str]| {
+        let mut args = vec!["train", "--out", out, "--steps", "1", "--validate-every", "0"];
+        args.extend_from_slice(extra);
+        let run = rayemb(&args);
+        assert!(run.status.success(), "{}", String::from_utf8_lossy(&run.stderr));
+        rayemb::embed::Weights::load(out).unwrap().encoder.config().outside_fov
+    };
+    let (plain, near) = (path("plain.safetensors"), path("near.safetensors"));
+    assert_eq!(train(&plain, &[]), OutsideFov::Lowest);
+    assert_eq!(train(&near, &["--outside-fov", "nearest"]), OutsideFov::Nearest);
+    assert_eq!(train(&path("a.safetensors"), &["--init", &plain, "--outside-fov", "nearest"]), OutsideFov::Nearest);
+    assert_eq!(train(&path("b.safetensors"), &["--init", &near]), OutsideFov::Nearest);
+    assert_eq!(train(&path("c.safetensors"), &["--init", &near, "--outside-fov", "lowest"]), OutsideFov::Lowest);
+    // A value clap does not know: a usage error (exit code 2) that names it.
+    let bad = rayemb(&["train", "--out", &path("d.safetensors"), "--outside-fov", "mirror"]);
+    assert!(bad.status.code() == Some(2) && String::from_utf8_lossy(&bad.stderr).contains("mirror"));
+    assert!(!dir.path().join("d.safetensors").exists());
+}
+
 /// `rayemb render --physics`: a 16-bit PNG of the stored values and the record, the same file
 /// for the same seed, another for another; a bad physics setting is an input error.
 #[test]

@@ -4,6 +4,8 @@
 use candle_core::{Device, Result, Tensor};
 use serde::{Deserialize, Serialize};
 
+use rayemb_image::OutsideFov;
+
 use crate::contrast::LocalContrast;
 use crate::ensemble::{ShiftEnsemble, add_shifted_back, shifted};
 use crate::error::EmbedError;
@@ -42,6 +44,15 @@ pub struct EncoderConfig {
     /// intensities alone.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub local_contrast: Option<LocalContrast>,
+    /// What the encoder was shown outside an X-ray's field of view, in training and so at
+    /// registration ([`OutsideFov`]). Weights saved before this field existed read as
+    /// [`OutsideFov::Lowest`], the flat plateau they were trained with.
+    #[serde(default, skip_serializing_if = "is_lowest")]
+    pub outside_fov: OutsideFov,
+}
+
+fn is_lowest(fill: &OutsideFov) -> bool {
+    *fill == OutsideFov::Lowest
 }
 
 fn default_stride() -> usize {
@@ -58,6 +69,7 @@ impl Default for EncoderConfig {
             groups: 4,
             output_stride: default_stride(),
             local_contrast: None,
+            outside_fov: OutsideFov::Lowest,
         }
     }
 }
@@ -102,6 +114,20 @@ impl EncoderConfig {
     /// ```
     pub fn with_local_contrast(mut self, local_contrast: Option<LocalContrast>) -> Self {
         self.local_contrast = local_contrast;
+        self
+    }
+
+    /// Sets what the encoder is shown outside the field of view (default
+    /// [`OutsideFov::Lowest`]).
+    ///
+    /// ```
+    /// use rayemb_embed::EncoderConfig;
+    /// use rayemb_image::OutsideFov;
+    /// let c = EncoderConfig::default().with_outside_fov(OutsideFov::Nearest);
+    /// assert_eq!(c.outside_fov, OutsideFov::Nearest);
+    /// ```
+    pub fn with_outside_fov(mut self, outside_fov: OutsideFov) -> Self {
+        self.outside_fov = outside_fov;
         self
     }
 
@@ -243,6 +269,22 @@ impl Encoder {
     /// ```
     pub fn config(&self) -> &EncoderConfig {
         &self.config
+    }
+
+    /// This encoder, with the same weights, trained from here on (and so used) with `outside_fov`
+    /// outside the field of view ([`EncoderConfig::outside_fov`]).
+    ///
+    /// ```
+    /// # use candle_core::Device; use rayemb_embed::{Encoder, EncoderConfig};
+    /// use rayemb_image::OutsideFov;
+    /// let e = Encoder::new(EncoderConfig::default().with_input_size(16), 0, &Device::Cpu)?;
+    /// assert_eq!(e.with_outside_fov(OutsideFov::Nearest).config().outside_fov, OutsideFov::Nearest);
+    /// # Ok::<(), Box<dyn std::error::Error>>(())
+    /// ```
+    pub fn with_outside_fov(&self, outside_fov: OutsideFov) -> Self {
+        let mut out = self.clone();
+        out.config.outside_fov = outside_fov;
+        out
     }
 
     /// This encoder with the local-contrast channel added ([`EncoderConfig::local_contrast`]),
@@ -637,5 +679,24 @@ impl Encoder {
     /// ```
     pub fn device(&self) -> Device {
         self.params.vars.values().next().map(|v| v.as_tensor().device().clone()).unwrap_or(Device::Cpu)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Weights saved before `outside_fov` existed have no such key and read as `Lowest`; the
+    /// default writes none, so their metadata stays as it was; `Nearest` goes there and back.
+    #[test]
+    fn outside_fov_is_read_from_old_and_new_metadata() {
+        let plain = serde_json::to_value(EncoderConfig::default()).unwrap();
+        assert!(plain.get("outside_fov").is_none(), "{plain}");
+        let back: EncoderConfig = serde_json::from_value(plain).unwrap();
+        assert_eq!(back.outside_fov, OutsideFov::Lowest);
+        let near = EncoderConfig::default().with_outside_fov(OutsideFov::Nearest);
+        let json = serde_json::to_value(&near).unwrap();
+        assert_eq!(json["outside_fov"], "Nearest");
+        assert_eq!(serde_json::from_value::<EncoderConfig>(json).unwrap(), near);
     }
 }

@@ -8,7 +8,7 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rayemb_drr::{BONE_HU, HuConversion, MU_WATER, Mask, Siddon, Volume};
 use rayemb_geom::{Camera, Detector};
-use rayemb_image::{Image, IntensityModel};
+use rayemb_image::{Image, IntensityModel, OutsideFov};
 use rayemb_physics::{Decomposition, Display, MaterialCt, PhysicsConfig, simulate};
 use serde::{Deserialize, Serialize};
 
@@ -314,20 +314,22 @@ impl TrainingScene {
 
     /// A physically simulated X-ray of `camera` (`rayemb_physics::simulate` under `config`,
     /// noise seeded by `seed`) as registration reads it: converted to line integrals by the
-    /// intensity model its display implies, scaled to `[0, 1]` inside its field of view (0
-    /// outside), with the field of view's weights. With `body_extension` the body continues
+    /// intensity model its display implies, scaled to `[0, 1]` inside its field of view and
+    /// filled outside it by `outside` (the encoder's [`EncoderConfig::outside_fov`](crate::EncoderConfig::outside_fov),
+    /// as registration fills it), with the field of view's weights. With `body_extension` the body continues
     /// [`BODY_EXTENSION_MM`] beyond both ends of the scan
     /// ([`MaterialCt::with_body_extension`]), as a C-arm sees abdomen and thighs beside a
     /// pelvis CT where the templates show air.
     ///
     /// ```
     /// use rayemb_drr::Phantom;
+    /// use rayemb_image::OutsideFov;
     /// use rayemb_physics::PhysicsConfig;
     /// let p = Phantom::builder().dims([32, 32, 32]).build()?;
     /// let scene = rayemb_embed::TrainingScene::new(&p.attenuation()?, &p.bone_mask(), 5, 0)?;
     /// let view = rayemb_geom::CArmPose::new(0.0, 0.0, 0.0, 850.0, scene.isocenter());
     /// let cam = rayemb_geom::Camera::new(rayemb_geom::Detector::square(32, 300.0, 1020.0)?, view.world_to_camera());
-    /// let (img, fov) = scene.physical_view(&cam, &PhysicsConfig::default(), false, 1)?;
+    /// let (img, fov) = scene.physical_view(&cam, &PhysicsConfig::default(), false, OutsideFov::Nearest, 1)?;
     /// assert!(img.max() <= 1.0 && img.min() >= 0.0 && fov.max() == 1.0);
     /// # Ok::<(), Box<dyn std::error::Error>>(())
     /// ```
@@ -336,6 +338,7 @@ impl TrainingScene {
         camera: &Camera,
         config: &PhysicsConfig,
         body_extension: bool,
+        outside: OutsideFov,
         seed: u64,
     ) -> Result<(Image, Image), EmbedError> {
         let materials = match self.materials.get() {
@@ -370,13 +373,10 @@ impl TrainingScene {
             lines.data().iter().zip(fov.data()).filter(|(_, w)| **w >= 0.5).map(|(v, _)| *v).collect();
         let (lo, hi) = inside.iter().fold((f32::INFINITY, f32::NEG_INFINITY), |(a, b), v| (a.min(*v), b.max(*v)));
         let span = (hi - lo).max(1e-6);
-        let data = lines
-            .data()
-            .iter()
-            .zip(fov.data())
-            .map(|(v, w)| if *w >= 0.5 { ((v - lo) / span).clamp(0.0, 1.0) } else { 0.0 })
-            .collect();
-        Ok((Image::new(h, w, data)?, fov))
+        let data = lines.data().iter().map(|v| ((v - lo) / span).clamp(0.0, 1.0)).collect();
+        let mut image = Image::new(h, w, data)?;
+        outside.fill(&mut image, &fov)?;
+        Ok((image, fov))
     }
 
     /// The DRR `soft + bone_multiplier * bone` of `camera`.

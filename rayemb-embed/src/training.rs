@@ -590,7 +590,8 @@ impl Trainer {
             let physical = if a.physics > 0.0 && rng.random::<f64>() < a.physics {
                 let config = PhysicsRandomizer::default().sample(&data.points, cam.detector().width(), rng.random())?;
                 let extended = a.body_extension > 0.0 && rng.random::<f64>() < a.body_extension;
-                Some(data.physical_view(&cam, &config, extended, rng.random())?)
+                let outside = self.encoder.config().outside_fov;
+                Some(data.physical_view(&cam, &config, extended, outside, rng.random())?)
             } else {
                 None
             };

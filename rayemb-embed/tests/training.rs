@@ -6,6 +6,7 @@ use candle_core::{DType, Device, Tensor};
 use rayemb_drr::Phantom;
 use rayemb_embed::{EmbedError, Encoder, EncoderConfig, TrainConfig, Trainer, TrainingScene, Weights};
 use rayemb_geom::TemplateGrid;
+use rayemb_image::OutsideFov;
 
 fn tiny_encoder() -> EncoderConfig {
     EncoderConfig::default().with_input_size(32).with_widths([4, 8, 8, 8], 8).with_embedding_dim(8)
@@ -278,13 +279,61 @@ fn physical_view_continues_the_body_beyond_the_scan() {
     let view = rayemb_geom::CArmPose::new(std::f64::consts::FRAC_PI_2, 0.0, 0.0, 850.0, s.isocenter());
     let cam =
         rayemb_geom::Camera::new(rayemb_geom::Detector::square(48, 400.0, 1020.0).unwrap(), view.world_to_camera());
-    let (plain, _) = s.physical_view(&cam, &config, false, 1).unwrap();
-    let (longer, _) = s.physical_view(&cam, &config, true, 1).unwrap();
+    let (plain, _) = s.physical_view(&cam, &config, false, OutsideFov::Lowest, 1).unwrap();
+    let (longer, _) = s.physical_view(&cam, &config, true, OutsideFov::Lowest, 1).unwrap();
     // Normalised line integrals: count the pixels that see any matter at all.
     let with_matter = |img: &rayemb_image::Image| img.data().iter().filter(|v| **v > 0.05).count();
     let (a, b) = (with_matter(&plain), with_matter(&longer));
     assert!(b as f64 > 1.1 * a as f64, "{a} pixels see matter without the extension, {b} with it");
     assert!(longer.data().iter().all(|v| v.is_finite()));
+}
+
+/// `TrainingScene::physical_view` behind collimator blades: with `OutsideFov::Lowest` the pixels
+/// outside are 0, with `Nearest` each repeats a pixel inside next to the field's edge; inside the
+/// field the two are the same image. And a trainer fills its physical views as its encoder says.
+#[test]
+fn physical_view_fills_outside_the_field_of_view_as_the_encoder_was_trained() {
+    use rayemb_physics::{Collimator, PhysicsConfig};
+    let p = Phantom::builder().seed(3).dims([32, 32, 32]).build().unwrap();
+    let s = TrainingScene::new(&p.attenuation().unwrap(), &p.bone_mask(), 200, 1).unwrap();
+    let mut config = PhysicsConfig {
+        scatter: None,
+        collimator: Some(Collimator { blades: [0.3, 0.0, 0.25, 0.0], leakage: 0.01 }),
+        ..PhysicsConfig::default()
+    };
+    config.exposure.noise = false;
+    let view = rayemb_geom::CArmPose::new(0.0, 0.0, 0.0, 850.0, s.isocenter());
+    let cam =
+        rayemb_geom::Camera::new(rayemb_geom::Detector::square(48, 300.0, 1020.0).unwrap(), view.world_to_camera());
+    let (flat, fov) = s.physical_view(&cam, &config, false, OutsideFov::Lowest, 1).unwrap();
+    let (near, fov2) = s.physical_view(&cam, &config, false, OutsideFov::Nearest, 1).unwrap();
+    assert_eq!(fov.data(), fov2.data());
+    let outside: Vec<usize> = (0..fov.data().len()).filter(|i| fov.data()[*i] < 0.5).collect();
+    assert!(outside.len() > 48 * 20, "the blades cover {} pixels", outside.len());
+    let inside = |img: &rayemb_image::Image| -> Vec<f32> {
+        img.data().iter().zip(fov.data()).filter(|(_, w)| **w >= 0.5).map(|(v, _)| *v).collect()
+    };
+    assert_eq!(inside(&flat), inside(&near));
+    assert!(outside.iter().all(|i| flat.data()[*i] == 0.0));
+    // Along the first row inside the top blade's edge, the rows above it repeat it.
+    let first = (0..48).find(|r| fov.get(*r, 47) >= 0.5).unwrap();
+    assert!(first > 0);
+    for c in 0..48 {
+        if fov.get(first, c) >= 0.5 {
+            assert_eq!(near.get(0, c), near.get(first, c), "column {c}");
+        }
+    }
+    assert!(outside.iter().any(|i| near.data()[*i] > 0.0));
+
+    // A trainer with a `Nearest` encoder trains on other images than one with `Lowest`
+    // (physical views only, so some are collimated).
+    let mut physics = tiny_config(4);
+    physics.augmentation.physics = 1.0;
+    let losses = |fill: OutsideFov| {
+        let mut t = Trainer::new(tiny_encoder().with_outside_fov(fill), physics.clone(), [scene()]).unwrap();
+        t.run(None, |_| {}).unwrap().iter().map(|r| r.loss).collect::<Vec<_>>()
+    };
+    assert_ne!(losses(OutsideFov::Lowest), losses(OutsideFov::Nearest));
 }
 
 #[test]

@@ -122,6 +122,110 @@ impl FieldOfView {
     }
 }
 
+/// What an encoder is shown outside the field of view: the convention it was trained with,
+/// kept in its weights (`EncoderConfig::outside_fov` of `rayemb-embed`) so that registration
+/// fills a collimated X-ray the way training filled its views.
+///
+/// ```
+/// use rayemb_image::{Image, OutsideFov};
+/// let fov = Image::new(1, 4, vec![0.0, 1.0, 1.0, 0.0])?;
+/// let mut flat = Image::new(1, 4, vec![9.0, 2.0, 3.0, 9.0])?;
+/// OutsideFov::Lowest.fill(&mut flat, &fov)?;
+/// assert_eq!(flat.data(), &[2.0, 2.0, 3.0, 2.0]);
+/// let mut near = Image::new(1, 4, vec![9.0, 2.0, 3.0, 9.0])?;
+/// OutsideFov::Nearest.fill(&mut near, &fov)?;
+/// assert_eq!(near.data(), &[2.0, 2.0, 3.0, 3.0]);
+/// # Ok::<(), rayemb_image::ImageError>(())
+/// ```
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+pub enum OutsideFov {
+    /// A flat plateau at the lowest value inside (0 once min-max normalised): what every encoder
+    /// trained before this field existed saw. An encoder can read the plateau's edge as the
+    /// body's outline, which draws the landmarks of a collimated view toward its middle.
+    #[default]
+    Lowest,
+    /// Each pixel outside takes the value of the nearest pixel inside
+    /// ([`fill_outside_nearest`]), so the image runs on past the collimator's edge.
+    Nearest,
+}
+
+impl OutsideFov {
+    /// Fills the pixels of `image` outside the field of view (`weights` below 0.5). Errors:
+    /// `weights` of another size or with values outside `[0, 1]`, or no pixel inside.
+    pub fn fill(self, image: &mut Image, weights: &Image) -> Result<(), ImageError> {
+        match self {
+            Self::Nearest => fill_outside_nearest(image, weights),
+            Self::Lowest => {
+                check_weights(weights, image.height(), image.width())?;
+                let low = image
+                    .data()
+                    .iter()
+                    .zip(weights.data())
+                    .filter(|(_, w)| **w >= 0.5)
+                    .map(|(v, _)| *v)
+                    .fold(f32::INFINITY, f32::min);
+                if !low.is_finite() {
+                    return Err(ImageError::EmptyFieldOfView);
+                }
+                for (v, w) in image.data_mut().iter_mut().zip(weights.data()) {
+                    if *w < 0.5 {
+                        *v = low;
+                    }
+                }
+                Ok(())
+            }
+        }
+    }
+}
+
+/// Gives every pixel of `image` outside the field of view (`weights` below 0.5, as
+/// [`FieldOfView::weights`] makes them) the value of the nearest pixel inside, nearest in steps
+/// between 4-neighbours (a breadth-first search from every pixel inside at once, in row-major
+/// order, so ties go the same way every time): the image then runs on past the collimator's
+/// edge instead of stopping at a flat plateau that an encoder can take for the body's outline.
+/// Errors: `weights` of another size or with values outside `[0, 1]`, or no pixel inside.
+///
+/// ```
+/// use rayemb_image::{Image, fill_outside_nearest};
+/// let mut img = Image::new(1, 5, vec![9.0, 1.0, 2.0, 3.0, 9.0])?;
+/// let fov = Image::new(1, 5, vec![0.0, 1.0, 1.0, 1.0, 0.0])?;
+/// fill_outside_nearest(&mut img, &fov)?;
+/// assert_eq!(img.data(), &[1.0, 1.0, 2.0, 3.0, 3.0]);
+/// # Ok::<(), rayemb_image::ImageError>(())
+/// ```
+pub fn fill_outside_nearest(image: &mut Image, weights: &Image) -> Result<(), ImageError> {
+    let (h, w) = (image.height(), image.width());
+    check_weights(weights, h, w)?;
+    // The pixel inside whose value each pixel takes (none yet: usize::MAX).
+    let mut source = vec![usize::MAX; h * w];
+    let mut queue = std::collections::VecDeque::new();
+    for (i, v) in weights.data().iter().enumerate() {
+        if *v >= 0.5 {
+            source[i] = i;
+            queue.push_back(i);
+        }
+    }
+    if queue.is_empty() {
+        return Err(ImageError::EmptyFieldOfView);
+    }
+    while let Some(i) = queue.pop_front() {
+        let (r, c) = (i / w, i % w);
+        let neighbours =
+            [(r > 0).then(|| i - w), (r + 1 < h).then(|| i + w), (c > 0).then(|| i - 1), (c + 1 < w).then(|| i + 1)];
+        for j in neighbours.into_iter().flatten() {
+            if source[j] == usize::MAX {
+                source[j] = source[i];
+                queue.push_back(j);
+            }
+        }
+    }
+    let data = image.data_mut();
+    for (i, s) in source.into_iter().enumerate() {
+        data[i] = data[s];
+    }
+    Ok(())
+}
+
 /// The fraction of pixel `(r, c)` inside the disc: exact 0 or 1 away from its edge, sampled on
 /// a 4 x 4 grid where the edge crosses the pixel.
 fn disc_coverage(circle: &Circle, r: usize, c: usize) -> f32 {
@@ -166,6 +270,32 @@ pub(crate) fn check_weights(weights: &Image, height: usize, width: usize) -> Res
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Outside a square of 4 x 4 pixels inside a 10 x 10 image: each pixel takes the value of
+    /// the pixel of the square nearest it (straight out from an edge, the corner's beyond a
+    /// corner), the pixels inside keep theirs, and bad weights are refused.
+    #[test]
+    fn the_pixels_outside_take_the_nearest_value_inside() {
+        let (h, w) = (10, 10);
+        let values: Vec<f32> = (0..h * w).map(|i| i as f32).collect();
+        let inside = |r: usize, c: usize| (3..7).contains(&r) && (3..7).contains(&c);
+        let fov: Vec<f32> = (0..h * w).map(|i| if inside(i / w, i % w) { 1.0 } else { 0.0 }).collect();
+        let fov = Image::new(h, w, fov).unwrap();
+        let mut img = Image::new(h, w, values.clone()).unwrap();
+        fill_outside_nearest(&mut img, &fov).unwrap();
+        for r in 0..h {
+            for c in 0..w {
+                let (nr, nc) = (r.clamp(3, 6), c.clamp(3, 6));
+                assert_eq!(img.get(r, c), values[nr * w + nc], "pixel ({r}, {c})");
+            }
+        }
+        let wrong_size = Image::new(h, w + 1, vec![1.0; h * (w + 1)]).unwrap();
+        assert!(fill_outside_nearest(&mut img, &wrong_size).is_err());
+        let none_inside = Image::new(h, w, vec![0.2; h * w]).unwrap();
+        assert!(matches!(fill_outside_nearest(&mut img, &none_inside), Err(ImageError::EmptyFieldOfView)));
+        let out_of_range = Image::new(h, w, vec![2.0; h * w]).unwrap();
+        assert!(fill_outside_nearest(&mut img, &out_of_range).is_err());
+    }
 
     #[test]
     fn a_disc_covers_its_area() {

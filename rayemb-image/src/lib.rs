@@ -52,7 +52,7 @@ pub use dicom::DicomXrayOptions;
 pub use dicom::check_dicom_lengths;
 pub use error::ImageError;
 pub use filter::gaussian_blur;
-pub use fov::{Circle, FieldOfView};
+pub use fov::{Circle, FieldOfView, OutsideFov, fill_outside_nearest};
 pub use fov_detect::{DetectedFov, detect_fov};
 pub use image::Image;
 pub use intensity::IntensityModel;

@@ -224,6 +224,11 @@ pub struct Registration {
 }
 
 impl Registration {
+    /// What the encoder expects outside an X-ray's field of view, as it was trained.
+    fn outside_fov(&self) -> crate::image::OutsideFov {
+        self.weights.encoder.config().outside_fov
+    }
+
     /// Prepares registration of X-rays taken with `detector` (the C-arm's: any size; X-rays are
     /// resampled to [`PrepareConfig::working_size`]) to `ct` (HU, CT-world affine):
     /// renders and embeds the template grid with `weights` (the CT block-averaged as
@@ -332,7 +337,13 @@ impl Registration {
         let input_ms = ms_since(t);
 
         let t = Instant::now();
-        let mut landmarks = detect(&self.weights, &self.bank, &working.image, &working.detector, &self.tta)?;
+        let mut landmarks = detect(
+            &self.weights,
+            &self.bank,
+            &*working.encoder_image(self.outside_fov())?,
+            &working.detector,
+            &self.tta,
+        )?;
         landmarks.retain(|l| working.sees(l.pixel.x, l.pixel.y));
         let landmarks_ms = ms_since(t);
 

@@ -4,7 +4,7 @@
 
 use crate::error::RayembError;
 use crate::geom::Detector;
-use crate::image::{FieldOfView, Image, IntensityModel, detect_fov};
+use crate::image::{FieldOfView, Image, IntensityModel, OutsideFov, detect_fov};
 
 /// One intra-operative X-ray: its pixels as they come (row 0 at the top, any size), the
 /// [`IntensityModel`] that says how they relate to attenuation, and its [`FieldOfView`].
@@ -144,20 +144,10 @@ impl WorkingXray {
         // The conversion checks that every pixel is finite.
         let mut lines = xray.intensity().to_line_integrals(image, fov.as_ref())?;
         if let Some(f) = &fov {
-            // The encoder never saw a collimator: outside the field of view the image is made
-            // flat at the lowest value inside, which leaves its normalised range unchanged.
-            let low = lines
-                .data()
-                .iter()
-                .zip(f.data())
-                .filter(|(_, w)| **w >= 0.5)
-                .map(|(v, _)| *v)
-                .fold(f32::INFINITY, f32::min);
-            for (v, w) in lines.data_mut().iter_mut().zip(f.data()) {
-                if *w < 0.5 {
-                    *v = low;
-                }
-            }
+            // Outside the field of view the image is made flat at the lowest value inside, which
+            // leaves its normalised range unchanged; `encoder_image` fills it otherwise for an
+            // encoder trained so.
+            OutsideFov::Lowest.fill(&mut lines, f)?;
         }
         let (wh, ww) = working_dims(h, w, working_size);
         let working = detector.rescaled(wh, ww)?;
@@ -184,6 +174,36 @@ impl WorkingXray {
     /// ```
     pub fn scale_to(&self, given: &Detector) -> (f64, f64) {
         (given.width() as f64 / self.detector.width() as f64, given.height() as f64 / self.detector.height() as f64)
+    }
+
+    /// The working image as an encoder trained with `outside` expects it
+    /// ([`EncoderConfig::outside_fov`](crate::embed::EncoderConfig::outside_fov)): the pixels
+    /// outside the field of view filled that way. [`image`](Self::image) itself keeps the flat
+    /// fill, which is what the refinement and the checks compare inside the field of view; with
+    /// [`OutsideFov::Lowest`], or no field of view, the two are the same image.
+    ///
+    /// ```
+    /// use rayemb::geom::Detector;
+    /// use rayemb::image::{FieldOfView, Image, OutsideFov};
+    /// use rayemb::xray::{WorkingXray, Xray};
+    /// let det = Detector::new(64, 64, 1020.0, 1.0, 1.0)?;
+    /// let ramp = Image::new(64, 64, (0..64 * 64).map(|i| (i % 64) as f32).collect())?;
+    /// let xray = Xray::new(ramp).with_fov(FieldOfView::circle(32.0, 32.0, 20.0));
+    /// let w = WorkingXray::new(&xray, &det, 64)?;
+    /// let seen = w.encoder_image(OutsideFov::Nearest)?;
+    /// // Left of the circle the ramp's low end, right of it its high end; flat in `image`.
+    /// assert!(seen.get(32, 2) < seen.get(32, 61) && w.image.get(32, 2) == w.image.get(32, 61));
+    /// # Ok::<(), Box<dyn std::error::Error>>(())
+    /// ```
+    pub fn encoder_image(&self, outside: OutsideFov) -> Result<std::borrow::Cow<'_, Image>, RayembError> {
+        match (&self.fov, outside) {
+            (Some(f), OutsideFov::Nearest) => {
+                let mut image = self.image.clone();
+                outside.fill(&mut image, f)?;
+                Ok(std::borrow::Cow::Owned(image))
+            }
+            _ => Ok(std::borrow::Cow::Borrowed(&self.image)),
+        }
     }
 
     /// Whether the point `(u, v)` (pixel frame of the working image) is inside the field of

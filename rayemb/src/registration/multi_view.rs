@@ -183,7 +183,8 @@ impl Registration {
         let t = Instant::now();
         let mut landmarks = Vec::with_capacity(views.len());
         for w in &working {
-            let mut found = detect(&self.weights, &self.bank, &w.image, &w.detector, &self.tta)?;
+            let mut found =
+                detect(&self.weights, &self.bank, &*w.encoder_image(self.outside_fov())?, &w.detector, &self.tta)?;
             found.retain(|l| w.sees(l.pixel.x, l.pixel.y));
             landmarks.push(found);
         }
